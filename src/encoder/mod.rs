@@ -1,0 +1,138 @@
+//! SMIRK's encoder (SPEC §1): three independent MobileNetV3 branches, each pooled and fed to
+//! one Linear layer — pose+camera, FLAME shape, and expression+eyelids+jaw. Matches
+//! `SmirkEncoder` of the official code (georgeretsi/smirk, `src/smirk_encoder.py`); field names
+//! are its state-dict keys.
+
+pub mod mobilenet;
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+
+use crate::error::{Result, SmirkError};
+use mobilenet::{MobileNetV3, Variant};
+
+/// Encoder sizes (the released model: 300 shape, 50 expression coefficients).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct EncoderConfig {
+    pub n_shape: usize,
+    pub n_exp: usize,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        EncoderConfig { n_shape: 300, n_exp: 50 }
+    }
+}
+
+/// A branch: backbone → global average pool → `layers.0` (a one-element `nn.Sequential`).
+#[derive(Module, Debug)]
+pub struct PoseEncoder {
+    pub encoder: MobileNetV3,
+    pub pose_cam_layers: Vec<Linear>,
+}
+
+#[derive(Module, Debug)]
+pub struct ShapeEncoder {
+    pub encoder: MobileNetV3,
+    pub shape_layers: Vec<Linear>,
+}
+
+#[derive(Module, Debug)]
+pub struct ExpressionEncoder {
+    pub encoder: MobileNetV3,
+    pub expression_layers: Vec<Linear>,
+}
+
+/// The three branches.
+#[derive(Module, Debug)]
+pub struct SmirkEncoder {
+    pub pose_encoder: PoseEncoder,
+    pub shape_encoder: ShapeEncoder,
+    pub expression_encoder: ExpressionEncoder,
+}
+
+/// What the encoder predicts for a batch of N crops (all `[N, k]`).
+#[derive(Debug, Clone)]
+pub struct EncoderOutput {
+    /// Global rotation, axis-angle.
+    pub pose_params: Tensor<2>,
+    /// Orthographic camera (s, tx, ty).
+    pub cam: Tensor<2>,
+    pub shape_params: Tensor<2>,
+    pub expression_params: Tensor<2>,
+    /// Clamped to [0, 1].
+    pub eyelid_params: Tensor<2>,
+    /// [relu(open), clamp(±0.2), clamp(±0.2)].
+    pub jaw_params: Tensor<2>,
+    /// Pooled backbone features (debugging and the fixtures): 576, 960, 960.
+    pub features_pose: Tensor<2>,
+    pub features_shape: Tensor<2>,
+    pub features_expression: Tensor<2>,
+}
+
+fn head(c_in: usize, c_out: usize, device: &Device) -> Vec<Linear> {
+    vec![LinearConfig::new(c_in, c_out).init(device)]
+}
+
+impl SmirkEncoder {
+    pub fn new(config: EncoderConfig, device: &Device) -> Self {
+        let large = Variant::Large.num_features();
+        SmirkEncoder {
+            pose_encoder: PoseEncoder {
+                encoder: MobileNetV3::new(Variant::Small, device),
+                pose_cam_layers: head(Variant::Small.num_features(), 6, device),
+            },
+            shape_encoder: ShapeEncoder {
+                encoder: MobileNetV3::new(Variant::Large, device),
+                shape_layers: head(large, config.n_shape, device),
+            },
+            expression_encoder: ExpressionEncoder {
+                encoder: MobileNetV3::new(Variant::Large, device),
+                expression_layers: head(large, config.n_exp + 5, device),
+            },
+        }
+    }
+
+    /// Sizes read back from the heads.
+    pub fn config(&self) -> EncoderConfig {
+        let out = |l: &[Linear]| l[0].weight.dims()[1];
+        EncoderConfig {
+            n_shape: out(&self.shape_encoder.shape_layers),
+            n_exp: out(&self.expression_encoder.expression_layers) - 5,
+        }
+    }
+
+    /// # Shapes
+    /// `images`: `[N, 3, H, W]` RGB in [0, 1] (224x224 for the released weights; no mean/std).
+    pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
+        let dims = images.dims();
+        if dims[1] != 3 || dims[2] < 32 || dims[3] < 32 {
+            return Err(SmirkError::shape("encoder input", "[N, 3, H>=32, W>=32]", format!("{dims:?}")));
+        }
+        let n_exp = self.config().n_exp;
+        let features_pose = self.pose_encoder.encoder.pooled_features(images.clone());
+        let features_shape = self.shape_encoder.encoder.pooled_features(images.clone());
+        let features_expression = self.expression_encoder.encoder.pooled_features(images);
+
+        let pose_cam = self.pose_encoder.pose_cam_layers[0].forward(features_pose.clone());
+        let shape_params = self.shape_encoder.shape_layers[0].forward(features_shape.clone());
+        let e = self.expression_encoder.expression_layers[0].forward(features_expression.clone());
+
+        let n = dims[0];
+        let jaw_open = relu(e.clone().slice([0..n, n_exp + 2..n_exp + 3]));
+        let jaw_side = e.clone().slice([0..n, n_exp + 3..n_exp + 5]).clamp(-0.2, 0.2);
+        Ok(EncoderOutput {
+            pose_params: pose_cam.clone().slice([0..n, 0..3]),
+            cam: pose_cam.slice([0..n, 3..6]),
+            shape_params,
+            expression_params: e.clone().slice([0..n, 0..n_exp]),
+            eyelid_params: e.slice([0..n, n_exp..n_exp + 2]).clamp(0.0, 1.0),
+            jaw_params: Tensor::cat(vec![jaw_open, jaw_side], 1),
+            features_pose,
+            features_shape,
+            features_expression,
+        })
+    }
+}

@@ -1,0 +1,182 @@
+//! Network weights: the official SMIRK checkpoint (`SMIRK_em1.pt` layout, natively through
+//! burn-store's `PytorchStore`) and the bundle's own safetensors blob (every target, from bytes).
+//! Loading is strict: a missing key or one nothing reads (other than BatchNorm's
+//! `num_batches_tracked`) is an error that names it.
+
+use burn::module::Module;
+use burn::tensor::Device;
+use burn::store::{ApplyResult, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore};
+
+use crate::encoder::{EncoderConfig, SmirkEncoder};
+use crate::error::{Result, SmirkError};
+use crate::translator::{SmirkGenerator, TranslatorConfig};
+
+/// Renames the generator's per-block layer names (`encoder1.enc1conv1`) to `UNetBlock`/`ResBlock`
+/// fields, after the `smirk_generator.` prefix is stripped.
+pub const GENERATOR_REMAP: &[(&str, &str)] = &[
+    (r"^(encoder\d|decoder\d)\.(?:enc|dec)\d(conv|norm)(\d)\.", "${1}.${2}${3}."),
+    (r"^bottleneck\.bottleneck(conv|norm)(\d)\.", "bottleneck.${1}${2}."),
+    (r"^resnet_blocks\.(\d+)\.conv_block\.1\.", "resnet_blocks.${1}.conv1."),
+    (r"^resnet_blocks\.(\d+)\.conv_block\.2\.", "resnet_blocks.${1}.norm1."),
+    (r"^resnet_blocks\.(\d+)\.conv_block\.5\.", "resnet_blocks.${1}.conv2."),
+    (r"^resnet_blocks\.(\d+)\.conv_block\.6\.", "resnet_blocks.${1}.norm2."),
+];
+
+pub const ENCODER_PREFIX: &str = "smirk_encoder.";
+pub const GENERATOR_PREFIX: &str = "smirk_generator.";
+
+/// The trained networks a bundle or checkpoint may hold (either can be absent).
+#[derive(Module, Debug)]
+pub struct Networks {
+    pub smirk_encoder: Option<SmirkEncoder>,
+    pub smirk_generator: Option<SmirkGenerator>,
+}
+
+/// Sizes of the networks present, as recorded in a bundle manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+pub struct NetworkConfig {
+    pub encoder: Option<EncoderConfig>,
+    pub translator: Option<TranslatorConfig>,
+}
+
+impl Networks {
+    pub fn new(config: NetworkConfig, device: &Device) -> Self {
+        Networks {
+            smirk_encoder: config.encoder.map(|c| SmirkEncoder::new(c, device)),
+            smirk_generator: config.translator.map(|c| SmirkGenerator::new(c, device)),
+        }
+    }
+
+    pub fn config(&self) -> NetworkConfig {
+        NetworkConfig {
+            encoder: self.smirk_encoder.as_ref().map(|e| e.config()),
+            translator: self.smirk_generator.as_ref().map(|g| g.config()),
+        }
+    }
+
+    /// Serialise to safetensors bytes (burn's parameter names), optionally as f16.
+    pub fn to_safetensors(&self, f16: bool) -> Result<Vec<u8>> {
+        let mut store = SafetensorsStore::from_bytes(None);
+        if f16 {
+            store = store.with_to_adapter(HalfPrecisionAdapter::new());
+        }
+        self.save_into(&mut store).map_err(|e| SmirkError::format("network weights", e.to_string()))?;
+        store.get_bytes().map_err(|e| SmirkError::format("network weights", e.to_string()))
+    }
+
+    /// Load from safetensors bytes written by [`Networks::to_safetensors`].
+    pub fn from_safetensors(bytes: Vec<u8>, config: NetworkConfig, device: &Device) -> Result<Self> {
+        let mut net = Networks::new(config, device);
+        let mut store = SafetensorsStore::from_bytes(Some(bytes))
+            .with_from_adapter(HalfPrecisionAdapter::new())
+            .allow_partial(true);
+        let result = net
+            .load_from(&mut store)
+            .map_err(|e| SmirkError::format("bundle weights", e.to_string()))?;
+        strict("bundle weights", &result, |_| false)?;
+        Ok(net)
+    }
+}
+
+/// Turn an [`ApplyResult`] into an error naming what is missing, unexpected or mis-shaped.
+fn strict(what: &str, result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool) -> Result<()> {
+    if let Some(e) = result.errors.first() {
+        return Err(SmirkError::format(what, e.to_string()));
+    }
+    if !result.missing.is_empty() {
+        let keys = result.missing.iter().map(|(k, _)| k.clone()).collect();
+        return Err(SmirkError::missing(what, keys));
+    }
+    let unused: Vec<String> = result
+        .unused
+        .iter()
+        .filter(|k| !k.ends_with("num_batches_tracked") && !ignore_unused(k))
+        .cloned()
+        .collect();
+    if !unused.is_empty() {
+        return Err(SmirkError::Unexpected { what: what.to_string(), keys: unused });
+    }
+    Ok(())
+}
+
+/// The official checkpoint, read natively (burn-store's PyTorch reader works on files).
+#[cfg(not(target_arch = "wasm32"))]
+pub mod checkpoint {
+    use super::*;
+    use burn::store::PytorchStore;
+    use burn::store::pytorch_reader::PytorchReader;
+    use std::collections::BTreeMap;
+    use std::path::Path;
+
+    /// Keys and shapes of a checkpoint, for inferring network sizes.
+    pub fn shapes(path: &Path) -> Result<BTreeMap<String, Vec<usize>>> {
+        let what = path.display().to_string();
+        let reader = PytorchReader::new(path).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+        Ok(reader.tensors().iter().map(|(k, t)| (k.clone(), t.shape().to_vec())).collect())
+    }
+
+    /// Sizes of the networks a checkpoint holds, and an error for keys outside both.
+    pub fn infer_config(shapes: &BTreeMap<String, Vec<usize>>) -> Result<NetworkConfig> {
+        let stray: Vec<String> = shapes
+            .keys()
+            .filter(|k| !k.starts_with(ENCODER_PREFIX) && !k.starts_with(GENERATOR_PREFIX))
+            .cloned()
+            .collect();
+        if !stray.is_empty() {
+            return Err(SmirkError::Unexpected { what: "checkpoint".into(), keys: stray });
+        }
+        let has = |p: &str| shapes.keys().any(|k| k.starts_with(p));
+        let encoder = if has(ENCODER_PREFIX) {
+            let out = |k: &str| {
+                let key = format!("{ENCODER_PREFIX}{k}");
+                shapes
+                    .get(&key)
+                    .and_then(|s| s.first().copied())
+                    .ok_or_else(|| SmirkError::missing("checkpoint", vec![key]))
+            };
+            let n_exp = out("expression_encoder.expression_layers.0.weight")?;
+            if n_exp <= 5 {
+                return Err(SmirkError::Invalid(format!("checkpoint: expression head has {n_exp} outputs, need > 5")));
+            }
+            Some(EncoderConfig { n_shape: out("shape_encoder.shape_layers.0.weight")?, n_exp: n_exp - 5 })
+        } else {
+            None
+        };
+        let translator = if has(GENERATOR_PREFIX) {
+            Some(TranslatorConfig::infer(|k| shapes.get(&format!("{GENERATOR_PREFIX}{k}")).cloned())?)
+        } else {
+            None
+        };
+        if encoder.is_none() && translator.is_none() {
+            return Err(SmirkError::missing("checkpoint", vec!["smirk_encoder.*".into(), "smirk_generator.*".into()]));
+        }
+        Ok(NetworkConfig { encoder, translator })
+    }
+
+    /// Load `SMIRK_em1.pt` (or any checkpoint in its layout) strictly.
+    pub fn load(path: &Path, device: &Device) -> Result<Networks> {
+        let what = path.display().to_string();
+        let config = infer_config(&shapes(path)?)?;
+        let mut net = Networks::new(config, device);
+        if let Some(enc) = net.smirk_encoder.as_mut() {
+            let mut store = PytorchStore::from_file(path)
+                .with_key_remapping(r"^smirk_encoder\.", "")
+                .map_indices_contiguous(false)
+                .allow_partial(true);
+            let r = enc.load_from(&mut store).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+            strict(&what, &r, |k| k.starts_with(GENERATOR_PREFIX))?;
+        }
+        if let Some(generator) = net.smirk_generator.as_mut() {
+            let mut store = PytorchStore::from_file(path)
+                .with_key_remapping(r"^smirk_generator\.", "")
+                .map_indices_contiguous(false)
+                .allow_partial(true);
+            for (from, to) in GENERATOR_REMAP {
+                store = store.with_key_remapping(from, *to);
+            }
+            let r = generator.load_from(&mut store).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+            strict(&what, &r, |k| k.starts_with(ENCODER_PREFIX))?;
+        }
+        Ok(net)
+    }
+}
