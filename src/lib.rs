@@ -2,9 +2,17 @@
 //! Rust. One photo in → FLAME parameters, mesh and shaded render; edited parameters in → a
 //! re-synthesised photo. The core works on bytes so it runs natively and in WebAssembly.
 
+pub mod bundle;
+pub mod camera;
+pub mod crop;
 pub mod encoder;
+pub mod flame;
+pub mod image_io;
+pub mod io;
+pub mod masking;
 pub mod error;
 pub mod model_data;
+pub mod render;
 pub mod translator;
 pub mod weights;
 

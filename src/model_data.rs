@@ -24,7 +24,7 @@ pub struct FlameData {
     pub j_regressor: Vec<f32>,
     /// Skinning weights, V x J.
     pub weights: Vec<f32>,
-    /// Parent of each joint (kintree_table[0]); the root has −1.
+    /// Parent of each joint (`kintree_table[0]`); the root has −1.
     pub parents: Vec<i64>,
     /// Triangles, F x 3 vertex indices.
     pub faces: Vec<[u32; 3]>,

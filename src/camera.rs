@@ -1,0 +1,178 @@
+//! Camera and image-coordinate conventions of SMIRK (SPEC §4), in one place.
+//!
+//! Three frames are involved:
+//! - *model space*: FLAME vertices in metres, y up, z towards the viewer;
+//! - *screen space* ("transformed vertices"): after the orthographic camera `cam = (s, tx, ty)`,
+//!   `(X, −Y, −Z)` with `X = s·(x + tx)`, `Y = s·(y + ty)`, `Z = s·z`; x right and y down in
+//!   `[−1, 1]` over the crop, smaller third coordinate = nearer;
+//! - *pixels* of the `size x size` crop (224 in SMIRK): column `j`, row `i`.
+//!
+//! Every other module converts between these frames only through the functions here.
+
+use crate::error::{Result, SmirkError};
+
+/// Side of the square crop that SMIRK's networks read and its renderer draws, in pixels.
+pub const CROP_SIZE: usize = 224;
+
+/// What SMIRK adds to the screen-space depth before rasterising (PyTorch3D's near plane is 0).
+pub const RASTER_DEPTH_OFFSET: f32 = 10.0;
+
+/// Projects one model-space point with `cam = (s, tx, ty)` into screen space `(X, −Y, −Z)`.
+///
+/// Same operation order as the official `batch_orth_proj`: translate, then scale.
+#[inline]
+pub fn project_point(p: [f32; 3], cam: [f32; 3]) -> [f32; 3] {
+    let [s, tx, ty] = cam;
+    [s * (p[0] + tx), -(s * (p[1] + ty)), -(s * p[2])]
+}
+
+/// Projects model-space vertices (`V x 3`, row-major) into screen space (`V x 3`).
+///
+/// Errors: a length that is not a multiple of 3, or a non-finite camera or vertex.
+pub fn project_vertices(vertices: &[f32], cam: [f32; 3]) -> Result<Vec<f32>> {
+    check_points3("vertices", vertices)?;
+    if cam.iter().any(|c| !c.is_finite()) {
+        return Err(SmirkError::Invalid(format!("camera {cam:?} is not finite")));
+    }
+    let mut out = Vec::with_capacity(vertices.len());
+    for p in vertices.chunks_exact(3) {
+        out.extend_from_slice(&project_point([p[0], p[1], p[2]], cam));
+    }
+    Ok(out)
+}
+
+/// Rasteriser depth of a screen-space point: its third coordinate plus [`RASTER_DEPTH_OFFSET`].
+#[inline]
+pub fn raster_depth(screen_z: f32) -> f32 {
+    screen_z + RASTER_DEPTH_OFFSET
+}
+
+/// Screen-space coordinate of the centre of pixel `index` (column for x, row for y).
+///
+/// This is PyTorch3D's centre `(2·index + 1)/size − 1`, computed exactly as PyTorch3D does in
+/// its own flipped frame (+X left, +Y up, where SMIRK's rasteriser hands it `(−X, +Y)`), so that
+/// inside/outside tests on silhouette pixels agree bit for bit.
+#[inline]
+pub fn pixel_center_ndc(index: usize, size: usize) -> f32 {
+    let flipped = (size - 1 - index) as f32;
+    -(-1.0 + (2.0 * flipped + 1.0) / size as f32)
+}
+
+/// Inclusive range of pixel indices whose centres may lie in `[lo, hi]` (screen space), clamped to
+/// the image; `None` when the interval misses the image. Padded by one pixel: callers test exactly.
+#[inline]
+pub fn pixel_span(lo: f32, hi: f32, size: usize) -> Option<(usize, usize)> {
+    let s = size as f32;
+    let first = (((lo + 1.0) * s - 1.0) * 0.5).floor() - 1.0;
+    let last = (((hi + 1.0) * s - 1.0) * 0.5).ceil() + 1.0;
+    if last < 0.0 || first > s - 1.0 {
+        return None;
+    }
+    Some((first.max(0.0) as usize, last.min(s - 1.0) as usize))
+}
+
+/// Continuous pixel coordinate of a normalised coordinate: `(u + 1)/2 · size`.
+///
+/// Evaluated as the official mask-point code does (`0.5 · (1 + u) · size`); for 224 this is
+/// `(u + 1)·112`.
+#[inline]
+pub fn ndc_to_pixel(u: f32, size: usize) -> f32 {
+    0.5 * (1.0 + u) * size as f32
+}
+
+/// Integer pixel of a normalised coordinate, truncated towards zero like torch's `.long()` and
+/// not clamped (callers clamp x and y; the depth column stays as is).
+#[inline]
+pub fn ndc_to_pixel_index(u: f32, size: usize) -> i64 {
+    ndc_to_pixel(u, size) as i64
+}
+
+/// Clamps an integer pixel coordinate into `0..size`.
+#[inline]
+pub fn clamp_pixel(p: i64, size: usize) -> usize {
+    p.clamp(0, size as i64 - 1) as usize
+}
+
+/// Normalised coordinate of a pixel coordinate, as ground-truth landmarks are normalised:
+/// `p / size · 2 − 1`.
+#[inline]
+pub fn pixel_to_ndc(p: f32, size: usize) -> f32 {
+    p / size as f32 * 2.0 - 1.0
+}
+
+/// Checks a row-major `N x 3` point array: the length is a multiple of 3 and all values finite.
+pub(crate) fn check_points3(what: &str, points: &[f32]) -> Result<usize> {
+    if !points.len().is_multiple_of(3) {
+        return Err(SmirkError::shape(
+            what,
+            "N x 3",
+            format!("{} values", points.len()),
+        ));
+    }
+    if let Some(i) = points.iter().position(|v| !v.is_finite()) {
+        return Err(SmirkError::Invalid(format!(
+            "{what}: non-finite value at point {} (component {})",
+            i / 3,
+            i % 3
+        )));
+    }
+    Ok(points.len() / 3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_negates_y_and_z() {
+        let p = project_point([0.1, 0.2, 0.3], [2.0, 0.5, -0.5]);
+        assert!((p[0] - 1.2).abs() < 1e-6);
+        assert!((p[1] - 0.6).abs() < 1e-6);
+        assert!((p[2] + 0.6).abs() < 1e-6);
+    }
+
+    #[test]
+    fn pixel_centres_match_pytorch3d() {
+        for j in 0..CROP_SIZE {
+            let expected = (2 * j + 1) as f32 / CROP_SIZE as f32 - 1.0;
+            assert!((pixel_center_ndc(j, CROP_SIZE) - expected).abs() < 1e-6);
+        }
+        assert!(pixel_center_ndc(0, CROP_SIZE) < pixel_center_ndc(1, CROP_SIZE));
+    }
+
+    #[test]
+    fn pixel_ndc_round_trip() {
+        for p in [0.0f32, 17.5, 111.0, 223.9] {
+            let u = pixel_to_ndc(p, CROP_SIZE);
+            assert!((ndc_to_pixel(u, CROP_SIZE) - p).abs() < 1e-4);
+        }
+        assert_eq!(ndc_to_pixel(0.0, CROP_SIZE), 112.0);
+        assert_eq!(ndc_to_pixel_index(-1.001, CROP_SIZE), 0);
+        assert_eq!(ndc_to_pixel_index(-1.01, CROP_SIZE), -1);
+    }
+
+    #[test]
+    fn pixel_span_covers_centres() {
+        let (a, b) = pixel_span(-0.1, 0.1, CROP_SIZE).unwrap();
+        for j in 0..CROP_SIZE {
+            let x = pixel_center_ndc(j, CROP_SIZE);
+            if (-0.1..=0.1).contains(&x) {
+                assert!(a <= j && j <= b);
+            }
+        }
+        assert!(pixel_span(1.5, 2.0, CROP_SIZE).is_none());
+        assert!(pixel_span(-3.0, -1.5, CROP_SIZE).is_none());
+    }
+
+    #[test]
+    fn bad_input() {
+        assert!(matches!(
+            project_vertices(&[1.0, 2.0], [1.0; 3]),
+            Err(SmirkError::Shape { .. })
+        ));
+        assert!(matches!(
+            project_vertices(&[1.0, f32::NAN, 0.0], [1.0; 3]),
+            Err(SmirkError::Invalid(_))
+        ));
+    }
+}

@@ -1,0 +1,454 @@
+//! Face cropping (SPEC §7): the similarity transform from a photo to SMIRK's 224 crop, the warp
+//! that makes the crop, and the inverse warp that pastes a render back onto the photo.
+//!
+//! Matches the official `crop_face` (box from landmark min/max, `size = int(mean side · scale)`,
+//! corners → (0, 0), (0, 223), (223, 0), skimage `estimate_transform('similarity')`) and
+//! skimage `warp(order=1, mode='constant', cval=0)`: pixel `(row r, col c)` has its centre at
+//! the integer coordinate `(x = c, y = r)`, bilinear interpolation, zero outside the image.
+//! Computed in f64 like skimage, so that the uint8 truncation of the official crop agrees.
+
+use crate::error::{Result, SmirkError};
+
+/// Box scale used at inference (`scale=1.4`).
+pub const INFERENCE_SCALE: f64 = 1.4;
+
+/// A similarity transform from photo pixels to crop pixels: `to_crop(p) = matrix · [p, 1]`
+/// (skimage's `tform.params`; the last row is `[0, 0, 1]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CropTransform {
+    pub matrix: [[f64; 3]; 3],
+}
+
+impl CropTransform {
+    /// SMIRK's crop of the box around `landmarks` (photo pixels, `N x 2`): a square of side
+    /// `int(((right − left) + (bottom − top))/2 · scale)` centred on the box, mapped onto a
+    /// `size x size` crop. `scale` is f64 like Python's float, so that the truncation agrees
+    /// (200 · 1.4 is 280 in f64 but 279.99998 with an f32 1.4).
+    ///
+    /// Errors: no landmarks, non-finite landmarks or scale, or a degenerate (zero-size) box.
+    pub fn from_landmarks(landmarks: &[[f32; 2]], scale: f64, size: usize) -> Result<Self> {
+        if landmarks.is_empty() {
+            return Err(SmirkError::Invalid("no landmarks to crop around".into()));
+        }
+        if let Some(k) = landmarks
+            .iter()
+            .position(|p| !(p[0].is_finite() && p[1].is_finite()))
+        {
+            return Err(SmirkError::Invalid(format!(
+                "landmark {k} is {:?}",
+                landmarks[k]
+            )));
+        }
+        if !(scale.is_finite() && scale > 0.0) || size < 2 {
+            return Err(SmirkError::Invalid(format!(
+                "crop scale {scale} / size {size}"
+            )));
+        }
+        let fold = |f: fn(f32, f32) -> f32, c: usize, init: f32| {
+            landmarks.iter().map(|p| p[c]).fold(init, f) as f64
+        };
+        let (left, right) = (
+            fold(f32::min, 0, f32::INFINITY),
+            fold(f32::max, 0, f32::NEG_INFINITY),
+        );
+        let (top, bottom) = (
+            fold(f32::min, 1, f32::INFINITY),
+            fold(f32::max, 1, f32::NEG_INFINITY),
+        );
+        let old_size = (right - left + bottom - top) / 2.0;
+        let centre = [right - (right - left) / 2.0, bottom - (bottom - top) / 2.0];
+        let side = (old_size * scale).trunc();
+        if side < 1.0 {
+            return Err(SmirkError::Invalid(format!(
+                "landmark box of side {side} px is too small to crop"
+            )));
+        }
+        let h = side / 2.0;
+        let src = [
+            [centre[0] - h, centre[1] - h],
+            [centre[0] - h, centre[1] + h],
+            [centre[0] + h, centre[1] - h],
+        ];
+        let e = (size - 1) as f64;
+        Self::estimate_similarity(&src, &[[0.0, 0.0], [0.0, e], [e, 0.0]])
+    }
+
+    /// Least-squares similarity (rotation, uniform scale, translation; no reflection) taking
+    /// `src` to `dst`, as skimage's Umeyama estimate; exact for SMIRK's three box corners.
+    ///
+    /// Errors: fewer than 2 or unequal numbers of points, non-finite points, or coincident `src`.
+    pub fn estimate_similarity(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<Self> {
+        if src.len() != dst.len() || src.len() < 2 {
+            return Err(SmirkError::shape(
+                "similarity points",
+                format!("{} x 2 (≥ 2)", src.len()),
+                format!("{} x 2", dst.len()),
+            ));
+        }
+        if src.iter().chain(dst).flatten().any(|v| !v.is_finite()) {
+            return Err(SmirkError::Invalid(
+                "similarity points are not finite".into(),
+            ));
+        }
+        let n = src.len() as f64;
+        let mean = |p: &[[f64; 2]]| {
+            let s = p.iter().fold([0.0, 0.0], |a, q| [a[0] + q[0], a[1] + q[1]]);
+            [s[0] / n, s[1] / n]
+        };
+        let (ms, md) = (mean(src), mean(dst));
+        // For 2D, the optimal scaled rotation is [[a, −b], [b, a]] with these sums (the complex
+        // least-squares solution, equal to Umeyama's with det > 0).
+        let (mut num_a, mut num_b, mut den) = (0.0, 0.0, 0.0);
+        for (p, q) in src.iter().zip(dst) {
+            let (px, py) = (p[0] - ms[0], p[1] - ms[1]);
+            let (qx, qy) = (q[0] - md[0], q[1] - md[1]);
+            num_a += px * qx + py * qy;
+            num_b += px * qy - py * qx;
+            den += px * px + py * py;
+        }
+        if den <= 0.0 {
+            return Err(SmirkError::Invalid(
+                "similarity source points coincide".into(),
+            ));
+        }
+        let (a, b) = (num_a / den, num_b / den);
+        let tx = md[0] - (a * ms[0] - b * ms[1]);
+        let ty = md[1] - (b * ms[0] + a * ms[1]);
+        Ok(Self {
+            matrix: [[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]],
+        })
+    }
+
+    /// The inverse transform (crop pixels → photo pixels).
+    pub fn inverse(&self) -> Self {
+        let m = &self.matrix;
+        let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+        let (a, b, c, d) = (m[1][1] / det, -m[0][1] / det, -m[1][0] / det, m[0][0] / det);
+        let tx = -(a * m[0][2] + b * m[1][2]);
+        let ty = -(c * m[0][2] + d * m[1][2]);
+        Self {
+            matrix: [[a, b, tx], [c, d, ty], [0.0, 0.0, 1.0]],
+        }
+    }
+
+    /// A photo pixel `(x, y)` in crop pixels.
+    pub fn to_crop(&self, p: [f64; 2]) -> [f64; 2] {
+        apply(&self.matrix, p)
+    }
+
+    /// A crop pixel `(x, y)` in photo pixels.
+    pub fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
+        apply(&self.inverse().matrix, p)
+    }
+
+    /// Photo-pixel points (`N x 2`) in crop pixels (the official `tform.params · [p, 1]`).
+    pub fn points_to_crop(&self, points: &[[f32; 2]]) -> Vec<[f32; 2]> {
+        map_points(&self.matrix, points)
+    }
+
+    /// Crop-pixel points (`N x 2`) in photo pixels.
+    pub fn points_to_image(&self, points: &[[f32; 2]]) -> Vec<[f32; 2]> {
+        map_points(&self.inverse().matrix, points)
+    }
+}
+
+fn apply(m: &[[f64; 3]; 3], p: [f64; 2]) -> [f64; 2] {
+    [
+        m[0][0] * p[0] + m[0][1] * p[1] + m[0][2],
+        m[1][0] * p[0] + m[1][1] * p[1] + m[1][2],
+    ]
+}
+
+fn map_points(m: &[[f64; 3]; 3], points: &[[f32; 2]]) -> Vec<[f32; 2]> {
+    points
+        .iter()
+        .map(|p| apply(m, [p[0] as f64, p[1] as f64]))
+        .map(|q| [q[0] as f32, q[1] as f32])
+        .collect()
+}
+
+/// Crops an HWC image (`height x width x channels`, any range) to `size x size`, returning
+/// CHW f32 in the input's range: skimage `warp(image, tform.inverse, order=1)`.
+pub fn warp_to_crop(
+    image: &[f32],
+    width: usize,
+    height: usize,
+    channels: usize,
+    tform: &CropTransform,
+    size: usize,
+) -> Result<Vec<f32>> {
+    check_hwc(image.len(), width, height, channels)?;
+    let inv = tform.inverse().matrix;
+    let n = size * size;
+    let mut out = vec![0.0f32; channels * n];
+    let mut px = vec![0.0f64; channels];
+    for r in 0..size {
+        for c in 0..size {
+            let q = apply(&inv, [c as f64, r as f64]);
+            bilinear(image, width, height, channels, q, &mut px);
+            for ch in 0..channels {
+                out[ch * n + r * size + c] = px[ch] as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// SMIRK's crop of an 8-bit RGB photo (HWC): the bilinear warp truncated to uint8 like the
+/// official `warp(...).astype(np.uint8)`, then scaled to [0, 1]; CHW f32, 3 x size x size.
+pub fn crop_rgb8(
+    image: &[u8],
+    width: usize,
+    height: usize,
+    tform: &CropTransform,
+    size: usize,
+) -> Result<Vec<f32>> {
+    check_hwc(image.len(), width, height, 3)?;
+    let as_f32: Vec<f32> = image.iter().map(|&v| v as f32).collect();
+    let mut out = warp_to_crop(&as_f32, width, height, 3, tform, size)?;
+    for v in out.iter_mut() {
+        *v = v.trunc().clamp(0.0, 255.0) / 255.0;
+    }
+    Ok(out)
+}
+
+/// Pastes a crop back onto its photo: for every photo pixel the crop's `rgb · alpha` and `alpha`
+/// are sampled bilinearly at `to_crop(pixel)` (zero outside the crop), and the photo is blended
+/// as `photo · (1 − α) + (rgb · α)` (premultiplied, so silhouettes don't darken).
+///
+/// `photo`: HWC f32 (`height x width x 3`); `crop_rgb`: CHW `3 x size x size` in the same range;
+/// `alpha`: `size x size` in [0, 1] (e.g. the render mask). Returns HWC like `photo`.
+pub fn paste_to_image(
+    photo: &[f32],
+    width: usize,
+    height: usize,
+    crop_rgb: &[f32],
+    alpha: &[f32],
+    size: usize,
+    tform: &CropTransform,
+) -> Result<Vec<f32>> {
+    check_hwc(photo.len(), width, height, 3)?;
+    let n = size * size;
+    if crop_rgb.len() != 3 * n || alpha.len() != n {
+        return Err(SmirkError::shape(
+            "crop to paste",
+            format!("3x{size}x{size} + {size}x{size}"),
+            format!("{} + {} values", crop_rgb.len(), alpha.len()),
+        ));
+    }
+    // Premultiplied crop as HWC with alpha as a fourth channel.
+    let mut rgba = vec![0.0f32; 4 * n];
+    for k in 0..n {
+        for c in 0..3 {
+            rgba[4 * k + c] = crop_rgb[c * n + k] * alpha[k];
+        }
+        rgba[4 * k + 3] = alpha[k];
+    }
+    let mut out = photo.to_vec();
+    let mut px = [0.0f64; 4];
+    for y in 0..height {
+        for x in 0..width {
+            let q = tform.to_crop([x as f64, y as f64]);
+            if q[0] <= -1.0 || q[1] <= -1.0 || q[0] >= size as f64 || q[1] >= size as f64 {
+                continue;
+            }
+            bilinear(&rgba, size, size, 4, q, &mut px);
+            let a = px[3] as f32;
+            let o = &mut out[3 * (y * width + x)..3 * (y * width + x) + 3];
+            for c in 0..3 {
+                o[c] = o[c] * (1.0 - a) + px[c] as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// skimage's bilinear sample of an HWC image at `(x, y)`: the four neighbours
+/// `floor/ceil`, each 0 when outside the image.
+fn bilinear(
+    image: &[f32],
+    width: usize,
+    height: usize,
+    channels: usize,
+    q: [f64; 2],
+    out: &mut [f64],
+) {
+    let (c, r) = (q[0], q[1]);
+    let (minr, minc) = (r.floor(), c.floor());
+    let (maxr, maxc) = (r.ceil(), c.ceil());
+    let (dr, dc) = (r - minr, c - minc);
+    let get = |rr: f64, cc: f64, ch: usize| -> f64 {
+        if rr < 0.0 || cc < 0.0 || rr >= height as f64 || cc >= width as f64 {
+            0.0
+        } else {
+            image[(rr as usize * width + cc as usize) * channels + ch] as f64
+        }
+    };
+    for (ch, o) in out.iter_mut().enumerate().take(channels) {
+        let top = (1.0 - dc) * get(minr, minc, ch) + dc * get(minr, maxc, ch);
+        let bottom = (1.0 - dc) * get(maxr, minc, ch) + dc * get(maxr, maxc, ch);
+        *o = (1.0 - dr) * top + dr * bottom;
+    }
+}
+
+fn check_hwc(len: usize, width: usize, height: usize, channels: usize) -> Result<()> {
+    if width == 0 || height == 0 || len != width * height * channels {
+        return Err(SmirkError::shape(
+            "image",
+            format!("{height}x{width}x{channels} (HWC)"),
+            format!("{len} values"),
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::CROP_SIZE;
+
+    #[test]
+    fn box_corners_map_to_crop_corners() {
+        let lm = [[100.0f32, 50.0], [300.0, 250.0], [200.0, 120.0]];
+        let t = CropTransform::from_landmarks(&lm, 1.0, CROP_SIZE).unwrap();
+        // Box 100..300 x 50..250: side 200, centre (200, 150).
+        let c = t.to_crop([100.0, 50.0]);
+        assert!(c[0].abs() < 1e-9 && c[1].abs() < 1e-9);
+        let c = t.to_crop([300.0, 250.0]);
+        assert!((c[0] - 223.0).abs() < 1e-9 && (c[1] - 223.0).abs() < 1e-9);
+        // Scale truncates the side like the official int(old_size · scale).
+        let t = CropTransform::from_landmarks(&lm, 1.4, CROP_SIZE).unwrap();
+        assert!((t.matrix[0][0] - 223.0 / 280.0).abs() < 1e-12);
+        assert!(t.matrix[0][1].abs() < 1e-12);
+    }
+
+    #[test]
+    fn round_trip() {
+        let t = CropTransform::estimate_similarity(
+            &[[10.0, 20.0], [40.0, 25.0], [12.0, 70.0]],
+            &[[0.0, 0.0], [30.0, 0.0], [0.0, 50.0]],
+        )
+        .unwrap();
+        for p in [[0.0, 0.0], [123.5, -7.25], [1e3, 4e2]] {
+            let q = t.to_image(t.to_crop(p));
+            assert!((q[0] - p[0]).abs() < 1e-9 && (q[1] - p[1]).abs() < 1e-9);
+        }
+        // A pure rotation + scale + shift is recovered exactly.
+        let (a, b) = (0.8f64, 0.6f64);
+        let src = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [3.0, 2.0]];
+        let dst: Vec<[f64; 2]> = src
+            .iter()
+            .map(|p| {
+                [
+                    2.0 * (a * p[0] - b * p[1]) + 5.0,
+                    2.0 * (b * p[0] + a * p[1]) - 1.0,
+                ]
+            })
+            .collect();
+        let t = CropTransform::estimate_similarity(&src, &dst).unwrap();
+        assert!((t.matrix[0][0] - 1.6).abs() < 1e-12 && (t.matrix[1][0] - 1.2).abs() < 1e-12);
+        assert!((t.matrix[0][2] - 5.0).abs() < 1e-12 && (t.matrix[1][2] + 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn crop_of_a_known_pattern() {
+        // Photo 64 x 48 whose pixel (x, y) holds (x, y, 7); a crop of the box 8..40 x 4..36.
+        let (w, h) = (64usize, 48usize);
+        let mut img = vec![0.0f32; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                img[(y * w + x) * 3..(y * w + x) * 3 + 3]
+                    .copy_from_slice(&[x as f32, y as f32, 7.0]);
+            }
+        }
+        let lm = [[8.0f32, 4.0], [40.0, 36.0]];
+        let t = CropTransform::from_landmarks(&lm, 1.0, 33).unwrap();
+        let crop = warp_to_crop(&img, w, h, 3, &t, 33).unwrap();
+        let n = 33 * 33;
+        for r in 0..33 {
+            for c in 0..33 {
+                assert!((crop[r * 33 + c] - (8 + c) as f32).abs() < 1e-4);
+                assert!((crop[n + r * 33 + c] - (4 + r) as f32).abs() < 1e-4);
+                assert_eq!(crop[2 * n + r * 33 + c], 7.0);
+            }
+        }
+        // Outside the photo the crop is zero; half a pixel out, half the value.
+        let t = CropTransform::estimate_similarity(
+            &[[-0.5, 0.0], [0.5, 0.0]],
+            &[[0.0, 0.0], [1.0, 0.0]],
+        )
+        .unwrap();
+        let crop = warp_to_crop(&img, w, h, 3, &t, 4).unwrap();
+        assert!((crop[2 * 16] - 3.5).abs() < 1e-6);
+        let t = CropTransform::estimate_similarity(
+            &[[-10.0, 0.0], [-9.0, 0.0]],
+            &[[0.0, 0.0], [1.0, 0.0]],
+        )
+        .unwrap();
+        assert!(
+            warp_to_crop(&img, w, h, 3, &t, 4)
+                .unwrap()
+                .iter()
+                .all(|&v| v == 0.0)
+        );
+    }
+
+    #[test]
+    fn rgb8_crop_truncates() {
+        let img = [10u8, 20, 30, 11, 21, 31];
+        let t = CropTransform::estimate_similarity(
+            &[[0.0, 0.0], [1.0, 0.0]],
+            &[[0.0, 0.0], [2.0, 0.0]],
+        )
+        .unwrap();
+        let crop = crop_rgb8(&img, 2, 1, &t, 2).unwrap();
+        // Crop column 1 samples x = 0.5: 10.5 → 10.
+        assert_eq!(crop[1], 10.0 / 255.0);
+    }
+
+    #[test]
+    fn paste_puts_the_crop_back() {
+        let (w, h) = (40usize, 30usize);
+        let photo = vec![0.25f32; w * h * 3];
+        let lm = [[10.0f32, 5.0], [30.0, 25.0]];
+        let size = 21;
+        let t = CropTransform::from_landmarks(&lm, 1.0, size).unwrap();
+        let rgb = vec![1.0f32; 3 * size * size];
+        let mut alpha = vec![0.0f32; size * size];
+        for r in 5..15 {
+            for c in 5..15 {
+                alpha[r * size + c] = 1.0;
+            }
+        }
+        let out = paste_to_image(&photo, w, h, &rgb, &alpha, size, &t).unwrap();
+        // Crop (c, r) = photo (10 + c, 5 + r): inside the alpha square is 1, far outside 0.25.
+        assert_eq!(out[3 * (12 * w + 20)], 1.0);
+        assert_eq!(out[3 * (2 * w + 2)], 0.25);
+        assert_eq!(out[3 * (5 * w + 10)], 0.25);
+    }
+
+    #[test]
+    fn bad_input() {
+        assert!(matches!(
+            CropTransform::from_landmarks(&[[f32::NAN, 1.0]], 1.4, 224),
+            Err(SmirkError::Invalid(_))
+        ));
+        assert!(matches!(
+            CropTransform::from_landmarks(&[], 1.4, 224),
+            Err(SmirkError::Invalid(_))
+        ));
+        assert!(matches!(
+            CropTransform::from_landmarks(&[[1.0, 1.0], [1.0, 1.0]], 1.4, 224),
+            Err(SmirkError::Invalid(_))
+        ));
+        let t = CropTransform::from_landmarks(&[[0.0, 0.0], [10.0, 10.0]], 1.0, 224).unwrap();
+        assert!(matches!(
+            warp_to_crop(&[0.0; 5], 2, 1, 3, &t, 4),
+            Err(SmirkError::Shape { .. })
+        ));
+        assert!(matches!(
+            crop_rgb8(&[0; 5], 2, 1, &t, 4),
+            Err(SmirkError::Shape { .. })
+        ));
+    }
+}

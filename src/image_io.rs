@@ -1,0 +1,162 @@
+//! Photos in and pictures out: decoding with size limits (a 12000x12000 upload is refused
+//! before any pixel buffer is allocated), conversion of any depth/colour type to RGB f32, and
+//! PNG encoding of renders.
+
+use std::io::Cursor;
+
+use image::{DynamicImage, ImageReader, Limits};
+
+use crate::error::{Result, SmirkError};
+
+/// Largest side accepted, and largest pixel count (about 40 megapixels).
+pub const MAX_SIDE: u32 = 8192;
+pub const MAX_PIXELS: u64 = 40_000_000;
+
+/// An RGB photo, row-major HWC, values in [0, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+fn check_size(width: u64, height: u64) -> Result<()> {
+    if width == 0 || height == 0 {
+        return Err(SmirkError::Invalid(format!("image is empty ({width}x{height})")));
+    }
+    if width > MAX_SIDE as u64 || height > MAX_SIDE as u64 || width * height > MAX_PIXELS {
+        return Err(SmirkError::Invalid(format!(
+            "image is {width}x{height}; the limit is {MAX_SIDE} pixels a side and {MAX_PIXELS} pixels in all — downscale it first"
+        )));
+    }
+    Ok(())
+}
+
+impl RgbImage {
+    /// Decode PNG, JPEG, WebP or BMP bytes. Grayscale is expanded to RGB, alpha is dropped,
+    /// 16-bit and float images are scaled to [0, 1].
+    pub fn decode(bytes: &[u8]) -> Result<Self> {
+        if bytes.is_empty() {
+            return Err(SmirkError::format("image", "no bytes"));
+        }
+        let reader = ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| SmirkError::format("image", e.to_string()))?;
+        if reader.format().is_none() {
+            return Err(SmirkError::format("image", "not an image (PNG, JPEG, WebP or BMP expected)"));
+        }
+        let (w, h) = reader
+            .into_dimensions()
+            .map_err(|e| SmirkError::format("image", format!("unreadable header: {e}")))?;
+        check_size(w as u64, h as u64)?;
+        let mut reader = ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| SmirkError::format("image", e.to_string()))?;
+        let mut limits = Limits::default();
+        limits.max_image_width = Some(MAX_SIDE);
+        limits.max_image_height = Some(MAX_SIDE);
+        limits.max_alloc = Some(MAX_PIXELS * 16);
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| SmirkError::format("image", e.to_string()))?;
+        Ok(Self::from_dynamic(&img))
+    }
+
+    fn from_dynamic(img: &DynamicImage) -> Self {
+        let rgb = img.to_rgb32f();
+        RgbImage { width: rgb.width() as usize, height: rgb.height() as usize, data: rgb.into_raw() }
+    }
+
+    /// From interleaved RGBA8 (canvas `ImageData`) or RGB8 pixels.
+    pub fn from_u8(data: &[u8], width: usize, height: usize, channels: usize) -> Result<Self> {
+        check_size(width as u64, height as u64)?;
+        if !(channels == 3 || channels == 4) || data.len() != width * height * channels {
+            return Err(SmirkError::shape(
+                "image pixels",
+                format!("{width}x{height}x3 or x4 bytes"),
+                format!("{} bytes", data.len()),
+            ));
+        }
+        let data = data
+            .chunks_exact(channels)
+            .flat_map(|p| [p[0], p[1], p[2]].map(|c| c as f32 / 255.0))
+            .collect();
+        Ok(RgbImage { width, height, data })
+    }
+
+    /// As 8-bit RGB (rounded, clamped).
+    pub fn to_u8(&self) -> Vec<u8> {
+        self.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect()
+    }
+
+    /// From a planar CHW RGB buffer (renders, network outputs).
+    pub fn from_chw(chw: &[f32], width: usize, height: usize) -> Result<Self> {
+        let n = width * height;
+        if chw.len() != 3 * n {
+            return Err(SmirkError::shape("CHW image", format!("3x{height}x{width}"), format!("{} values", chw.len())));
+        }
+        let data = (0..n).flat_map(|i| [chw[i], chw[n + i], chw[2 * n + i]]).collect();
+        Ok(RgbImage { width, height, data })
+    }
+
+    /// Planar CHW copy (the networks' layout).
+    pub fn to_chw(&self) -> Vec<f32> {
+        let n = self.width * self.height;
+        let mut out = vec![0.0; 3 * n];
+        for (i, p) in self.data.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                out[c * n + i] = p[c];
+            }
+        }
+        out
+    }
+
+    /// Encode as PNG.
+    pub fn to_png(&self) -> Result<Vec<u8>> {
+        let buf = image::RgbImage::from_raw(self.width as u32, self.height as u32, self.to_u8())
+            .ok_or_else(|| SmirkError::Invalid("image buffer size".into()))?;
+        let mut out = Vec::new();
+        buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .map_err(|e| SmirkError::format("png", e.to_string()))?;
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png(img: DynamicImage) -> Vec<u8> {
+        let mut out = Vec::new();
+        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        out
+    }
+
+    #[test]
+    fn grayscale_16bit_and_alpha_become_rgb() {
+        let g = png(DynamicImage::ImageLuma16(image::ImageBuffer::from_pixel(4, 3, image::Luma([65535u16]))));
+        let img = RgbImage::decode(&g).unwrap();
+        assert_eq!((img.width, img.height, img.data.len()), (4, 3, 36));
+        assert!(img.data.iter().all(|&v| (v - 1.0).abs() < 1e-6));
+        let a = png(DynamicImage::ImageRgba8(image::ImageBuffer::from_pixel(2, 2, image::Rgba([255u8, 0, 0, 7]))));
+        let img = RgbImage::decode(&a).unwrap();
+        assert_eq!(&img.data[..3], &[1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn not_images_and_huge_images_are_refused() {
+        assert!(RgbImage::decode(b"").is_err());
+        assert!(RgbImage::decode(b"hello, this is text").is_err());
+        let big = png(DynamicImage::ImageLuma8(image::ImageBuffer::new(9000, 1)));
+        let e = RgbImage::decode(&big).unwrap_err().to_string();
+        assert!(e.contains("limit"), "{e}");
+        let ok = png(DynamicImage::ImageLuma8(image::ImageBuffer::new(8, 8)));
+        assert!(RgbImage::decode(&ok[..ok.len() / 2]).is_err());
+    }
+
+    #[test]
+    fn chw_round_trip() {
+        let img = RgbImage { width: 2, height: 1, data: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6] };
+        let back = RgbImage::from_chw(&img.to_chw(), 2, 1).unwrap();
+        assert_eq!(back, img);
+    }
+}

@@ -1,0 +1,86 @@
+//! Shared test helpers: where `../shared` is, the fixtures as arrays, the synthetic FLAME model
+//! and SMIRK assets through the library's own loaders, and the README's tolerance rule.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use smirk::flame::{Flame, FlameConfig, FlameParams};
+use smirk::io::{NdArray, fs, load_flame, read_npz};
+use smirk::model_data::{FlameData, SmirkAssets};
+
+/// `$SMIRK_SHARED`, else `../shared` beside the checkout.
+pub fn shared(p: &str) -> PathBuf {
+    std::env::var_os("SMIRK_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+        .join(p)
+}
+
+pub fn npz(name: &str) -> BTreeMap<String, NdArray> {
+    read_npz(&fs::read(&shared(&format!("reference/{name}"))).unwrap()).unwrap()
+}
+
+pub fn f32s(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<f32> {
+    a.get(k).unwrap_or_else(|| panic!("fixture has no {k}")).to_f32().unwrap()
+}
+
+pub fn shape(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<usize> {
+    a[k].shape.clone()
+}
+
+/// The synthetic FLAME 2020-structured model, read from the Python 2 pickle.
+pub fn flame_data() -> &'static FlameData {
+    static F: OnceLock<FlameData> = OnceLock::new();
+    F.get_or_init(|| load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap())
+}
+
+pub fn assets() -> &'static SmirkAssets {
+    static A: OnceLock<SmirkAssets> = OnceLock::new();
+    A.get_or_init(|| fs::assets_from_dir(&shared("assets/smirk"), 5023).unwrap())
+}
+
+pub fn flame(device: &Device) -> Flame {
+    Flame::new(flame_data(), assets(), FlameConfig::default(), device).unwrap()
+}
+
+pub fn t2(a: &BTreeMap<String, NdArray>, k: &str, device: &Device) -> Tensor<2> {
+    let s = shape(a, k);
+    Tensor::from_data(TensorData::new(f32s(a, k), [s[0], s[1]]), device)
+}
+
+/// FLAME parameters of a fixture (`flame_ref.npz`, `render_ref.npz` layout).
+pub fn params(a: &BTreeMap<String, NdArray>, device: &Device) -> FlameParams {
+    FlameParams {
+        shape: t2(a, "shape_params", device),
+        expression: t2(a, "expression_params", device),
+        pose: t2(a, "pose_params", device),
+        jaw: t2(a, "jaw_params", device),
+        eyelid: t2(a, "eyelid_params", device),
+        neck: None,
+        eyes: None,
+    }
+}
+
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+}
+
+/// `max |ours − ref| / max(1, max |ref|)` — the rule of `reference/README.md`.
+pub fn rel_err(ours: &[f32], reference: &[f32]) -> f32 {
+    assert_eq!(ours.len(), reference.len(), "lengths differ");
+    let scale = reference.iter().fold(1f32, |m, v| m.max(v.abs()));
+    let d = ours.iter().zip(reference).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    if ours.iter().any(|v| !v.is_finite()) {
+        return f32::INFINITY;
+    }
+    d / scale
+}
+
+pub fn assert_close(what: &str, ours: &[f32], reference: &[f32], tol: f32) {
+    let e = rel_err(ours, reference);
+    assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.1e}");
+    eprintln!("{what}: {e:.3e} (tol {tol:.0e})");
+}
