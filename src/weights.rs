@@ -5,7 +5,8 @@
 
 use burn::module::Module;
 use burn::tensor::Device;
-use burn::store::{ApplyResult, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore};
+use burn::store::{ApplyResult, FloatCastAdapter, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore};
+use burn::tensor::DType;
 
 use crate::encoder::{EncoderConfig, SmirkEncoder};
 use crate::error::{Result, SmirkError};
@@ -68,7 +69,9 @@ impl Networks {
     pub fn from_safetensors(bytes: Vec<u8>, config: NetworkConfig, device: &Device) -> Result<Self> {
         let mut net = Networks::new(config, device);
         let mut store = SafetensorsStore::from_bytes(Some(bytes))
-            .with_from_adapter(HalfPrecisionAdapter::new())
+            // Target-driven: f16 or f32 storage both load as f32 (HalfPrecisionAdapter would
+            // flip f32 sources to f16).
+            .with_from_adapter(FloatCastAdapter::to(DType::F32))
             .allow_partial(true);
         let result = net
             .load_from(&mut store)

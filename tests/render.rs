@@ -4,14 +4,19 @@
 //!
 //! Shared files are found under `$SMIRK_SHARED`, else `CARGO_MANIFEST_DIR/../shared`.
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::Instant;
 
+use burn::tensor::{Device, Tensor, TensorData};
+use common::{assets, f32s, flame, flame_data, npz, params, to_vec};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 use smirk::camera::{self, CROP_SIZE};
+use smirk::flame::FlameParams;
+use smirk::io::NdArray;
 use smirk::masking::{self, MaskingNoise, MeshSamples, PixelPoint};
 use smirk::render;
 
@@ -25,95 +30,60 @@ struct TestInputs {
     face_vertex_mask: Vec<u32>,
     triangle_masks: BTreeMap<String, Vec<u32>>,
     /// FLAME mesh of each row's second expression (8 x V x 3): render_ref.npz stores only its
-    /// render and points, so it is recomputed (numpy FLAME, validated against `vertices`).
+    /// render and points, so it is recomputed (our FLAME layer, validated against `vertices`).
     vertices_2: Vec<f32>,
 }
 
-fn shared_dir() -> PathBuf {
-    std::env::var_os("SMIRK_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-}
-
-/// Loads the topology and masks from `render_test_inputs.npz`, which
-/// `tests/data/make_render_test_inputs.py` (python3 + numpy) makes from `FLAME_masks.pkl`,
-/// `FLAME_masks_triangles.npy` and `flame_synthetic.npz`. The file is looked for at
-/// `$SMIRK_RENDER_TEST_INPUTS`, else in the system temp dir, and made there when absent.
+/// Topology from the synthetic FLAME model, masks from the SMIRK assets (both through the
+/// library's own loaders), and the second-expression mesh from our FLAME layer with
+/// render_ref's shape / pose / eyelid parameters and `expression_params_2` / `jaw_params_2`.
 /// Loaded once per test binary.
 fn test_inputs() -> &'static TestInputs {
     static INPUTS: OnceLock<TestInputs> = OnceLock::new();
     INPUTS.get_or_init(|| {
-        let path = std::env::var_os("SMIRK_RENDER_TEST_INPUTS")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("render_test_inputs.npz"));
-        if !path.exists() {
-            let script =
-                Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/make_render_test_inputs.py");
-            let partial = path.with_extension(format!("{}.npz", std::process::id()));
-            let status = std::process::Command::new("python3")
-                .arg(&script)
-                .arg(shared_dir())
-                .arg(&partial)
-                .status()
-                .expect("python3 (with numpy) is needed to make the render test inputs");
-            assert!(status.success(), "{} failed", script.display());
-            std::fs::rename(&partial, &path).unwrap();
-        }
-        let mut npz = Npz::open(&path);
-        let faces = npz
-            .u32("faces")
-            .chunks_exact(3)
-            .map(|f| [f[0], f[1], f[2]])
-            .collect();
-        let names: Vec<String> = npz
-            .names()
-            .into_iter()
-            .filter(|n| n.starts_with("tri_"))
-            .collect();
-        let triangle_masks = names
+        let device = Device::default();
+        let r = render_ref();
+        let t2 = |k: &str| {
+            let s = &r[k].shape;
+            Tensor::<2>::from_data(TensorData::new(f32s(&r, k), [s[0], s[1]]), &device)
+        };
+        let model = flame(&device);
+        let p1 = params(&r, &device);
+        // Our FLAME must reproduce the fixture's first-expression mesh before its second
+        // expression is trusted.
+        let v1 = to_vec(model.forward(&p1).unwrap().vertices);
+        let err = v1
             .iter()
-            .map(|n| (n["tri_".len()..].to_string(), npz.u32(n)))
-            .collect();
+            .zip(f32s(&r, "vertices"))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(err < 1e-5, "FLAME disagrees with render_ref vertices by {err}");
+        let p2 = FlameParams {
+            expression: t2("expression_params_2"),
+            jaw: t2("jaw_params_2"),
+            ..p1
+        };
+        let vertices_2 = to_vec(model.forward(&p2).unwrap().vertices);
+        let a = assets();
         TestInputs {
-            faces,
-            face_vertex_mask: npz.u32("face_vertex_mask"),
-            triangle_masks,
-            vertices_2: npz.f32("vertices_2"),
+            faces: flame_data().faces.clone(),
+            face_vertex_mask: a.vertex_masks["face"].clone(),
+            triangle_masks: a.triangle_masks.clone(),
+            vertices_2,
         }
     })
 }
 
 /// The official fixtures.
-fn render_ref() -> Npz {
-    Npz::open(&shared_dir().join("reference/render_ref.npz"))
+fn render_ref() -> BTreeMap<String, NdArray> {
+    npz("render_ref.npz")
 }
 
-struct Npz(npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>);
-
-impl Npz {
-    fn open(path: &Path) -> Self {
-        Npz(npyz::npz::NpzArchive::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-    }
-    fn names(&self) -> Vec<String> {
-        self.0.array_names().map(str::to_string).collect()
-    }
-    fn get<T: npyz::Deserialize>(&mut self, name: &str) -> Vec<T> {
-        self.0
-            .by_name(name)
-            .unwrap()
-            .unwrap_or_else(|| panic!("no array {name}"))
-            .into_vec()
-            .unwrap()
-    }
-    fn f32(&mut self, name: &str) -> Vec<f32> {
-        self.get(name)
-    }
-    fn u32(&mut self, name: &str) -> Vec<u32> {
-        self.get(name)
-    }
-    fn i64(&mut self, name: &str) -> Vec<i64> {
-        self.get(name)
-    }
+fn i64s(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<i64> {
+    a.get(k)
+        .unwrap_or_else(|| panic!("fixture has no {k}"))
+        .to_i64()
+        .unwrap()
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -158,11 +128,11 @@ fn compare_render(name: &str, ours: &render::Render, ref_img: &[f32], ref_mask: 
 
 #[test]
 fn projection_matches_transformed_vertices() {
-    let mut r = render_ref();
+    let r = render_ref();
     let (verts, tv, cam) = (
-        r.f32("vertices"),
-        r.f32("transformed_vertices"),
-        r.f32("cam"),
+        f32s(&r, "vertices"),
+        f32s(&r, "transformed_vertices"),
+        f32s(&r, "cam"),
     );
     for i in 0..ROWS {
         let c = [cam[3 * i], cam[3 * i + 1], cam[3 * i + 2]];
@@ -182,9 +152,9 @@ fn projection_matches_transformed_vertices() {
 #[test]
 fn render_matches_official() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let (verts, tv) = (r.f32("vertices"), r.f32("transformed_vertices"));
-    let (img, mask) = (r.f32("rendered_img"), r.f32("rendered_mask"));
+    let r = render_ref();
+    let (verts, tv) = (f32s(&r, "vertices"), f32s(&r, "transformed_vertices"));
+    let (img, mask) = (f32s(&r, "rendered_img"), f32s(&r, "rendered_mask"));
     let tris = render::face_region_triangles(&inputs.faces, &inputs.face_vertex_mask);
     println!("face region: {} triangles", tris.len());
     for i in 0..ROWS {
@@ -224,8 +194,8 @@ fn render_matches_official() {
 #[test]
 fn second_expression_render_matches_official() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let (cam, img) = (r.f32("cam"), r.f32("rendered_img_2"));
+    let r = render_ref();
+    let (cam, img) = (f32s(&r, "cam"), f32s(&r, "rendered_img_2"));
     let tris = render::face_region_triangles(&inputs.faces, &inputs.face_vertex_mask);
     for i in 0..ROWS {
         let c = [cam[3 * i], cam[3 * i + 1], cam[3 * i + 2]];
@@ -253,8 +223,8 @@ fn second_expression_render_matches_official() {
 #[test]
 fn sampling_weights_match_official() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let (tv, ref_w) = (r.f32("transformed_vertices"), r.f32("sampling_weights"));
+    let r = render_ref();
+    let (tv, ref_w) = (f32s(&r, "transformed_vertices"), f32s(&r, "sampling_weights"));
     let nf = inputs.faces.len();
     let region = masking::region_weights(&inputs.triangle_masks, nf).unwrap();
     for i in 0..ROWS {
@@ -310,8 +280,8 @@ fn compare_points(name: &str, ours: &[PixelPoint], refp: &[i64], cont: &[[f32; 3
     }
 }
 
-fn samples(r: &mut Npz, i: usize) -> MeshSamples {
-    let (idx, bary) = (r.i64("sampled_faces_indices"), r.f32("barycentric_coords"));
+fn samples(r: &BTreeMap<String, NdArray>, i: usize) -> MeshSamples {
+    let (idx, bary) = (i64s(r, "sampled_faces_indices"), f32s(r, "barycentric_coords"));
     MeshSamples {
         faces: row(&idx, i, N_SAMPLES).iter().map(|&f| f as u32).collect(),
         bary: row(&bary, i, 3 * N_SAMPLES)
@@ -324,11 +294,11 @@ fn samples(r: &mut Npz, i: usize) -> MeshSamples {
 #[test]
 fn points_and_transfer_match_official() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let (tv, cam, image) = (r.f32("transformed_vertices"), r.f32("cam"), r.f32("image"));
-    let (np1, np2, transferred) = (r.i64("npoints"), r.i64("npoints_2"), r.f32("transferred"));
+    let r = render_ref();
+    let (tv, cam, image) = (f32s(&r, "transformed_vertices"), f32s(&r, "cam"), f32s(&r, "image"));
+    let (np1, np2, transferred) = (i64s(&r, "npoints"), i64s(&r, "npoints_2"), f32s(&r, "transferred"));
     for i in 0..ROWS {
-        let s = samples(&mut r, i);
+        let s = samples(&r, i);
         let screen = row(&tv, i, 3 * V);
         let p1 = masking::locate_points(screen, &inputs.faces, &s, CROP_SIZE).unwrap();
         compare_points(
@@ -371,8 +341,8 @@ fn points_and_transfer_match_official() {
 
 #[test]
 fn hull_mask_matches_official() {
-    let mut r = render_ref();
-    let (lm, hull) = (r.f32("landmarks_mp_px"), r.f32("hull_mask"));
+    let r = render_ref();
+    let (lm, hull) = (f32s(&r, "landmarks_mp_px"), f32s(&r, "hull_mask"));
     for i in 0..ROWS {
         let pts: Vec<[f32; 2]> = row(&lm, i, 2 * 105)
             .chunks_exact(2)
@@ -390,18 +360,18 @@ fn hull_mask_matches_official() {
 #[test]
 fn masked_image_matches_official() {
     let inputs = test_inputs();
-    let mut r = render_ref();
+    let r = render_ref();
     let (image, hull, rmask, tv) = (
-        r.f32("image"),
-        r.f32("hull_mask"),
-        r.f32("rendered_mask"),
-        r.f32("transformed_vertices"),
+        f32s(&r, "image"),
+        f32s(&r, "hull_mask"),
+        f32s(&r, "rendered_mask"),
+        f32s(&r, "transformed_vertices"),
     );
     let (lm, verts, masked, np1) = (
-        r.f32("landmarks_mp_px"),
-        r.f32("vertices"),
-        r.f32("masked_img"),
-        r.i64("npoints"),
+        f32s(&r, "landmarks_mp_px"),
+        f32s(&r, "vertices"),
+        f32s(&r, "masked_img"),
+        i64s(&r, "npoints"),
     );
     let tris = render::face_region_triangles(&inputs.faces, &inputs.face_vertex_mask);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -476,8 +446,8 @@ fn masked_image_matches_official() {
 #[test]
 fn sampled_points_land_on_weighted_triangles() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let tv = r.f32("transformed_vertices");
+    let r = render_ref();
+    let tv = f32s(&r, "transformed_vertices");
     let region = masking::region_weights(&inputs.triangle_masks, inputs.faces.len()).unwrap();
     let w = masking::sampling_weights(row(&tv, 3, 3 * V), &inputs.faces, &region).unwrap();
     let n = masking::num_sample_points(masking::MASK_RATIO, CROP_SIZE);
@@ -492,8 +462,8 @@ fn sampled_points_land_on_weighted_triangles() {
 #[test]
 fn render_speed() {
     let inputs = test_inputs();
-    let mut r = render_ref();
-    let (verts, tv) = (r.f32("vertices"), r.f32("transformed_vertices"));
+    let r = render_ref();
+    let (verts, tv) = (f32s(&r, "vertices"), f32s(&r, "transformed_vertices"));
     let all: Vec<u32> = (0..inputs.faces.len() as u32).collect();
     let t0 = Instant::now();
     let reps = 5;

@@ -1,0 +1,144 @@
+//! Encoder and translator against the official networks (`encoder_ref.npz`,
+//! `generator_ref.npz` from `smirk_random.pt`), strict checkpoint loading, and the bundle's
+//! weight round trip (f32 exact, f16 within half precision).
+
+mod common;
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use common::*;
+use smirk::weights::{Networks, checkpoint};
+
+fn checkpoint_path() -> PathBuf {
+    shared("reference/smirk_random.pt")
+}
+
+fn networks() -> &'static Networks {
+    static N: OnceLock<Networks> = OnceLock::new();
+    N.get_or_init(|| checkpoint::load(&checkpoint_path(), &Device::default()).unwrap())
+}
+
+fn encoder_outputs(net: &Networks) -> Vec<(&'static str, Vec<f32>)> {
+    let device = Device::default();
+    let r = npz("encoder_ref.npz");
+    let x = Tensor::<4>::from_data(TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]), &device);
+    let o = net.smirk_encoder.as_ref().unwrap().forward(x).unwrap();
+    vec![
+        ("pose_params", to_vec(o.pose_params)),
+        ("cam", to_vec(o.cam)),
+        ("shape_params", to_vec(o.shape_params)),
+        ("expression_params", to_vec(o.expression_params)),
+        ("eyelid_params", to_vec(o.eyelid_params)),
+        ("jaw_params", to_vec(o.jaw_params)),
+        ("features_pose", to_vec(o.features_pose)),
+        ("features_shape", to_vec(o.features_shape)),
+        ("features_expression", to_vec(o.features_expression)),
+    ]
+}
+
+fn translator_output(net: &Networks) -> Vec<f32> {
+    let r = npz("generator_ref.npz");
+    let x = Tensor::<4>::from_data(TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]), &Device::default());
+    to_vec(net.smirk_generator.as_ref().unwrap().forward(x).unwrap())
+}
+
+#[test]
+fn encoder_matches_official() {
+    let r = npz("encoder_ref.npz");
+    for (name, ours) in encoder_outputs(networks()) {
+        assert_close(name, &ours, &f32s(&r, name), 2e-4);
+    }
+}
+
+#[test]
+fn translator_matches_official() {
+    let r = npz("generator_ref.npz");
+    assert_close("translator", &translator_output(networks()), &f32s(&r, "output"), 2e-4);
+}
+
+#[test]
+fn sizes_are_inferred_from_the_checkpoint() {
+    let c = networks().config();
+    let e = c.encoder.unwrap();
+    assert_eq!((e.n_shape, e.n_exp), (300, 50));
+    let t = c.translator.unwrap();
+    assert_eq!((t.in_channels, t.out_channels, t.init_features, t.res_blocks), (6, 3, 8, 2));
+    // SPEC §1: 3,599,921 encoder parameters; burn also counts BatchNorm running statistics.
+    let enc = burn::module::Module::num_params(networks().smirk_encoder.as_ref().unwrap());
+    assert!(enc >= 3_599_921, "{enc}");
+}
+
+#[test]
+fn safetensors_round_trip_f32_exact_f16_close() {
+    let device = Device::default();
+    let net = networks();
+    let bytes = net.to_safetensors(false).unwrap();
+    let back = Networks::from_safetensors(bytes, net.config(), &device).unwrap();
+    assert_eq!(translator_output(&back), translator_output(net));
+    let half = Networks::from_safetensors(net.to_safetensors(true).unwrap(), net.config(), &device).unwrap();
+    let r = npz("generator_ref.npz");
+    // f16 weights: outputs within a few 1e-3 of the f32 network (sigmoid outputs in (0, 1)).
+    let e = rel_err(&translator_output(&half), &f32s(&r, "output"));
+    assert!(e < 2e-2, "f16 translator error {e}");
+}
+
+/// Copy of the checkpoint with one key's name changed in `data.pkl` (same length, so the
+/// pickle stays valid).
+fn renamed_key_checkpoint(from: &str, to: &str) -> PathBuf {
+    assert_eq!(from.len(), to.len());
+    let src = std::fs::File::open(checkpoint_path()).unwrap();
+    let mut zin = zip::ZipArchive::new(src).unwrap();
+    let out = std::env::temp_dir().join(format!("smirk_renamed_{}_{}.pt", std::process::id(), to.len()));
+    let mut zout = zip::ZipWriter::new(std::fs::File::create(&out).unwrap());
+    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for i in 0..zin.len() {
+        let mut f = zin.by_index(i).unwrap();
+        let name = f.name().unwrap().to_string();
+        let mut data = Vec::new();
+        f.read_to_end(&mut data).unwrap();
+        if name.ends_with("data.pkl") {
+            let pos = data.windows(from.len()).position(|w| w == from.as_bytes()).expect("key in data.pkl");
+            data[pos..pos + from.len()].copy_from_slice(to.as_bytes());
+        }
+        zout.start_file(name, opts).unwrap();
+        zout.write_all(&data).unwrap();
+    }
+    zout.finish().unwrap();
+    out
+}
+
+#[test]
+fn missing_and_unexpected_keys_are_named() {
+    let key = "smirk_encoder.pose_encoder.pose_cam_layers.0.bias";
+    let bad = "smirk_encoder.pose_encoder.pose_cam_layers.0.bxas";
+    let path = renamed_key_checkpoint(key, bad);
+    let e = checkpoint::load(&path, &Device::default()).unwrap_err().to_string();
+    std::fs::remove_file(&path).ok();
+    assert!(e.contains("pose_cam_layers.0.bias") || e.contains("pose_cam_layers.0.bxas"), "{e}");
+}
+
+#[test]
+fn stray_top_level_keys_are_named() {
+    let mut shapes = checkpoint::shapes(&checkpoint_path()).unwrap();
+    shapes.insert("optimizer.state".into(), vec![1]);
+    let e = checkpoint::infer_config(&shapes).unwrap_err().to_string();
+    assert!(e.contains("optimizer.state"), "{e}");
+}
+
+#[test]
+fn truncated_and_foreign_checkpoints_are_errors() {
+    let bytes = std::fs::read(checkpoint_path()).unwrap();
+    let dir = std::env::temp_dir();
+    for (i, cut) in [10usize, 4096, bytes.len() / 2, bytes.len() - 10].into_iter().enumerate() {
+        let p = dir.join(format!("smirk_cut_{}_{i}.pt", std::process::id()));
+        std::fs::write(&p, &bytes[..cut]).unwrap();
+        let r = checkpoint::load(&p, &Device::default());
+        std::fs::remove_file(&p).ok();
+        assert!(r.is_err(), "cut at {cut} loaded");
+    }
+    let not_pt = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
+    assert!(checkpoint::load(&not_pt, &Device::default()).is_err());
+}
