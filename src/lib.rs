@@ -5,6 +5,7 @@
 pub mod bundle;
 pub mod camera;
 pub mod crop;
+pub mod device;
 pub mod encoder;
 pub mod flame;
 pub mod image_io;
@@ -12,6 +13,9 @@ pub mod io;
 pub mod masking;
 pub mod error;
 pub mod model_data;
+pub mod obj;
+pub mod params;
+pub mod pipeline;
 pub mod render;
 pub mod translator;
 pub mod weights;

@@ -1,0 +1,146 @@
+//! FLAME parameters of one face as plain numbers (what `params.json` holds and what edits
+//! change), with conversion to the tensor batch the FLAME layer takes.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SmirkError};
+use crate::flame::FlameParams;
+
+/// One face's parameters (SPEC §1, §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaceParams {
+    pub shape: Vec<f32>,
+    pub expression: Vec<f32>,
+    /// Global rotation, axis-angle (3).
+    pub pose: Vec<f32>,
+    /// [opening, side, side] (3).
+    pub jaw: Vec<f32>,
+    /// [left, right] closure in [0, 1] (2).
+    pub eyelid: Vec<f32>,
+    /// Orthographic camera (s, tx, ty).
+    pub cam: Vec<f32>,
+}
+
+impl FaceParams {
+    /// The field called `name`.
+    fn field_mut(&mut self, name: &str) -> Result<&mut Vec<f32>> {
+        Ok(match name {
+            "shape" => &mut self.shape,
+            "expression" => &mut self.expression,
+            "pose" => &mut self.pose,
+            "jaw" => &mut self.jaw,
+            "eyelid" => &mut self.eyelid,
+            "cam" => &mut self.cam,
+            other => {
+                return Err(SmirkError::Invalid(format!(
+                    "unknown parameter {other:?}: use shape, expression, pose, jaw, eyelid or cam"
+                )));
+            }
+        })
+    }
+
+    /// Set `name.i` to `value`; without an index, every element of `name` — except `jaw`,
+    /// where the bare name means the opening (`jaw.0`).
+    pub fn set(&mut self, name: &str, index: Option<usize>, value: f32) -> Result<()> {
+        if !value.is_finite() {
+            return Err(SmirkError::Invalid(format!("{name}: value {value} is not finite")));
+        }
+        let index = if name == "jaw" { Some(index.unwrap_or(0)) } else { index };
+        let field = self.field_mut(name)?;
+        match index {
+            Some(i) if i < field.len() => field[i] = value,
+            Some(i) => return Err(SmirkError::Invalid(format!("{name}.{i}: {name} has {} values", field.len()))),
+            None => field.iter_mut().for_each(|v| *v = value),
+        }
+        Ok(())
+    }
+
+    /// Apply edits written as `jaw=0.3,expression.3=1.5,eyelid.0=1`.
+    pub fn apply_edits(&mut self, spec: &str) -> Result<()> {
+        for item in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let (key, value) = item
+                .split_once('=')
+                .ok_or_else(|| SmirkError::Invalid(format!("edit {item:?}: expected name=value or name.index=value")))?;
+            let value: f32 = value
+                .trim()
+                .parse()
+                .map_err(|_| SmirkError::Invalid(format!("edit {item:?}: {value:?} is not a number")))?;
+            let (name, index) = match key.trim().split_once('.') {
+                Some((n, i)) => {
+                    let i = i.parse().map_err(|_| SmirkError::Invalid(format!("edit {item:?}: {i:?} is not an index")))?;
+                    (n, Some(i))
+                }
+                None => (key.trim(), None),
+            };
+            self.set(name, index, value)?;
+        }
+        Ok(())
+    }
+
+    /// Check lengths and finiteness.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v, len) in [("pose", &self.pose, 3), ("jaw", &self.jaw, 3), ("eyelid", &self.eyelid, 2), ("cam", &self.cam, 3)] {
+            if v.len() != len {
+                return Err(SmirkError::shape(name, format!("{len} values"), v.len().to_string()));
+            }
+        }
+        for (name, v) in [("shape", &self.shape), ("expression", &self.expression), ("pose", &self.pose), ("jaw", &self.jaw), ("eyelid", &self.eyelid), ("cam", &self.cam)] {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(SmirkError::Invalid(format!("{name}.{i} is {}", v[i])));
+            }
+        }
+        Ok(())
+    }
+
+    /// A batch of one for the FLAME layer.
+    pub fn to_flame(&self, device: &Device) -> Result<FlameParams> {
+        self.validate()?;
+        let t = |v: &[f32]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [1, v.len()]), device);
+        Ok(FlameParams {
+            shape: t(&self.shape),
+            expression: t(&self.expression),
+            pose: t(&self.pose),
+            jaw: t(&self.jaw),
+            eyelid: t(&self.eyelid),
+            neck: None,
+            eyes: None,
+        })
+    }
+
+    pub fn cam3(&self) -> [f32; 3] {
+        [self.cam[0], self.cam[1], self.cam[2]]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p() -> FaceParams {
+        FaceParams {
+            shape: vec![0.0; 4],
+            expression: vec![0.0; 3],
+            pose: vec![0.0; 3],
+            jaw: vec![0.0; 3],
+            eyelid: vec![0.0; 2],
+            cam: vec![8.0, 0.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn edits_follow_the_documented_rules() {
+        let mut q = p();
+        q.apply_edits("jaw=0.3, expression.2=1.5,eyelid=1").unwrap();
+        assert_eq!(q.jaw, vec![0.3, 0.0, 0.0]);
+        assert_eq!(q.expression, vec![0.0, 0.0, 1.5]);
+        assert_eq!(q.eyelid, vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn bad_edits_are_errors() {
+        for bad in ["jaw", "nose=1", "expression.9=1", "jaw=x", "expression.a=1", "jaw=NaN"] {
+            assert!(p().apply_edits(bad).is_err(), "{bad}");
+        }
+    }
+}

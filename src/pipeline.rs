@@ -1,0 +1,421 @@
+//! The whole SMIRK inference path (SPEC §4, §5, §7), as the official demo runs it:
+//! photo (+ 478 MediaPipe landmarks) → crop → encoder → FLAME → render → masked photo →
+//! translator; and edit: new parameters → render → pixel transfer → translator.
+//!
+//! Without landmarks the crop comes from a caller's box (or the whole photo) and is redone
+//! once from the projected FLAME landmarks ("self-crop"); the hull mask then uses the 105
+//! projected MediaPipe points instead of MediaPipe's 478.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use rand_core::SeedableRng;
+
+use crate::bundle::Bundle;
+use crate::camera::{self, CROP_SIZE};
+use crate::crop::{self, CropTransform, INFERENCE_SCALE};
+use crate::encoder::SmirkEncoder;
+use crate::error::{Result, SmirkError};
+use crate::flame::{Flame, FlameConfig};
+use crate::image_io::RgbImage;
+use crate::masking::{self, MaskingNoise, MeshSamples};
+use crate::params::FaceParams;
+use crate::render::{self, Render};
+use crate::translator::SmirkGenerator;
+
+/// MediaPipe face mesh with irises.
+pub const MEDIAPIPE_POINTS: usize = 478;
+
+/// Crop scale for the self-crop from the 105 projected MediaPipe points: their box is about
+/// 1.4x smaller than the 478-point box the official 1.4 applies to (mean ratio 1.41 on
+/// `data/london`, 1.38 on `data/utkface`), so 1.4 · 1.4 frames the face the same way.
+pub const SELF_CROP_SCALE: f64 = INFERENCE_SCALE * 1.4;
+
+/// Knobs of the masking step. Defaults are the official demo's: 5 × the training ratio of
+/// mesh points, its N(1, 0.05) noise and 1% random patches, from a fixed seed.
+#[derive(Debug, Clone, Copy)]
+pub struct MaskOptions {
+    pub ratio: f32,
+    pub noise: MaskingNoise,
+    pub seed: u64,
+}
+
+impl Default for MaskOptions {
+    fn default() -> Self {
+        MaskOptions { ratio: 5.0 * masking::MASK_RATIO, noise: MaskingNoise::TRAINING, seed: 0 }
+    }
+}
+
+/// Where the face is, when the caller knows.
+#[derive(Debug, Clone, Default)]
+pub struct FaceHint {
+    /// MediaPipe's 478 landmarks in photo pixels.
+    pub landmarks: Option<Vec<[f32; 2]>>,
+    /// A box (x, y, width, height) in photo pixels.
+    pub bbox: Option<[f32; 4]>,
+}
+
+/// One mesh placed in the crop: model-space and screen-space vertices and its render.
+#[derive(Debug, Clone)]
+pub struct Posed {
+    /// V x 3, model space (metres).
+    pub vertices: Vec<f32>,
+    /// V x 3, screen space (SPEC §4).
+    pub screen_vertices: Vec<f32>,
+    /// The 105 MediaPipe landmarks in crop pixels.
+    pub landmarks_mp_crop: Vec<[f32; 2]>,
+    pub render: Render,
+}
+
+/// Everything a reconstruction produced.
+#[derive(Debug, Clone)]
+pub struct Reconstruction {
+    pub params: FaceParams,
+    /// Photo → crop similarity.
+    pub crop: CropTransform,
+    /// The 224 crop the encoder saw, CHW in [0, 1].
+    pub crop_image: Vec<f32>,
+    pub posed: Posed,
+    /// The 105 MediaPipe landmarks in photo pixels.
+    pub landmarks_mp_image: Vec<[f32; 2]>,
+    /// Points the hull mask was built from (crop pixels).
+    pub hull_points: Vec<[f32; 2]>,
+    /// Translator input and output, when the model has a translator (CHW 224).
+    pub masked: Option<Vec<f32>>,
+    pub synth: Option<Vec<f32>>,
+    /// Things the caller should know (e.g. a skipped self-crop).
+    pub warnings: Vec<String>,
+}
+
+/// The result of an edit.
+#[derive(Debug, Clone)]
+pub struct Edit {
+    pub posed: Posed,
+    pub masked: Vec<f32>,
+    pub synth: Vec<f32>,
+}
+
+/// A loaded SMIRK model ready to run on one device.
+#[derive(Debug)]
+pub struct Smirk {
+    flame: Flame,
+    encoder: Option<SmirkEncoder>,
+    translator: Option<SmirkGenerator>,
+    /// Triangles of the `face` region (what the render shows).
+    render_triangles: Vec<u32>,
+    /// Per-triangle region weights for mesh-point sampling.
+    region_weights: Vec<f32>,
+    device: Device,
+}
+
+fn host(t: Tensor<3>) -> Result<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+}
+
+fn host2(t: Tensor<2>) -> Result<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+}
+
+impl Smirk {
+    /// Build from a bundle (model, assets and whatever networks it holds).
+    pub fn from_bundle(bundle: &Bundle, device: &Device) -> Result<Self> {
+        let networks = bundle.networks(device)?;
+        let (encoder, translator) = match networks {
+            Some(n) => (n.smirk_encoder, n.smirk_generator),
+            None => (None, None),
+        };
+        let config = match &encoder {
+            Some(e) => {
+                let c = e.config();
+                FlameConfig { n_shape: c.n_shape, n_exp: c.n_exp }
+            }
+            None => bundle.manifest.flame,
+        };
+        Self::new(&bundle.flame, &bundle.assets, config, encoder, translator, device)
+    }
+
+    pub fn new(
+        flame: &crate::model_data::FlameData,
+        assets: &crate::model_data::SmirkAssets,
+        config: FlameConfig,
+        encoder: Option<SmirkEncoder>,
+        translator: Option<SmirkGenerator>,
+        device: &Device,
+    ) -> Result<Self> {
+        let face = assets
+            .vertex_masks
+            .get("face")
+            .ok_or_else(|| SmirkError::missing("assets vertex masks", vec!["face".into()]))?;
+        let render_triangles = render::face_region_triangles(&flame.faces, face);
+        let region_weights = masking::region_weights(&assets.triangle_masks, flame.faces.len())?;
+        if let Some(t) = &translator {
+            let c = t.config();
+            if c.in_channels != 6 || c.out_channels != 3 {
+                return Err(SmirkError::Invalid(format!(
+                    "translator takes {} channels and gives {}; SMIRK's takes 6 (render + masked photo) and gives 3",
+                    c.in_channels, c.out_channels
+                )));
+            }
+        }
+        Ok(Smirk {
+            flame: Flame::new(flame, assets, config, device)?,
+            encoder,
+            translator,
+            render_triangles,
+            region_weights,
+            device: device.clone(),
+        })
+    }
+
+    pub fn has_translator(&self) -> bool {
+        self.translator.is_some()
+    }
+
+    pub fn flame(&self) -> &Flame {
+        &self.flame
+    }
+
+    /// Crop, encode: the parameters for one crop.
+    fn encode(&self, crop_chw: &[f32]) -> Result<FaceParams> {
+        let encoder = self
+            .encoder
+            .as_ref()
+            .ok_or_else(|| SmirkError::Invalid("this bundle has no encoder weights: convert it with --checkpoint".into()))?;
+        let x = Tensor::<4>::from_data(TensorData::new(crop_chw.to_vec(), [1, 3, CROP_SIZE, CROP_SIZE]), &self.device);
+        let o = encoder.forward(x)?;
+        Ok(FaceParams {
+            shape: host2(o.shape_params)?,
+            expression: host2(o.expression_params)?,
+            pose: host2(o.pose_params)?,
+            jaw: host2(o.jaw_params)?,
+            eyelid: host2(o.eyelid_params)?,
+            cam: host2(o.cam)?,
+        })
+    }
+
+    /// FLAME, projection and render of one parameter set.
+    pub fn pose(&self, params: &FaceParams) -> Result<Posed> {
+        let out = self.flame.forward(&params.to_flame(&self.device)?)?;
+        let vertices = host(out.vertices)?;
+        let cam = params.cam3();
+        let screen_vertices = camera::project_vertices(&vertices, cam)?;
+        let lmk = camera::project_vertices(&host(out.landmarks_mp)?, cam)?;
+        let landmarks_mp_crop = lmk
+            .chunks_exact(3)
+            .map(|p| [camera::ndc_to_pixel(p[0], CROP_SIZE), camera::ndc_to_pixel(p[1], CROP_SIZE)])
+            .collect();
+        let render =
+            render::render(&screen_vertices, &vertices, self.flame.faces(), &self.render_triangles, CROP_SIZE)?;
+        Ok(Posed { vertices, screen_vertices, landmarks_mp_crop, render })
+    }
+
+    /// Reconstruct the face in `image`.
+    pub fn reconstruct(&self, image: &RgbImage, hint: &FaceHint, mask: MaskOptions) -> Result<Reconstruction> {
+        let pixels = image.to_u8();
+        let crop_of = |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, CROP_SIZE);
+        let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
+            (Some(l), _) => {
+                check_landmarks(l, image)?;
+                (CropTransform::from_landmarks(l, INFERENCE_SCALE, CROP_SIZE)?, Some(l.clone()))
+            }
+            (None, Some(b)) => (box_crop(b, image)?, None),
+            (None, None) => (box_crop([0.0, 0.0, image.width as f32, image.height as f32], image)?, None),
+        };
+        let mut tform = tform;
+        let mut crop_image = crop_of(&tform)?;
+        let mut params = self.encode(&crop_image)?;
+        let mut posed = self.pose(&params)?;
+        let mut warnings = Vec::new();
+        if hull_image_points.is_none() {
+            // Self-crop: once more, centred on the face FLAME found — unless what it found is
+            // not a face in the photo (then the first crop stands, and the caller is told).
+            let found = tform.points_to_image(&posed.landmarks_mp_crop);
+            match check_found(&found, image) {
+                Ok(()) => {
+                    tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, CROP_SIZE)?;
+                    crop_image = crop_of(&tform)?;
+                    params = self.encode(&crop_image)?;
+                    posed = self.pose(&params)?;
+                }
+                Err(e) => warnings.push(format!("self-crop skipped ({e}); the first crop was kept")),
+            }
+        }
+        let hull_points = match &hull_image_points {
+            Some(l) => tform.points_to_crop(l),
+            None => posed.landmarks_mp_crop.clone(),
+        };
+        let landmarks_mp_image = tform.points_to_image(&posed.landmarks_mp_crop);
+        let (masked, synth) = if self.translator.is_some() {
+            let samples = self.sample(&posed, mask)?;
+            let pts = masking::locate_points(&posed.screen_vertices, self.flame.faces(), &samples, CROP_SIZE)?;
+            let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
+            let synth = self.translate(&posed.render, &masked)?;
+            (Some(masked), Some(synth))
+        } else {
+            (None, None)
+        };
+        Ok(Reconstruction { params, crop: tform, crop_image, posed, landmarks_mp_image, hull_points, masked, synth, warnings })
+    }
+
+    /// Re-synthesise the photo of `recon` with new parameters (SPEC §5 pixel transfer).
+    pub fn edit(&self, recon: &Reconstruction, params: &FaceParams, mask: MaskOptions) -> Result<Edit> {
+        if self.translator.is_none() {
+            return Err(SmirkError::Invalid("this bundle has no translator weights: edits need the neural renderer".into()));
+        }
+        let posed = self.pose(params)?;
+        let samples = self.sample(&recon.posed, mask)?;
+        let faces = self.flame.faces();
+        let from = masking::locate_points(&recon.posed.screen_vertices, faces, &samples, CROP_SIZE)?;
+        let to = masking::locate_points(&posed.screen_vertices, faces, &samples, CROP_SIZE)?;
+        let masked = self.masked(&recon.crop_image, &recon.hull_points, &posed.render, &from, &to, mask)?;
+        let synth = self.translate(&posed.render, &masked)?;
+        Ok(Edit { posed, masked, synth })
+    }
+
+    fn sample(&self, posed: &Posed, mask: MaskOptions) -> Result<MeshSamples> {
+        let weights = masking::sampling_weights(&posed.screen_vertices, self.flame.faces(), &self.region_weights)?;
+        let count = masking::num_sample_points(mask.ratio, CROP_SIZE);
+        let mut rng = ChaCha8Rng::seed_from_u64(mask.seed);
+        match masking::sample_mesh_points(&weights, count, &mut rng) {
+            Ok(s) => Ok(s),
+            // A face turned fully away has no visible triangle: no extra points.
+            Err(_) if weights.iter().all(|w| *w == 0.0) => Ok(MeshSamples { faces: vec![], bary: vec![] }),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn masked(
+        &self,
+        crop_image: &[f32],
+        hull_points: &[[f32; 2]],
+        render: &Render,
+        from: &[masking::PixelPoint],
+        to: &[masking::PixelPoint],
+        mask: MaskOptions,
+    ) -> Result<Vec<f32>> {
+        let hull = masking::hull_mask(hull_points, CROP_SIZE)?;
+        let hole = masking::face_hole_mask(&hull, &render.mask, CROP_SIZE, masking::DILATION_RADIUS)?;
+        let extra = masking::transfer_pixels(crop_image, CROP_SIZE, from, to)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(mask.seed.wrapping_add(1));
+        masking::masked_image(crop_image, &hole, &extra, CROP_SIZE, mask.noise, &mut rng)
+    }
+
+    fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {
+        let t = self.translator.as_ref().expect("checked by callers");
+        let input: Vec<f32> = render.image.iter().chain(masked).copied().collect();
+        let x = Tensor::<4>::from_data(TensorData::new(input, [1, 6, CROP_SIZE, CROP_SIZE]), &self.device);
+        let y = t.forward(x)?;
+        y.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+    }
+
+    /// The render pasted onto the photo where it covers the face.
+    pub fn overlay(&self, image: &RgbImage, crop: &CropTransform, render: &Render) -> Result<RgbImage> {
+        let data = crop::paste_to_image(&image.data, image.width, image.height, &render.image, &render.mask, CROP_SIZE, crop)?;
+        Ok(RgbImage { width: image.width, height: image.height, data })
+    }
+}
+
+/// MediaPipe landmarks: 478 finite points, at least partly inside the photo.
+fn check_landmarks(l: &[[f32; 2]], image: &RgbImage) -> Result<()> {
+    if l.len() != MEDIAPIPE_POINTS {
+        return Err(SmirkError::shape("landmarks", format!("{MEDIAPIPE_POINTS} x 2 (MediaPipe face mesh)"), format!("{} points", l.len())));
+    }
+    if let Some(i) = l.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
+        return Err(SmirkError::Invalid(format!("landmark {i} is {:?}", l[i])));
+    }
+    check_found(l, image)
+}
+
+/// A face box that is a few pixels large and overlaps the photo; otherwise there is no face.
+fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY);
+    for p in points {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            return Err(SmirkError::Invalid("no face found: the model's landmarks are not finite".into()));
+        }
+        x0 = x0.min(p[0]);
+        y0 = y0.min(p[1]);
+        x1 = x1.max(p[0]);
+        y1 = y1.max(p[1]);
+    }
+    let (w, h) = (image.width as f32, image.height as f32);
+    if x1 - x0 < 4.0 || y1 - y0 < 4.0 || x1 < 0.0 || y1 < 0.0 || x0 > w || y0 > h {
+        return Err(SmirkError::Invalid(format!(
+            "no face found: landmarks span ({x0:.0}, {y0:.0})–({x1:.0}, {y1:.0}) in a {w}x{h} photo; pass --box or landmarks"
+        )));
+    }
+    Ok(())
+}
+
+/// The crop of a box (x, y, w, h): its corners as the crop box, at scale 1 (the box is the crop).
+fn box_crop(b: [f32; 4], image: &RgbImage) -> Result<CropTransform> {
+    if b.iter().any(|v| !v.is_finite()) || b[2] < 4.0 || b[3] < 4.0 {
+        return Err(SmirkError::Invalid(format!("box {b:?}: need finite x, y and width, height ≥ 4")));
+    }
+    let corners = [[b[0], b[1]], [b[0] + b[2], b[1] + b[3]]];
+    check_found(&corners, image)?;
+    CropTransform::from_landmarks(&corners, 1.0, CROP_SIZE)
+}
+
+/// What `params.json` holds: the parameters and enough of the reconstruction to edit it later
+/// without running the encoder again.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Summary {
+    #[serde(flatten)]
+    pub params: FaceParams,
+    /// Photo → crop similarity, a 3x3 matrix on (x, y, 1) pixel coordinates.
+    pub crop_transform: [[f64; 3]; 3],
+    /// [width, height] of the photo.
+    pub image_size: [usize; 2],
+    /// The 105 MediaPipe landmarks projected into the photo's pixels.
+    pub landmarks_mp_image: Vec<[f32; 2]>,
+    /// Which of MediaPipe's 478 points those are.
+    pub landmarks_mp_indices: Vec<u32>,
+    /// Hull-mask points in crop pixels.
+    pub hull_points: Vec<[f32; 2]>,
+}
+
+impl Reconstruction {
+    pub fn summary(&self, image: &RgbImage, mediapipe_indices: &[u32]) -> Summary {
+        Summary {
+            params: self.params.clone(),
+            crop_transform: self.crop.matrix,
+            image_size: [image.width, image.height],
+            landmarks_mp_image: self.landmarks_mp_image.clone(),
+            landmarks_mp_indices: mediapipe_indices.to_vec(),
+            hull_points: self.hull_points.clone(),
+        }
+    }
+}
+
+impl Smirk {
+    /// Rebuild a reconstruction of `image` from its summary (no encoder run).
+    pub fn restore(&self, image: &RgbImage, s: &Summary) -> Result<Reconstruction> {
+        if s.image_size != [image.width, image.height] {
+            return Err(SmirkError::shape(
+                "photo for these parameters",
+                format!("{}x{}", s.image_size[0], s.image_size[1]),
+                format!("{}x{}", image.width, image.height),
+            ));
+        }
+        if s.crop_transform.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(SmirkError::Invalid("crop_transform is not finite".into()));
+        }
+        if s.hull_points.len() < 3 {
+            return Err(SmirkError::Invalid(format!("hull_points: {} points, need at least 3", s.hull_points.len())));
+        }
+        let crop = CropTransform { matrix: s.crop_transform };
+        let crop_image = crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
+        let posed = self.pose(&s.params)?;
+        Ok(Reconstruction {
+            params: s.params.clone(),
+            landmarks_mp_image: crop.points_to_image(&posed.landmarks_mp_crop),
+            crop,
+            crop_image,
+            posed,
+            hull_points: s.hull_points.clone(),
+            masked: None,
+            synth: None,
+            warnings: Vec::new(),
+        })
+    }
+}
