@@ -1,0 +1,93 @@
+//! The bundle: round trips (f32 exact, f16 close), manifest contents, and bad bytes.
+
+mod common;
+
+use std::sync::OnceLock;
+
+use burn::tensor::Device;
+use common::*;
+use smirk::bundle::{Bundle, Provenance, Storage};
+use smirk::flame::FlameConfig;
+use smirk::weights::checkpoint;
+
+fn provenance() -> (Provenance, Provenance, Option<Provenance>) {
+    let p = |n: &str| Provenance { name: n.into(), licence: format!("{n} licence"), source: "test".into() };
+    (p("synthetic FLAME"), p("SMIRK assets"), Some(p("random SMIRK")))
+}
+
+fn bundle_bytes(storage: Storage) -> &'static [u8] {
+    static F32: OnceLock<Vec<u8>> = OnceLock::new();
+    static F16: OnceLock<Vec<u8>> = OnceLock::new();
+    let cell = if storage == Storage::F32 { &F32 } else { &F16 };
+    cell.get_or_init(|| {
+        let net = checkpoint::load(&shared("reference/smirk_random.pt"), &Device::default()).unwrap();
+        let b = Bundle::new(flame_data().clone(), assets().clone(), Some(&net), storage, provenance(), FlameConfig::default()).unwrap();
+        b.to_bytes().unwrap()
+    })
+}
+
+#[test]
+fn f32_round_trip_is_exact() {
+    let b = Bundle::from_bytes(bundle_bytes(Storage::F32)).unwrap();
+    assert_eq!(&b.flame, flame_data());
+    assert_eq!(&b.assets, assets());
+    let m = &b.manifest;
+    assert_eq!((m.version, m.storage, m.num_vertices, m.num_faces), (1, Storage::F32, 5023, 9976));
+    assert_eq!(m.model.name, "synthetic FLAME");
+    assert_eq!(m.weights.as_ref().unwrap().licence, "random SMIRK licence");
+    assert!(m.parameter_counts["encoder"] > 3_599_000 && m.parameter_counts.contains_key("translator"));
+    let net = b.networks(&Device::default()).unwrap().unwrap();
+    assert_eq!(net.config().translator.unwrap().init_features, 8);
+}
+
+#[test]
+fn f16_bundle_is_smaller_and_close() {
+    let (full, half) = (bundle_bytes(Storage::F32), bundle_bytes(Storage::F16));
+    assert!(half.len() * 10 < full.len() * 6, "{} vs {}", half.len(), full.len());
+    let b = Bundle::from_bytes(half).unwrap();
+    assert_eq!(b.manifest.storage, Storage::F16);
+    // Template, regressor and skinning weights stay f32; bases are f16.
+    assert_eq!(b.flame.v_template, flame_data().v_template);
+    let e = rel_err(&b.flame.shapedirs, &flame_data().shapedirs);
+    assert!(e > 0.0 && e < 1e-3, "{e}");
+    // The f16 model's vertices stay within 1e-4 m of the official layer.
+    let device = Device::default();
+    let r = npz("flame_ref.npz");
+    let f = smirk::flame::Flame::new(&b.flame, &b.assets, FlameConfig::default(), &device).unwrap();
+    let v = to_vec(f.forward(&params(&r, &device)).unwrap().vertices);
+    let e = rel_err(&v, &f32s(&r, "vertices"));
+    assert!(e < 1e-4, "f16 vertices off by {e}");
+}
+
+#[test]
+fn truncated_and_corrupt_bundles_are_errors() {
+    let bytes = bundle_bytes(Storage::F16);
+    for cut in [0, 7, 8, 100, 5000, bytes.len() / 3, bytes.len() - 1] {
+        let e = Bundle::from_bytes(&bytes[..cut]).unwrap_err().to_string();
+        assert!(e.contains("bundle"), "cut {cut}: {e}");
+    }
+    assert!(Bundle::from_bytes(b"definitely not a bundle").is_err());
+    let mut flipped = bytes.to_vec();
+    flipped[3] ^= 0x40; // header length
+    assert!(Bundle::from_bytes(&flipped).is_err());
+}
+
+#[test]
+fn foreign_safetensors_and_newer_versions_are_refused() {
+    let plain = safetensors::serialize(Vec::<(String, safetensors::tensor::TensorView)>::new(), None).unwrap();
+    let e = Bundle::from_bytes(&plain).unwrap_err().to_string();
+    assert!(e.contains("not a smirk bundle"), "{e}");
+    let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
+    b.manifest.version = 99;
+    let e = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap_err().to_string();
+    assert!(e.contains("version 99"), "{e}");
+}
+
+#[test]
+fn a_missing_array_is_named() {
+    let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
+    b.assets.vertex_masks.clear();
+    let back = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap();
+    let e = smirk::pipeline::Smirk::from_bundle(&back, &Device::default()).unwrap_err().to_string();
+    assert!(e.contains("face"), "{e}");
+}
