@@ -80,17 +80,28 @@ struct Owned {
 
 fn f32s(v: &[f32], shape: Vec<usize>, storage: Storage) -> Owned {
     match storage {
-        Storage::F32 => Owned { dtype: Dtype::F32, shape, data: v.iter().flat_map(|x| x.to_le_bytes()).collect() },
+        Storage::F32 => Owned {
+            dtype: Dtype::F32,
+            shape,
+            data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        },
         Storage::F16 => Owned {
             dtype: Dtype::F16,
             shape,
-            data: v.iter().flat_map(|x| half::f16::from_f32(*x).to_le_bytes()).collect(),
+            data: v
+                .iter()
+                .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
+                .collect(),
         },
     }
 }
 
 fn u32s(v: &[u32]) -> Owned {
-    Owned { dtype: Dtype::U32, shape: vec![v.len()], data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+    Owned {
+        dtype: Dtype::U32,
+        shape: vec![v.len()],
+        data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    }
 }
 
 impl Bundle {
@@ -106,7 +117,11 @@ impl Bundle {
         let mut counts = BTreeMap::new();
         counts.insert(
             "face_model".to_string(),
-            flame.v_template.len() + flame.shapedirs.len() + flame.posedirs.len() + flame.j_regressor.len() + flame.weights.len(),
+            flame.v_template.len()
+                + flame.shapedirs.len()
+                + flame.posedirs.len()
+                + flame.j_regressor.len()
+                + flame.weights.len(),
         );
         let (weights, net_config) = match networks {
             Some(n) => {
@@ -137,7 +152,12 @@ impl Bundle {
             parameter_counts: counts,
             created_by: format!("smirk-rs {}", env!("CARGO_PKG_VERSION")),
         };
-        Ok(Bundle { manifest, flame, assets, weights })
+        Ok(Bundle {
+            manifest,
+            flame,
+            assets,
+            weights,
+        })
     }
 
     /// Serialise to the bundle file format.
@@ -145,27 +165,60 @@ impl Bundle {
         let (f, a, s) = (&self.flame, &self.assets, self.manifest.storage);
         let (v, j, k) = (f.num_vertices, f.num_joints, f.shape_total + f.exp_total);
         let mut t: Vec<(String, Owned)> = vec![
-            ("flame.v_template".into(), f32s(&f.v_template, vec![v, 3], Storage::F32)),
-            ("flame.shapedirs".into(), f32s(&f.shapedirs, vec![v, 3, k], s)),
-            ("flame.posedirs".into(), f32s(&f.posedirs, vec![v, 3, 9 * (j - 1)], s)),
-            ("flame.j_regressor".into(), f32s(&f.j_regressor, vec![j, v], Storage::F32)),
-            ("flame.weights".into(), f32s(&f.weights, vec![v, j], Storage::F32)),
+            (
+                "flame.v_template".into(),
+                f32s(&f.v_template, vec![v, 3], Storage::F32),
+            ),
+            (
+                "flame.shapedirs".into(),
+                f32s(&f.shapedirs, vec![v, 3, k], s),
+            ),
+            (
+                "flame.posedirs".into(),
+                f32s(&f.posedirs, vec![v, 3, 9 * (j - 1)], s),
+            ),
+            (
+                "flame.j_regressor".into(),
+                f32s(&f.j_regressor, vec![j, v], Storage::F32),
+            ),
+            (
+                "flame.weights".into(),
+                f32s(&f.weights, vec![v, j], Storage::F32),
+            ),
             (
                 "flame.parents".into(),
-                Owned { dtype: Dtype::I64, shape: vec![j], data: f.parents.iter().flat_map(|x| x.to_le_bytes()).collect() },
+                Owned {
+                    dtype: Dtype::I64,
+                    shape: vec![j],
+                    data: f.parents.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                },
             ),
             ("flame.faces".into(), {
                 let flat: Vec<u32> = f.faces.iter().flatten().copied().collect();
-                Owned { shape: vec![f.faces.len(), 3], ..u32s(&flat) }
+                Owned {
+                    shape: vec![f.faces.len(), 3],
+                    ..u32s(&flat)
+                }
             }),
             ("assets.l_eyelid".into(), f32s(&a.l_eyelid, vec![v, 3], s)),
             ("assets.r_eyelid".into(), f32s(&a.r_eyelid, vec![v, 3], s)),
-            ("assets.mediapipe_indices".into(), u32s(&a.mediapipe_indices)),
+            (
+                "assets.mediapipe_indices".into(),
+                u32s(&a.mediapipe_indices),
+            ),
         ];
-        for (name, e) in [("mediapipe", &a.mediapipe), ("fan_static", &a.fan_static), ("fan_dynamic", &a.fan_dynamic), ("fan_full", &a.fan_full)] {
+        for (name, e) in [
+            ("mediapipe", &a.mediapipe),
+            ("fan_static", &a.fan_static),
+            ("fan_dynamic", &a.fan_dynamic),
+            ("fan_full", &a.fan_full),
+        ] {
             t.push((format!("assets.{name}.faces"), u32s(&e.faces)));
             let flat: Vec<f32> = e.bary.iter().flatten().copied().collect();
-            t.push((format!("assets.{name}.bary"), f32s(&flat, vec![e.bary.len(), 3], Storage::F32)));
+            t.push((
+                format!("assets.{name}.bary"),
+                f32s(&flat, vec![e.bary.len(), 3], Storage::F32),
+            ));
         }
         for (name, m) in &a.vertex_masks {
             t.push((format!("assets.vertex_mask.{name}"), u32s(m)));
@@ -174,7 +227,14 @@ impl Bundle {
             t.push((format!("assets.triangle_mask.{name}"), u32s(m)));
         }
         if let Some(w) = &self.weights {
-            t.push(("weights".into(), Owned { dtype: Dtype::U8, shape: vec![w.len()], data: w.clone() }));
+            t.push((
+                "weights".into(),
+                Owned {
+                    dtype: Dtype::U8,
+                    shape: vec![w.len()],
+                    data: w.clone(),
+                },
+            ));
         }
         let views: Vec<(String, TensorView)> = t
             .iter()
@@ -184,9 +244,11 @@ impl Bundle {
                     .map_err(|e| SmirkError::format(format!("bundle tensor {name}"), e.to_string()))
             })
             .collect::<Result<_>>()?;
-        let manifest = serde_json::to_string(&self.manifest).map_err(|e| SmirkError::format("manifest", e.to_string()))?;
+        let manifest = serde_json::to_string(&self.manifest)
+            .map_err(|e| SmirkError::format("manifest", e.to_string()))?;
         let meta: HashMap<String, String> = [(MANIFEST_KEY.to_string(), manifest)].into();
-        safetensors::serialize(views, Some(meta)).map_err(|e| SmirkError::format("bundle", e.to_string()))
+        safetensors::serialize(views, Some(meta))
+            .map_err(|e| SmirkError::format("bundle", e.to_string()))
     }
 
     /// Read just the manifest.
@@ -197,14 +259,21 @@ impl Bundle {
             .as_ref()
             .and_then(|m| m.get(MANIFEST_KEY))
             .ok_or_else(|| SmirkError::format("bundle", "no smirk manifest: not a smirk bundle"))?;
-        let manifest: Manifest = serde_json::from_str(json).map_err(|e| SmirkError::format("bundle manifest", e.to_string()))?;
+        let manifest: Manifest = serde_json::from_str(json)
+            .map_err(|e| SmirkError::format("bundle manifest", e.to_string()))?;
         if manifest.format != FORMAT {
-            return Err(SmirkError::format("bundle", format!("format is {:?}, expected {FORMAT:?}", manifest.format)));
+            return Err(SmirkError::format(
+                "bundle",
+                format!("format is {:?}, expected {FORMAT:?}", manifest.format),
+            ));
         }
         if manifest.version > BUNDLE_VERSION {
             return Err(SmirkError::format(
                 "bundle",
-                format!("version {} is newer than this library reads ({BUNDLE_VERSION}); upgrade smirk", manifest.version),
+                format!(
+                    "version {} is newer than this library reads ({BUNDLE_VERSION}); upgrade smirk",
+                    manifest.version
+                ),
             ));
         }
         Ok(manifest)
@@ -218,7 +287,9 @@ impl Bundle {
         let (v, j) = (manifest.num_vertices, manifest.num_joints);
         let k = manifest.shape_total + manifest.exp_total;
         if j < 3 || v == 0 {
-            return Err(SmirkError::Invalid(format!("bundle manifest: {v} vertices and {j} joints")));
+            return Err(SmirkError::Invalid(format!(
+                "bundle manifest: {v} vertices and {j} joints"
+            )));
         }
         let faces_flat = r.u32s("flame.faces", Some(manifest.num_faces * 3))?;
         let flame = FlameData {
@@ -232,12 +303,18 @@ impl Bundle {
             j_regressor: r.f32s("flame.j_regressor", j * v)?,
             weights: r.f32s("flame.weights", v * j)?,
             parents: r.i64s("flame.parents", j)?,
-            faces: faces_flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            faces: faces_flat
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
         };
         let emb = |name: &str| -> Result<LandmarkEmbedding> {
             let faces = r.u32s(&format!("assets.{name}.faces"), None)?;
             let bary = r.f32s(&format!("assets.{name}.bary"), faces.len() * 3)?;
-            Ok(LandmarkEmbedding { faces, bary: bary.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect() })
+            Ok(LandmarkEmbedding {
+                faces,
+                bary: bary.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            })
         };
         let masks = |prefix: &str| -> Result<BTreeMap<String, Vec<u32>>> {
             let mut out = BTreeMap::new();
@@ -261,26 +338,45 @@ impl Bundle {
         };
         let weights = match st.tensor("weights") {
             Ok(t) if t.dtype() == Dtype::U8 => Some(t.data().to_vec()),
-            Ok(t) => return Err(SmirkError::format("bundle weights", format!("dtype {:?}, expected U8", t.dtype()))),
+            Ok(t) => {
+                return Err(SmirkError::format(
+                    "bundle weights",
+                    format!("dtype {:?}, expected U8", t.dtype()),
+                ));
+            }
             Err(_) => None,
         };
-        if weights.is_none() && (manifest.networks.encoder.is_some() || manifest.networks.translator.is_some()) {
+        if weights.is_none()
+            && (manifest.networks.encoder.is_some() || manifest.networks.translator.is_some())
+        {
             return Err(SmirkError::missing("bundle", vec!["weights".into()]));
         }
-        Ok(Bundle { manifest, flame, assets, weights })
+        Ok(Bundle {
+            manifest,
+            flame,
+            assets,
+            weights,
+        })
     }
 
     /// Decode the networks onto `device` (None when the bundle has no weights).
     pub fn networks(&self, device: &Device) -> Result<Option<Networks>> {
         match &self.weights {
-            Some(w) => Ok(Some(Networks::from_safetensors(w.clone(), self.manifest.networks, device)?)),
+            Some(w) => Ok(Some(Networks::from_safetensors(
+                w.clone(),
+                self.manifest.networks,
+                device,
+            )?)),
             None => Ok(None),
         }
     }
 }
 
 fn not_a_bundle(e: safetensors::SafeTensorError) -> SmirkError {
-    SmirkError::format("bundle", format!("not a readable smirk bundle (truncated or corrupt?): {e}"))
+    SmirkError::format(
+        "bundle",
+        format!("not a readable smirk bundle (truncated or corrupt?): {e}"),
+    )
 }
 
 /// Typed, length-checked reads of named tensors.
@@ -290,12 +386,18 @@ struct Reader<'a, 'b> {
 
 impl Reader<'_, '_> {
     fn get(&self, name: &str) -> Result<TensorView<'_>> {
-        self.st.tensor(name).map_err(|_| SmirkError::missing("bundle", vec![name.to_string()]))
+        self.st
+            .tensor(name)
+            .map_err(|_| SmirkError::missing("bundle", vec![name.to_string()]))
     }
 
     fn check_len(name: &str, got: usize, want: Option<usize>) -> Result<()> {
         match want {
-            Some(w) if w != got => Err(SmirkError::shape(format!("bundle {name}"), format!("{w} values"), got.to_string())),
+            Some(w) if w != got => Err(SmirkError::shape(
+                format!("bundle {name}"),
+                format!("{w} values"),
+                got.to_string(),
+            )),
             _ => Ok(()),
         }
     }
@@ -304,9 +406,20 @@ impl Reader<'_, '_> {
         let t = self.get(name)?;
         let d = t.data();
         let out: Vec<f32> = match t.dtype() {
-            Dtype::F32 => d.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            Dtype::F16 => d.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-            other => return Err(SmirkError::format(format!("bundle {name}"), format!("dtype {other:?}, expected F32 or F16"))),
+            Dtype::F32 => d
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            Dtype::F16 => d
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            other => {
+                return Err(SmirkError::format(
+                    format!("bundle {name}"),
+                    format!("dtype {other:?}, expected F32 or F16"),
+                ));
+            }
         };
         Self::check_len(name, out.len(), Some(len))?;
         Ok(out)
@@ -315,9 +428,16 @@ impl Reader<'_, '_> {
     fn u32s(&self, name: &str, len: Option<usize>) -> Result<Vec<u32>> {
         let t = self.get(name)?;
         if t.dtype() != Dtype::U32 {
-            return Err(SmirkError::format(format!("bundle {name}"), format!("dtype {:?}, expected U32", t.dtype())));
+            return Err(SmirkError::format(
+                format!("bundle {name}"),
+                format!("dtype {:?}, expected U32", t.dtype()),
+            ));
         }
-        let out: Vec<u32> = t.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let out: Vec<u32> = t
+            .data()
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         Self::check_len(name, out.len(), len)?;
         Ok(out)
     }
@@ -325,9 +445,16 @@ impl Reader<'_, '_> {
     fn i64s(&self, name: &str, len: usize) -> Result<Vec<i64>> {
         let t = self.get(name)?;
         if t.dtype() != Dtype::I64 {
-            return Err(SmirkError::format(format!("bundle {name}"), format!("dtype {:?}, expected I64", t.dtype())));
+            return Err(SmirkError::format(
+                format!("bundle {name}"),
+                format!("dtype {:?}, expected I64", t.dtype()),
+            ));
         }
-        let out: Vec<i64> = t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+        let out: Vec<i64> = t
+            .data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
         Self::check_len(name, out.len(), Some(len))?;
         Ok(out)
     }

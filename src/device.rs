@@ -15,6 +15,8 @@ pub fn parse_device(name: &str) -> Result<Device> {
         "wgpu" => Err(SmirkError::Invalid(
             "this build has no wgpu backend: rebuild with `--features wgpu`".into(),
         )),
-        other => Err(SmirkError::Invalid(format!("unknown device {other:?}: use cpu or wgpu"))),
+        other => Err(SmirkError::Invalid(format!(
+            "unknown device {other:?}: use cpu or wgpu"
+        ))),
     }
 }

@@ -14,7 +14,11 @@ pub enum SmirkError {
     Unexpected { what: String, keys: Vec<String> },
     /// An array or image whose shape is not the one required.
     #[error("{what}: expected shape {expected}, got {got}")]
-    Shape { what: String, expected: String, got: String },
+    Shape {
+        what: String,
+        expected: String,
+        got: String,
+    },
     /// A value out of its valid range (NaN landmarks, huge images, ...).
     #[error("{0}")]
     Invalid(String),
@@ -23,18 +27,36 @@ pub enum SmirkError {
     Backend(String),
     /// File system errors at the edges (CLI, tests).
     #[error("{path}: {source}")]
-    Io { path: String, #[source] source: std::io::Error },
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 impl SmirkError {
     pub fn format(what: impl Into<String>, msg: impl Into<String>) -> Self {
-        SmirkError::Format { what: what.into(), msg: msg.into() }
+        SmirkError::Format {
+            what: what.into(),
+            msg: msg.into(),
+        }
     }
-    pub fn shape(what: impl Into<String>, expected: impl Into<String>, got: impl Into<String>) -> Self {
-        SmirkError::Shape { what: what.into(), expected: expected.into(), got: got.into() }
+    pub fn shape(
+        what: impl Into<String>,
+        expected: impl Into<String>,
+        got: impl Into<String>,
+    ) -> Self {
+        SmirkError::Shape {
+            what: what.into(),
+            expected: expected.into(),
+            got: got.into(),
+        }
     }
     pub fn missing(what: impl Into<String>, keys: Vec<String>) -> Self {
-        SmirkError::Missing { what: what.into(), keys }
+        SmirkError::Missing {
+            what: what.into(),
+            keys,
+        }
     }
 }
 

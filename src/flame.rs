@@ -17,7 +17,10 @@ pub struct FlameConfig {
 
 impl Default for FlameConfig {
     fn default() -> Self {
-        FlameConfig { n_shape: 300, n_exp: 50 }
+        FlameConfig {
+            n_shape: 300,
+            n_exp: 50,
+        }
     }
 }
 
@@ -94,19 +97,34 @@ fn tensor2(data: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data, shape), device)
 }
 
-fn embedding(e: &LandmarkEmbedding, faces: &[[u32; 3]], what: &str, device: &Device) -> Result<Embedding> {
+fn embedding(
+    e: &LandmarkEmbedding,
+    faces: &[[u32; 3]],
+    what: &str,
+    device: &Device,
+) -> Result<Embedding> {
     let mut vertex_idx = Vec::with_capacity(e.faces.len() * 3);
     for &f in &e.faces {
-        let tri = faces
-            .get(f as usize)
-            .ok_or_else(|| SmirkError::Invalid(format!("{what}: triangle {f} out of range ({} triangles)", faces.len())))?;
+        let tri = faces.get(f as usize).ok_or_else(|| {
+            SmirkError::Invalid(format!(
+                "{what}: triangle {f} out of range ({} triangles)",
+                faces.len()
+            ))
+        })?;
         vertex_idx.extend(tri.iter().map(|&v| v as i64));
     }
     if e.bary.len() != e.faces.len() {
-        return Err(SmirkError::shape(what, format!("{} barycentric rows", e.faces.len()), e.bary.len().to_string()));
+        return Err(SmirkError::shape(
+            what,
+            format!("{} barycentric rows", e.faces.len()),
+            e.bary.len().to_string(),
+        ));
     }
     let bary = e.bary.iter().flatten().copied().collect();
-    Ok(Embedding { vertex_idx, bary: tensor2(bary, [e.faces.len(), 3], device) })
+    Ok(Embedding {
+        vertex_idx,
+        bary: tensor2(bary, [e.faces.len(), 3], device),
+    })
 }
 
 /// Axis-angle `[M, 3]` → rotation matrices `[M, 3, 3]`, exactly as smplx's `batch_rodrigues`
@@ -116,12 +134,28 @@ pub fn rodrigues(r: Tensor<2>) -> Tensor<3> {
     let device = r.device();
     let angle = (r.clone() + 1e-8).powi_scalar(2).sum_dim(1).sqrt();
     let dir = r / angle.clone();
-    let (cos, sin) = (angle.clone().cos().reshape([m, 1, 1]), angle.sin().reshape([m, 1, 1]));
+    let (cos, sin) = (
+        angle.clone().cos().reshape([m, 1, 1]),
+        angle.sin().reshape([m, 1, 1]),
+    );
     let c = |i: usize| dir.clone().slice([0..m, i..i + 1]);
     let (rx, ry, rz) = (c(0), c(1), c(2));
     let zero = Tensor::<2>::zeros([m, 1], &device);
-    let k = Tensor::cat(vec![zero.clone(), -rz.clone(), ry.clone(), rz, zero.clone(), -rx.clone(), -ry, rx, zero], 1)
-        .reshape([m, 3, 3]);
+    let k = Tensor::cat(
+        vec![
+            zero.clone(),
+            -rz.clone(),
+            ry.clone(),
+            rz,
+            zero.clone(),
+            -rx.clone(),
+            -ry,
+            rx,
+            zero,
+        ],
+        1,
+    )
+    .reshape([m, 3, 3]);
     let eye = Tensor::<2>::eye(3, &device).reshape([1, 3, 3]);
     eye + k.clone() * sin + k.clone().matmul(k) * (-cos + 1.0)
 }
@@ -129,7 +163,12 @@ pub fn rodrigues(r: Tensor<2>) -> Tensor<3> {
 impl Flame {
     /// Put a model and SMIRK's assets on `device`, keeping `config.n_shape` identity and
     /// `config.n_exp` expression components.
-    pub fn new(data: &FlameData, assets: &SmirkAssets, config: FlameConfig, device: &Device) -> Result<Self> {
+    pub fn new(
+        data: &FlameData,
+        assets: &SmirkAssets,
+        config: FlameConfig,
+        device: &Device,
+    ) -> Result<Self> {
         let (v, j) = (data.num_vertices, data.num_joints);
         let k_total = data.shape_total + data.exp_total;
         if config.n_shape > data.shape_total || config.n_exp > data.exp_total {
@@ -148,11 +187,19 @@ impl Flame {
             ("parents", data.parents.len(), j),
             ("l_eyelid", assets.l_eyelid.len(), v * 3),
             ("r_eyelid", assets.r_eyelid.len(), v * 3),
-            ("dynamic contour", assets.fan_dynamic.faces.len(), CONTOUR_ROWS * CONTOUR_POINTS),
+            (
+                "dynamic contour",
+                assets.fan_dynamic.faces.len(),
+                CONTOUR_ROWS * CONTOUR_POINTS,
+            ),
         ];
         for (what, got, want) in checks {
             if got != want {
-                return Err(SmirkError::shape(what, format!("{want} values"), format!("{got}")));
+                return Err(SmirkError::shape(
+                    what,
+                    format!("{want} values"),
+                    format!("{got}"),
+                ));
             }
         }
         let mut parents = Vec::with_capacity(j);
@@ -160,17 +207,25 @@ impl Flame {
             match (i, par) {
                 (0, _) => parents.push(0),
                 (_, q) if q >= 0 && (q as usize) < i => parents.push(q as usize),
-                _ => return Err(SmirkError::Invalid(format!("kintree: joint {i} has parent {par}; parents must precede children"))),
+                _ => {
+                    return Err(SmirkError::Invalid(format!(
+                        "kintree: joint {i} has parent {par}; parents must precede children"
+                    )));
+                }
             }
         }
         if let Some(bad) = data.faces.iter().flatten().find(|&&x| x as usize >= v) {
-            return Err(SmirkError::Invalid(format!("faces: vertex index {bad} out of range ({v} vertices)")));
+            return Err(SmirkError::Invalid(format!(
+                "faces: vertex index {bad} out of range ({v} vertices)"
+            )));
         }
 
         // Keep shapedirs[:, :, 0:n_shape] and [:, :, shape_total:shape_total+n_exp], as rows.
         let n = config.n_shape + config.n_exp;
         let mut dirs = vec![0f32; n * v * 3];
-        let cols: Vec<usize> = (0..config.n_shape).chain(data.shape_total..data.shape_total + config.n_exp).collect();
+        let cols: Vec<usize> = (0..config.n_shape)
+            .chain(data.shape_total..data.shape_total + config.n_exp)
+            .collect();
         for (row, &col) in cols.iter().enumerate() {
             for e in 0..v * 3 {
                 dirs[row * v * 3 + e] = data.shapedirs[e * k_total + col];
@@ -195,11 +250,31 @@ impl Flame {
             parents,
             l_eyelid: tensor2(assets.l_eyelid.clone(), [v, 3], device),
             r_eyelid: tensor2(assets.r_eyelid.clone(), [v, 3], device),
-            mediapipe: embedding(&assets.mediapipe, &data.faces, "mediapipe embedding", device)?,
-            fan_static: embedding(&assets.fan_static, &data.faces, "static landmark embedding", device)?,
-            fan_full: embedding(&assets.fan_full, &data.faces, "full landmark embedding", device)?,
+            mediapipe: embedding(
+                &assets.mediapipe,
+                &data.faces,
+                "mediapipe embedding",
+                device,
+            )?,
+            fan_static: embedding(
+                &assets.fan_static,
+                &data.faces,
+                "static landmark embedding",
+                device,
+            )?,
+            fan_full: embedding(
+                &assets.fan_full,
+                &data.faces,
+                "full landmark embedding",
+                device,
+            )?,
             fan_dynamic: {
-                embedding(&assets.fan_dynamic, &data.faces, "dynamic landmark embedding", device)?;
+                embedding(
+                    &assets.fan_dynamic,
+                    &data.faces,
+                    "dynamic landmark embedding",
+                    device,
+                )?;
                 assets.fan_dynamic.clone()
             },
             device: device.clone(),
@@ -226,18 +301,29 @@ impl Flame {
     fn pad_cols(x: Tensor<2>, want: usize, what: &str) -> Result<Tensor<2>> {
         let [n, k] = x.dims();
         if k > want {
-            return Err(SmirkError::shape(what, format!("[N, <= {want}]"), format!("[{n}, {k}]")));
+            return Err(SmirkError::shape(
+                what,
+                format!("[N, <= {want}]"),
+                format!("[{n}, {k}]"),
+            ));
         }
         if k == want {
             return Ok(x);
         }
         let device = x.device();
-        Ok(Tensor::cat(vec![x, Tensor::zeros([n, want - k], &device)], 1))
+        Ok(Tensor::cat(
+            vec![x, Tensor::zeros([n, want - k], &device)],
+            1,
+        ))
     }
 
     fn check(x: &Tensor<2>, n: usize, k: usize, what: &str) -> Result<()> {
         if x.dims() != [n, k] {
-            return Err(SmirkError::shape(what, format!("[{n}, {k}]"), format!("{:?}", x.dims())));
+            return Err(SmirkError::shape(
+                what,
+                format!("[{n}, {k}]"),
+                format!("{:?}", x.dims()),
+            ));
         }
         Ok(())
     }
@@ -251,7 +337,11 @@ impl Flame {
         Self::check(&p.jaw, n, 3, "jaw_params")?;
         Self::check(&p.eyelid, n, 2, "eyelid_params")?;
         if p.expression.dims()[0] != n {
-            return Err(SmirkError::shape("expression_params", format!("[{n}, k]"), format!("{:?}", p.expression.dims())));
+            return Err(SmirkError::shape(
+                "expression_params",
+                format!("[{n}, k]"),
+                format!("{:?}", p.expression.dims()),
+            ));
         }
         let zeros = |k| Tensor::<2>::zeros([n, k], device);
         let neck = p.neck.clone().unwrap_or_else(|| zeros(3));
@@ -267,15 +357,24 @@ impl Flame {
             1,
         );
         // v_shaped = template + shapedirs · betas; J = J_regressor · v_shaped.
-        let v_shaped = betas.matmul(self.dirs.clone()).reshape([n, v, 3]) + self.v_template.clone().reshape([1, v, 3]);
-        let joints = self.j_regressor.clone().reshape([1, j, v]).repeat_dim(0, n).matmul(v_shaped.clone());
+        let v_shaped = betas.matmul(self.dirs.clone()).reshape([n, v, 3])
+            + self.v_template.clone().reshape([1, v, 3]);
+        let joints = self
+            .j_regressor
+            .clone()
+            .reshape([1, j, v])
+            .repeat_dim(0, n)
+            .matmul(v_shaped.clone());
 
         // full pose = [global, neck, jaw, eyes] → one rotation per joint.
         let full_pose = Tensor::cat(vec![p.pose.clone(), neck, p.jaw.clone(), eyes], 1);
         let rot = rodrigues(full_pose.reshape([n * j, 3])).reshape([n, j, 3, 3]);
         let eye3 = Tensor::<2>::eye(3, device).reshape([1, 1, 3, 3]);
         let pose_feature = (rot.clone().slice([0..n, 1..j]) - eye3).reshape([n, 9 * (j - 1)]);
-        let v_posed = v_shaped + pose_feature.matmul(self.posedirs.clone()).reshape([n, v, 3]);
+        let v_posed = v_shaped
+            + pose_feature
+                .matmul(self.posedirs.clone())
+                .reshape([n, v, 3]);
 
         // Rigid chain: world transform of each joint, then remove the rest-pose joint position.
         let joint = |i: usize| joints.clone().slice([0..n, i..i + 1]).reshape([n, 3, 1]);
@@ -301,19 +400,32 @@ impl Flame {
             })
             .collect();
         let a = Tensor::cat(a, 1); // [N, J, 12]
-        let blended = self.weights.clone().reshape([1, v, j]).repeat_dim(0, n).matmul(a).reshape([n, v, 3, 4]);
+        let blended = self
+            .weights
+            .clone()
+            .reshape([1, v, j])
+            .repeat_dim(0, n)
+            .matmul(a)
+            .reshape([n, v, 3, 4]);
         let rot_part = blended.clone().slice([0..n, 0..v, 0..3, 0..3]);
         let trans_part = blended.slice([0..n, 0..v, 0..3, 3..4]).reshape([n, v, 3]);
-        let vertices = rot_part.matmul(v_posed.reshape([n, v, 3, 1])).reshape([n, v, 3]) + trans_part;
+        let vertices = rot_part
+            .matmul(v_posed.reshape([n, v, 3, 1]))
+            .reshape([n, v, 3])
+            + trans_part;
 
         // SMIRK's eyelids, after skinning.
         let lid = |field: &Tensor<2>, c: usize| {
-            field.clone().reshape([1, v, 3]) * p.eyelid.clone().slice([0..n, c..c + 1]).reshape([n, 1, 1])
+            field.clone().reshape([1, v, 3])
+                * p.eyelid.clone().slice([0..n, c..c + 1]).reshape([n, 1, 1])
         };
         let vertices = vertices + lid(&self.r_eyelid, 1) + lid(&self.l_eyelid, 0);
 
         let contour = self.contour_landmarks(&vertices, &rot)?;
-        let landmarks_fan = Tensor::cat(vec![contour, self.landmarks(&vertices, &self.fan_static)], 1);
+        let landmarks_fan = Tensor::cat(
+            vec![contour, self.landmarks(&vertices, &self.fan_static)],
+            1,
+        );
         Ok(FlameOutput {
             landmarks_fan_3d: self.landmarks(&vertices, &self.fan_full),
             landmarks_mp: self.landmarks(&vertices, &self.mediapipe),
@@ -326,9 +438,14 @@ impl Flame {
     fn landmarks(&self, vertices: &Tensor<3>, e: &Embedding) -> Tensor<3> {
         let [n, _, _] = vertices.dims();
         let l = e.vertex_idx.len() / 3;
-        let idx = Tensor::<1, Int>::from_data(TensorData::new(e.vertex_idx.clone(), [3 * l]), &self.device);
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(e.vertex_idx.clone(), [3 * l]),
+            &self.device,
+        );
         let corners = vertices.clone().select(1, idx).reshape([n, l, 3, 3]);
-        (corners * e.bary.clone().reshape([1, l, 3, 1])).sum_dim(2).reshape([n, l, 3])
+        (corners * e.bary.clone().reshape([1, l, 3, 1]))
+            .sum_dim(2)
+            .reshape([n, l, 3])
     }
 
     /// The 17 contour points, whose triangles depend on the head's yaw (global · neck rotation).
@@ -352,9 +469,19 @@ impl Flame {
                 bary.extend_from_slice(&self.fan_dynamic.bary[at]);
             }
         }
-        let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [n * CONTOUR_POINTS * 3]), &self.device);
-        let corners = vertices.clone().reshape([n * v, 3]).select(0, idx).reshape([n, CONTOUR_POINTS, 3, 3]);
-        let bary = Tensor::<4>::from_data(TensorData::new(bary, [n, CONTOUR_POINTS, 3, 1]), &self.device);
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(idx, [n * CONTOUR_POINTS * 3]),
+            &self.device,
+        );
+        let corners = vertices
+            .clone()
+            .reshape([n * v, 3])
+            .select(0, idx)
+            .reshape([n, CONTOUR_POINTS, 3, 3]);
+        let bary = Tensor::<4>::from_data(
+            TensorData::new(bary, [n, CONTOUR_POINTS, 3, 1]),
+            &self.device,
+        );
         Ok((corners * bary).sum_dim(2).reshape([n, CONTOUR_POINTS, 3]))
     }
 }
@@ -364,7 +491,9 @@ impl Flame {
 /// angles map to 39 − angle, below −39 to 78.
 pub fn contour_row(m: &[f32]) -> usize {
     let yaw = (-m[6]).atan2((m[0] * m[0] + m[3] * m[3]).sqrt());
-    let deg = (yaw * 180.0 / std::f32::consts::PI).min(39.0).round_ties_even() as i64;
+    let deg = (yaw * 180.0 / std::f32::consts::PI)
+        .min(39.0)
+        .round_ties_even() as i64;
     let row = if deg < -39 {
         78
     } else if deg < 0 {
@@ -382,7 +511,10 @@ mod tests {
     #[test]
     fn rodrigues_matches_a_quarter_turn() {
         let device = Device::default();
-        let r = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 0.0, std::f32::consts::FRAC_PI_2], [1, 3]), &device);
+        let r = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0f32, 0.0, std::f32::consts::FRAC_PI_2], [1, 3]),
+            &device,
+        );
         let m: Vec<f32> = rodrigues(r).into_data().try_into_vec::<f32>().unwrap();
         let want = [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
         for (a, b) in m.iter().zip(want) {

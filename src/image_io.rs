@@ -22,7 +22,9 @@ pub struct RgbImage {
 
 fn check_size(width: u64, height: u64) -> Result<()> {
     if width == 0 || height == 0 {
-        return Err(SmirkError::Invalid(format!("image is empty ({width}x{height})")));
+        return Err(SmirkError::Invalid(format!(
+            "image is empty ({width}x{height})"
+        )));
     }
     if width > MAX_SIDE as u64 || height > MAX_SIDE as u64 || width * height > MAX_PIXELS {
         return Err(SmirkError::Invalid(format!(
@@ -43,7 +45,10 @@ impl RgbImage {
             .with_guessed_format()
             .map_err(|e| SmirkError::format("image", e.to_string()))?;
         if reader.format().is_none() {
-            return Err(SmirkError::format("image", "not an image (PNG, JPEG, WebP or BMP expected)"));
+            return Err(SmirkError::format(
+                "image",
+                "not an image (PNG, JPEG, WebP or BMP expected)",
+            ));
         }
         let (w, h) = reader
             .into_dimensions()
@@ -57,13 +62,19 @@ impl RgbImage {
         limits.max_image_height = Some(MAX_SIDE);
         limits.max_alloc = Some(MAX_PIXELS * 16);
         reader.limits(limits);
-        let img = reader.decode().map_err(|e| SmirkError::format("image", e.to_string()))?;
+        let img = reader
+            .decode()
+            .map_err(|e| SmirkError::format("image", e.to_string()))?;
         Ok(Self::from_dynamic(&img))
     }
 
     fn from_dynamic(img: &DynamicImage) -> Self {
         let rgb = img.to_rgb32f();
-        RgbImage { width: rgb.width() as usize, height: rgb.height() as usize, data: rgb.into_raw() }
+        RgbImage {
+            width: rgb.width() as usize,
+            height: rgb.height() as usize,
+            data: rgb.into_raw(),
+        }
     }
 
     /// From interleaved RGBA8 (canvas `ImageData`) or RGB8 pixels.
@@ -80,22 +91,39 @@ impl RgbImage {
             .chunks_exact(channels)
             .flat_map(|p| [p[0], p[1], p[2]].map(|c| c as f32 / 255.0))
             .collect();
-        Ok(RgbImage { width, height, data })
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
     }
 
     /// As 8-bit RGB (rounded, clamped).
     pub fn to_u8(&self) -> Vec<u8> {
-        self.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect()
+        self.data
+            .iter()
+            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect()
     }
 
     /// From a planar CHW RGB buffer (renders, network outputs).
     pub fn from_chw(chw: &[f32], width: usize, height: usize) -> Result<Self> {
         let n = width * height;
         if chw.len() != 3 * n {
-            return Err(SmirkError::shape("CHW image", format!("3x{height}x{width}"), format!("{} values", chw.len())));
+            return Err(SmirkError::shape(
+                "CHW image",
+                format!("3x{height}x{width}"),
+                format!("{} values", chw.len()),
+            ));
         }
-        let data = (0..n).flat_map(|i| [chw[i], chw[n + i], chw[2 * n + i]]).collect();
-        Ok(RgbImage { width, height, data })
+        let data = (0..n)
+            .flat_map(|i| [chw[i], chw[n + i], chw[2 * n + i]])
+            .collect();
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
     }
 
     /// Planar CHW copy (the networks' layout).
@@ -127,17 +155,26 @@ mod tests {
 
     fn png(img: DynamicImage) -> Vec<u8> {
         let mut out = Vec::new();
-        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
         out
     }
 
     #[test]
     fn grayscale_16bit_and_alpha_become_rgb() {
-        let g = png(DynamicImage::ImageLuma16(image::ImageBuffer::from_pixel(4, 3, image::Luma([65535u16]))));
+        let g = png(DynamicImage::ImageLuma16(image::ImageBuffer::from_pixel(
+            4,
+            3,
+            image::Luma([65535u16]),
+        )));
         let img = RgbImage::decode(&g).unwrap();
         assert_eq!((img.width, img.height, img.data.len()), (4, 3, 36));
         assert!(img.data.iter().all(|&v| (v - 1.0).abs() < 1e-6));
-        let a = png(DynamicImage::ImageRgba8(image::ImageBuffer::from_pixel(2, 2, image::Rgba([255u8, 0, 0, 7]))));
+        let a = png(DynamicImage::ImageRgba8(image::ImageBuffer::from_pixel(
+            2,
+            2,
+            image::Rgba([255u8, 0, 0, 7]),
+        )));
         let img = RgbImage::decode(&a).unwrap();
         assert_eq!(&img.data[..3], &[1.0, 0.0, 0.0]);
     }
@@ -155,7 +192,11 @@ mod tests {
 
     #[test]
     fn chw_round_trip() {
-        let img = RgbImage { width: 2, height: 1, data: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6] };
+        let img = RgbImage {
+            width: 2,
+            height: 1,
+            data: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+        };
         let back = RgbImage::from_chw(&img.to_chw(), 2, 1).unwrap();
         assert_eq!(back, img);
     }

@@ -23,7 +23,11 @@ use smirk::render;
 use smirk::weights::{Networks, checkpoint};
 
 #[derive(Parser)]
-#[command(name = "smirk", version, about = "SMIRK 3D face reconstruction and neural re-rendering")]
+#[command(
+    name = "smirk",
+    version,
+    about = "SMIRK 3D face reconstruction and neural re-rendering"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -57,11 +61,17 @@ enum Command {
         /// Name and licence recorded in the manifest for the face model.
         #[arg(long, default_value = "FLAME 2020")]
         model_name: String,
-        #[arg(long, default_value = "FLAME licence: non-commercial scientific research only")]
+        #[arg(
+            long,
+            default_value = "FLAME licence: non-commercial scientific research only"
+        )]
         model_licence: String,
         #[arg(long, default_value = "SMIRK")]
         weights_name: String,
-        #[arg(long, default_value = "SMIRK code MIT; the released weights follow FLAME's licence")]
+        #[arg(
+            long,
+            default_value = "SMIRK code MIT; the released weights follow FLAME's licence"
+        )]
         weights_licence: String,
         #[command(flatten)]
         device: DeviceArg,
@@ -159,7 +169,11 @@ struct ModelArgs {
 }
 
 fn parse_box(s: &str) -> std::result::Result<[f32; 4], String> {
-    let v: Vec<f32> = s.split(',').map(|x| x.trim().parse::<f32>()).collect::<std::result::Result<_, _>>().map_err(|e| e.to_string())?;
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| e.to_string())?;
     <[f32; 4]>::try_from(v).map_err(|v| format!("expected x,y,w,h, got {} numbers", v.len()))
 }
 
@@ -176,7 +190,18 @@ fn main() -> ExitCode {
 
 fn run(cmd: Command) -> Result<()> {
     match cmd {
-        Command::Convert { flame, assets, checkpoint: ckpt, f16, out, model_name, model_licence, weights_name, weights_licence, device } => {
+        Command::Convert {
+            flame,
+            assets,
+            checkpoint: ckpt,
+            f16,
+            out,
+            model_name,
+            model_licence,
+            weights_name,
+            weights_licence,
+            device,
+        } => {
             let device = parse_device(&device.device)?;
             let t = Instant::now();
             let flame_data = io::load_flame(&fs::read(&flame)?)?;
@@ -191,17 +216,43 @@ fn run(cmd: Command) -> Result<()> {
                     let EncoderConfig { n_shape, n_exp } = e.config();
                     FlameConfig { n_shape, n_exp }
                 }
-                None => FlameConfig { n_shape: flame_data.shape_total.min(300), n_exp: flame_data.exp_total.min(50) },
+                None => FlameConfig {
+                    n_shape: flame_data.shape_total.min(300),
+                    n_exp: flame_data.exp_total.min(50),
+                },
             };
             io::check_components(&flame_data, config.n_shape, config.n_exp)?;
-            let source = |p: &Path| p.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+            let source = |p: &Path| {
+                p.file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            };
             let provenance = (
-                Provenance { name: model_name, licence: model_licence, source: source(&flame) },
-                Provenance { name: "SMIRK assets".into(), licence: "MIT (FLAME-derived data: research use)".into(), source: source(&assets) },
-                ckpt.as_ref().map(|p| Provenance { name: weights_name, licence: weights_licence, source: source(p) }),
+                Provenance {
+                    name: model_name,
+                    licence: model_licence,
+                    source: source(&flame),
+                },
+                Provenance {
+                    name: "SMIRK assets".into(),
+                    licence: "MIT (FLAME-derived data: research use)".into(),
+                    source: source(&assets),
+                },
+                ckpt.as_ref().map(|p| Provenance {
+                    name: weights_name,
+                    licence: weights_licence,
+                    source: source(p),
+                }),
             );
             let storage = if f16 { Storage::F16 } else { Storage::F32 };
-            let bundle = Bundle::new(flame_data, assets_data, networks.as_ref(), storage, provenance, config)?;
+            let bundle = Bundle::new(
+                flame_data,
+                assets_data,
+                networks.as_ref(),
+                storage,
+                provenance,
+                config,
+            )?;
             let bytes = bundle.to_bytes()?;
             fs::write(&out, &bytes)?;
             eprintln!(
@@ -214,34 +265,69 @@ fn run(cmd: Command) -> Result<()> {
             );
             Ok(())
         }
-        Command::Reconstruct { bundle, image, landmarks, bbox, out, seed, device } => {
+        Command::Reconstruct {
+            bundle,
+            image,
+            landmarks,
+            bbox,
+            out,
+            seed,
+            device,
+        } => {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle, &device)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
             let landmarks = landmarks.map(|p| read_landmarks(&p)).transpose()?;
             let t = Instant::now();
-            let mask = MaskOptions { seed, ..MaskOptions::default() };
+            let mask = MaskOptions {
+                seed,
+                ..MaskOptions::default()
+            };
             let rec = smirk.reconstruct(&photo, &FaceHint { landmarks, bbox }, mask)?;
             let elapsed = t.elapsed();
             for w in &rec.warnings {
                 eprintln!("warning: {w}");
             }
-            std::fs::create_dir_all(&out).map_err(|source| SmirkError::Io { path: out.display().to_string(), source })?;
+            std::fs::create_dir_all(&out).map_err(|source| SmirkError::Io {
+                path: out.display().to_string(),
+                source,
+            })?;
             let summary = rec.summary(&photo, &b.assets.mediapipe_indices);
-            let json = serde_json::to_string_pretty(&summary).map_err(|e| SmirkError::Invalid(e.to_string()))?;
+            let json = serde_json::to_string_pretty(&summary)
+                .map_err(|e| SmirkError::Invalid(e.to_string()))?;
             fs::write(&out.join("params.json"), json.as_bytes())?;
-            fs::write(&out.join("mesh.obj"), smirk::obj::to_obj(&rec.posed.vertices, smirk.flame().faces()).as_bytes())?;
+            fs::write(
+                &out.join("mesh.obj"),
+                smirk::obj::to_obj(&rec.posed.vertices, smirk.flame().faces()).as_bytes(),
+            )?;
             write_chw(&out.join("render.png"), &rec.posed.render.image)?;
             write_chw(&out.join("crop.png"), &rec.crop_image)?;
-            fs::write(&out.join("overlay.png"), &smirk.overlay(&photo, &rec.crop, &rec.posed.render)?.to_png()?)?;
+            fs::write(
+                &out.join("overlay.png"),
+                &smirk
+                    .overlay(&photo, &rec.crop, &rec.posed.render)?
+                    .to_png()?,
+            )?;
             if let (Some(m), Some(s)) = (&rec.masked, &rec.synth) {
                 write_chw(&out.join("masked.png"), m)?;
                 write_chw(&out.join("synth.png"), s)?;
             }
-            eprintln!("reconstructed in {:.0} ms; wrote {}", elapsed.as_secs_f64() * 1e3, out.display());
+            eprintln!(
+                "reconstructed in {:.0} ms; wrote {}",
+                elapsed.as_secs_f64() * 1e3,
+                out.display()
+            );
             Ok(())
         }
-        Command::Edit { bundle, image, params, set, out, seed, device } => {
+        Command::Edit {
+            bundle,
+            image,
+            params,
+            set,
+            out,
+            seed,
+            device,
+        } => {
             let device = parse_device(&device.device)?;
             let (_, smirk) = load_bundle(&bundle, &device)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
@@ -251,9 +337,20 @@ fn run(cmd: Command) -> Result<()> {
             let mut edited = summary.params.clone();
             edited.apply_edits(&set)?;
             let t = Instant::now();
-            let e = smirk.edit(&rec, &edited, MaskOptions { seed, ..MaskOptions::default() })?;
+            let e = smirk.edit(
+                &rec,
+                &edited,
+                MaskOptions {
+                    seed,
+                    ..MaskOptions::default()
+                },
+            )?;
             write_chw(&out, &e.synth)?;
-            eprintln!("edited in {:.0} ms; wrote {}", t.elapsed().as_secs_f64() * 1e3, out.display());
+            eprintln!(
+                "edited in {:.0} ms; wrote {}",
+                t.elapsed().as_secs_f64() * 1e3,
+                out.display()
+            );
             Ok(())
         }
         Command::Eval(e) => eval(e),
@@ -261,18 +358,23 @@ fn run(cmd: Command) -> Result<()> {
 }
 
 fn load_bundle(path: &Path, device: &Device) -> Result<(Bundle, Smirk)> {
-    let b = Bundle::from_bytes(&fs::read(path)?).map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
+    let b = Bundle::from_bytes(&fs::read(path)?)
+        .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
     let smirk = Smirk::from_bundle(&b, device)?;
     Ok((b, smirk))
 }
 
 fn write_chw(path: &Path, chw: &[f32]) -> Result<()> {
-    fs::write(path, &RgbImage::from_chw(chw, CROP_SIZE, CROP_SIZE)?.to_png()?)
+    fs::write(
+        path,
+        &RgbImage::from_chw(chw, CROP_SIZE, CROP_SIZE)?.to_png()?,
+    )
 }
 
 /// MediaPipe landmarks from .npy: 478 x 2 or 478 x 3 (a leading 1 is allowed), photo pixels.
 fn read_landmarks(path: &Path) -> Result<Vec<[f32; 2]>> {
-    let a = io::read_npy(&fs::read(path)?).map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
+    let a = io::read_npy(&fs::read(path)?)
+        .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
     let dims: Vec<usize> = a.shape.iter().copied().filter(|&d| d != 1).collect();
     let what = format!("landmarks {}", path.display());
     match dims.as_slice() {
@@ -280,14 +382,19 @@ fn read_landmarks(path: &Path) -> Result<Vec<[f32; 2]>> {
             let v = a.to_f32()?;
             Ok((0..*n).map(|i| [v[i * c], v[i * c + 1]]).collect())
         }
-        _ => Err(SmirkError::shape(what, "478 x 2 or 478 x 3", format!("{:?}", a.shape))),
+        _ => Err(SmirkError::shape(
+            what,
+            "478 x 2 or 478 x 3",
+            format!("{:?}", a.shape),
+        )),
     }
 }
 
 type Arrays = BTreeMap<String, NdArray>;
 
 fn read_npz_file(path: &Path) -> Result<Arrays> {
-    io::read_npz(&fs::read(path)?).map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))
+    io::read_npz(&fs::read(path)?)
+        .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))
 }
 
 fn write_npz_file(path: &Path, arrays: Vec<(&str, NdArray)>) -> Result<()> {
@@ -297,20 +404,32 @@ fn write_npz_file(path: &Path, arrays: Vec<(&str, NdArray)>) -> Result<()> {
 
 fn array<const D: usize>(t: Tensor<D>) -> Result<NdArray> {
     let shape = t.dims().to_vec();
-    let v = t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))?;
+    let v = t
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))?;
     NdArray::new(shape, ArrayData::F32(v))
 }
 
 fn get<'a>(a: &'a Arrays, key: &str, what: &str) -> Result<&'a NdArray> {
-    a.get(key).ok_or_else(|| SmirkError::missing(what.to_string(), vec![key.to_string()]))
+    a.get(key)
+        .ok_or_else(|| SmirkError::missing(what.to_string(), vec![key.to_string()]))
 }
 
 fn tensor<const D: usize>(a: &Arrays, key: &str, what: &str, device: &Device) -> Result<Tensor<D>> {
     let x = get(a, key, what)?;
     if x.shape.len() != D {
-        return Err(SmirkError::shape(format!("{what} {key}"), format!("{D}-D"), format!("{:?}", x.shape)));
+        return Err(SmirkError::shape(
+            format!("{what} {key}"),
+            format!("{D}-D"),
+            format!("{:?}", x.shape),
+        ));
     }
-    Ok(Tensor::from_data(TensorData::new(x.to_f32()?, x.shape.clone()), device))
+    Ok(Tensor::from_data(
+        TensorData::new(x.to_f32()?, x.shape.clone()),
+        device,
+    ))
 }
 
 /// FLAME model and assets from a bundle or from FLAME file + assets directory.
@@ -319,8 +438,12 @@ fn model(args: &ModelArgs) -> Result<(FlameData, SmirkAssets)> {
     if let Ok(b) = Bundle::from_bytes(&bytes) {
         return Ok((b.flame, b.assets));
     }
-    let flame = io::load_flame(&bytes).map_err(|e| SmirkError::format(args.model.display().to_string(), e.to_string()))?;
-    let dir = args.assets.as_ref().ok_or_else(|| SmirkError::Invalid("--assets is needed with a FLAME file".into()))?;
+    let flame = io::load_flame(&bytes)
+        .map_err(|e| SmirkError::format(args.model.display().to_string(), e.to_string()))?;
+    let dir = args
+        .assets
+        .as_ref()
+        .ok_or_else(|| SmirkError::Invalid("--assets is needed with a FLAME file".into()))?;
     let assets = fs::assets_from_dir(dir, flame.num_vertices)?;
     io::check_assets(&assets, &flame)?;
     Ok((flame, assets))
@@ -328,10 +451,13 @@ fn model(args: &ModelArgs) -> Result<(FlameData, SmirkAssets)> {
 
 fn networks(path: &Path, device: &Device) -> Result<Networks> {
     let bytes = fs::read(path)?;
-    if !io::is_zip(&bytes) {
-        if let Ok(b) = Bundle::from_bytes(&bytes) {
-            return b.networks(device)?.ok_or_else(|| SmirkError::Invalid(format!("{}: bundle has no weights", path.display())));
-        }
+    // A torch checkpoint is a zip archive; anything else may be a bundle.
+    if !io::is_zip(&bytes)
+        && let Ok(b) = Bundle::from_bytes(&bytes)
+    {
+        return b.networks(device)?.ok_or_else(|| {
+            SmirkError::Invalid(format!("{}: bundle has no weights", path.display()))
+        });
     }
     checkpoint::load(path, device)
 }
@@ -367,7 +493,8 @@ fn eval(e: Eval) -> Result<()> {
             let (mut img, mut mask, mut tv) = (Vec::new(), Vec::new(), Vec::new());
             for b in 0..n {
                 let vb = &verts[b * v * 3..(b + 1) * v * 3];
-                let screen = camera::project_vertices(vb, [cam[3 * b], cam[3 * b + 1], cam[3 * b + 2]])?;
+                let screen =
+                    camera::project_vertices(vb, [cam[3 * b], cam[3 * b + 1], cam[3 * b + 2]])?;
                 let r = render::render(&screen, vb, flame.faces(), &tris, CROP_SIZE)?;
                 img.extend(r.image);
                 mask.extend(r.mask);
@@ -377,17 +504,39 @@ fn eval(e: Eval) -> Result<()> {
             write_npz_file(
                 &args.out,
                 vec![
-                    ("vertices", NdArray::new(vec![n, v, 3], ArrayData::F32(verts))?),
-                    ("transformed_vertices", NdArray::new(vec![n, v, 3], ArrayData::F32(tv))?),
-                    ("rendered_img", NdArray::new(vec![n, 3, s, s], ArrayData::F32(img))?),
-                    ("rendered_mask", NdArray::new(vec![n, 1, s, s], ArrayData::F32(mask))?),
+                    (
+                        "vertices",
+                        NdArray::new(vec![n, v, 3], ArrayData::F32(verts))?,
+                    ),
+                    (
+                        "transformed_vertices",
+                        NdArray::new(vec![n, v, 3], ArrayData::F32(tv))?,
+                    ),
+                    (
+                        "rendered_img",
+                        NdArray::new(vec![n, 3, s, s], ArrayData::F32(img))?,
+                    ),
+                    (
+                        "rendered_mask",
+                        NdArray::new(vec![n, 1, s, s], ArrayData::F32(mask))?,
+                    ),
                 ],
             )
         }
-        Eval::Encoder { checkpoint, images, out, device } => {
+        Eval::Encoder {
+            checkpoint,
+            images,
+            out,
+            device,
+        } => {
             let device = parse_device(&device.device)?;
             let net = networks(&checkpoint, &device)?;
-            let enc = net.smirk_encoder.ok_or_else(|| SmirkError::missing(checkpoint.display().to_string(), vec!["smirk_encoder.*".into()]))?;
+            let enc = net.smirk_encoder.ok_or_else(|| {
+                SmirkError::missing(
+                    checkpoint.display().to_string(),
+                    vec!["smirk_encoder.*".into()],
+                )
+            })?;
             let a = read_npz_file(&images)?;
             let x: Tensor<4> = tensor(&a, "images", "images npz", &device)?;
             let o = enc.forward(x)?;
@@ -406,10 +555,20 @@ fn eval(e: Eval) -> Result<()> {
                 ],
             )
         }
-        Eval::Translator { checkpoint, input, out, device } => {
+        Eval::Translator {
+            checkpoint,
+            input,
+            out,
+            device,
+        } => {
             let device = parse_device(&device.device)?;
             let net = networks(&checkpoint, &device)?;
-            let g = net.smirk_generator.ok_or_else(|| SmirkError::missing(checkpoint.display().to_string(), vec!["smirk_generator.*".into()]))?;
+            let g = net.smirk_generator.ok_or_else(|| {
+                SmirkError::missing(
+                    checkpoint.display().to_string(),
+                    vec!["smirk_generator.*".into()],
+                )
+            })?;
             let a = read_npz_file(&input)?;
             let x: Tensor<4> = tensor(&a, "input", "translator input npz", &device)?;
             write_npz_file(&out, vec![("output", array(g.forward(x)?)?)])
@@ -418,13 +577,19 @@ fn eval(e: Eval) -> Result<()> {
 }
 
 /// FLAME on the parameters of an .npz (fixture names); returns outputs, cams and the layer.
-fn run_flame(args: &ModelArgs, device: &Device) -> Result<(smirk::flame::FlameOutput, NdArray, Flame, Vec<u32>)> {
+fn run_flame(
+    args: &ModelArgs,
+    device: &Device,
+) -> Result<(smirk::flame::FlameOutput, NdArray, Flame, Vec<u32>)> {
     let (data, assets) = model(args)?;
     let p = read_npz_file(&args.params)?;
     let what = "params npz";
     let shape: Tensor<2> = tensor(&p, "shape_params", what, device)?;
     let expression: Tensor<2> = tensor(&p, "expression_params", what, device)?;
-    let config = FlameConfig { n_shape: shape.dims()[1], n_exp: expression.dims()[1] };
+    let config = FlameConfig {
+        n_shape: shape.dims()[1],
+        n_exp: expression.dims()[1],
+    };
     let flame = Flame::new(&data, &assets, config, device)?;
     let params = FlameParams {
         shape,
@@ -436,7 +601,11 @@ fn run_flame(args: &ModelArgs, device: &Device) -> Result<(smirk::flame::FlameOu
         eyes: None,
     };
     let cam = get(&p, "cam", what)?.clone();
-    let face = assets.vertex_masks.get("face").cloned().ok_or_else(|| SmirkError::missing("assets", vec!["face".into()]))?;
+    let face = assets
+        .vertex_masks
+        .get("face")
+        .cloned()
+        .ok_or_else(|| SmirkError::missing("assets", vec!["face".into()]))?;
     Ok((flame.forward(&params)?, cam, flame, face))
 }
 
@@ -445,12 +614,22 @@ fn project_batch(points: &Tensor<3>, cam: &NdArray) -> Result<Tensor<3>> {
     let [n, l, _] = points.dims();
     let c = cam.to_f32()?;
     if c.len() != 3 * n {
-        return Err(SmirkError::shape("cam", format!("{n} x 3"), format!("{:?}", cam.shape)));
+        return Err(SmirkError::shape(
+            "cam",
+            format!("{n} x 3"),
+            format!("{:?}", cam.shape),
+        ));
     }
     let p = array(points.clone())?.to_f32()?;
     let mut out = Vec::with_capacity(p.len());
     for b in 0..n {
-        out.extend(camera::project_vertices(&p[b * l * 3..(b + 1) * l * 3], [c[3 * b], c[3 * b + 1], c[3 * b + 2]])?);
+        out.extend(camera::project_vertices(
+            &p[b * l * 3..(b + 1) * l * 3],
+            [c[3 * b], c[3 * b + 1], c[3 * b + 2]],
+        )?);
     }
-    Ok(Tensor::from_data(TensorData::new(out, [n, l, 3]), &points.device()))
+    Ok(Tensor::from_data(
+        TensorData::new(out, [n, l, 3]),
+        &points.device(),
+    ))
 }

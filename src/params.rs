@@ -44,13 +44,24 @@ impl FaceParams {
     /// where the bare name means the opening (`jaw.0`).
     pub fn set(&mut self, name: &str, index: Option<usize>, value: f32) -> Result<()> {
         if !value.is_finite() {
-            return Err(SmirkError::Invalid(format!("{name}: value {value} is not finite")));
+            return Err(SmirkError::Invalid(format!(
+                "{name}: value {value} is not finite"
+            )));
         }
-        let index = if name == "jaw" { Some(index.unwrap_or(0)) } else { index };
+        let index = if name == "jaw" {
+            Some(index.unwrap_or(0))
+        } else {
+            index
+        };
         let field = self.field_mut(name)?;
         match index {
             Some(i) if i < field.len() => field[i] = value,
-            Some(i) => return Err(SmirkError::Invalid(format!("{name}.{i}: {name} has {} values", field.len()))),
+            Some(i) => {
+                return Err(SmirkError::Invalid(format!(
+                    "{name}.{i}: {name} has {} values",
+                    field.len()
+                )));
+            }
             None => field.iter_mut().for_each(|v| *v = value),
         }
         Ok(())
@@ -59,16 +70,19 @@ impl FaceParams {
     /// Apply edits written as `jaw=0.3,expression.3=1.5,eyelid.0=1`.
     pub fn apply_edits(&mut self, spec: &str) -> Result<()> {
         for item in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-            let (key, value) = item
-                .split_once('=')
-                .ok_or_else(|| SmirkError::Invalid(format!("edit {item:?}: expected name=value or name.index=value")))?;
-            let value: f32 = value
-                .trim()
-                .parse()
-                .map_err(|_| SmirkError::Invalid(format!("edit {item:?}: {value:?} is not a number")))?;
+            let (key, value) = item.split_once('=').ok_or_else(|| {
+                SmirkError::Invalid(format!(
+                    "edit {item:?}: expected name=value or name.index=value"
+                ))
+            })?;
+            let value: f32 = value.trim().parse().map_err(|_| {
+                SmirkError::Invalid(format!("edit {item:?}: {value:?} is not a number"))
+            })?;
             let (name, index) = match key.trim().split_once('.') {
                 Some((n, i)) => {
-                    let i = i.parse().map_err(|_| SmirkError::Invalid(format!("edit {item:?}: {i:?} is not an index")))?;
+                    let i = i.parse().map_err(|_| {
+                        SmirkError::Invalid(format!("edit {item:?}: {i:?} is not an index"))
+                    })?;
                     (n, Some(i))
                 }
                 None => (key.trim(), None),
@@ -80,12 +94,28 @@ impl FaceParams {
 
     /// Check lengths and finiteness.
     pub fn validate(&self) -> Result<()> {
-        for (name, v, len) in [("pose", &self.pose, 3), ("jaw", &self.jaw, 3), ("eyelid", &self.eyelid, 2), ("cam", &self.cam, 3)] {
+        for (name, v, len) in [
+            ("pose", &self.pose, 3),
+            ("jaw", &self.jaw, 3),
+            ("eyelid", &self.eyelid, 2),
+            ("cam", &self.cam, 3),
+        ] {
             if v.len() != len {
-                return Err(SmirkError::shape(name, format!("{len} values"), v.len().to_string()));
+                return Err(SmirkError::shape(
+                    name,
+                    format!("{len} values"),
+                    v.len().to_string(),
+                ));
             }
         }
-        for (name, v) in [("shape", &self.shape), ("expression", &self.expression), ("pose", &self.pose), ("jaw", &self.jaw), ("eyelid", &self.eyelid), ("cam", &self.cam)] {
+        for (name, v) in [
+            ("shape", &self.shape),
+            ("expression", &self.expression),
+            ("pose", &self.pose),
+            ("jaw", &self.jaw),
+            ("eyelid", &self.eyelid),
+            ("cam", &self.cam),
+        ] {
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(SmirkError::Invalid(format!("{name}.{i} is {}", v[i])));
             }
@@ -96,7 +126,8 @@ impl FaceParams {
     /// A batch of one for the FLAME layer.
     pub fn to_flame(&self, device: &Device) -> Result<FlameParams> {
         self.validate()?;
-        let t = |v: &[f32]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [1, v.len()]), device);
+        let t =
+            |v: &[f32]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [1, v.len()]), device);
         Ok(FlameParams {
             shape: t(&self.shape),
             expression: t(&self.expression),
@@ -139,7 +170,14 @@ mod tests {
 
     #[test]
     fn bad_edits_are_errors() {
-        for bad in ["jaw", "nose=1", "expression.9=1", "jaw=x", "expression.a=1", "jaw=NaN"] {
+        for bad in [
+            "jaw",
+            "nose=1",
+            "expression.9=1",
+            "jaw=x",
+            "expression.a=1",
+            "jaw=NaN",
+        ] {
             assert!(p().apply_edits(bad).is_err(), "{bad}");
         }
     }

@@ -41,7 +41,11 @@ pub struct MaskOptions {
 
 impl Default for MaskOptions {
     fn default() -> Self {
-        MaskOptions { ratio: 5.0 * masking::MASK_RATIO, noise: MaskingNoise::TRAINING, seed: 0 }
+        MaskOptions {
+            ratio: 5.0 * masking::MASK_RATIO,
+            noise: MaskingNoise::TRAINING,
+            seed: 0,
+        }
     }
 }
 
@@ -108,11 +112,17 @@ pub struct Smirk {
 }
 
 fn host(t: Tensor<3>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
 fn host2(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
 impl Smirk {
@@ -126,11 +136,21 @@ impl Smirk {
         let config = match &encoder {
             Some(e) => {
                 let c = e.config();
-                FlameConfig { n_shape: c.n_shape, n_exp: c.n_exp }
+                FlameConfig {
+                    n_shape: c.n_shape,
+                    n_exp: c.n_exp,
+                }
             }
             None => bundle.manifest.flame,
         };
-        Self::new(&bundle.flame, &bundle.assets, config, encoder, translator, device)
+        Self::new(
+            &bundle.flame,
+            &bundle.assets,
+            config,
+            encoder,
+            translator,
+            device,
+        )
     }
 
     pub fn new(
@@ -176,11 +196,15 @@ impl Smirk {
 
     /// Crop, encode: the parameters for one crop.
     fn encode(&self, crop_chw: &[f32]) -> Result<FaceParams> {
-        let encoder = self
-            .encoder
-            .as_ref()
-            .ok_or_else(|| SmirkError::Invalid("this bundle has no encoder weights: convert it with --checkpoint".into()))?;
-        let x = Tensor::<4>::from_data(TensorData::new(crop_chw.to_vec(), [1, 3, CROP_SIZE, CROP_SIZE]), &self.device);
+        let encoder = self.encoder.as_ref().ok_or_else(|| {
+            SmirkError::Invalid(
+                "this bundle has no encoder weights: convert it with --checkpoint".into(),
+            )
+        })?;
+        let x = Tensor::<4>::from_data(
+            TensorData::new(crop_chw.to_vec(), [1, 3, CROP_SIZE, CROP_SIZE]),
+            &self.device,
+        );
         let o = encoder.forward(x)?;
         Ok(FaceParams {
             shape: host2(o.shape_params)?,
@@ -201,24 +225,51 @@ impl Smirk {
         let lmk = camera::project_vertices(&host(out.landmarks_mp)?, cam)?;
         let landmarks_mp_crop = lmk
             .chunks_exact(3)
-            .map(|p| [camera::ndc_to_pixel(p[0], CROP_SIZE), camera::ndc_to_pixel(p[1], CROP_SIZE)])
+            .map(|p| {
+                [
+                    camera::ndc_to_pixel(p[0], CROP_SIZE),
+                    camera::ndc_to_pixel(p[1], CROP_SIZE),
+                ]
+            })
             .collect();
-        let render =
-            render::render(&screen_vertices, &vertices, self.flame.faces(), &self.render_triangles, CROP_SIZE)?;
-        Ok(Posed { vertices, screen_vertices, landmarks_mp_crop, render })
+        let render = render::render(
+            &screen_vertices,
+            &vertices,
+            self.flame.faces(),
+            &self.render_triangles,
+            CROP_SIZE,
+        )?;
+        Ok(Posed {
+            vertices,
+            screen_vertices,
+            landmarks_mp_crop,
+            render,
+        })
     }
 
     /// Reconstruct the face in `image`.
-    pub fn reconstruct(&self, image: &RgbImage, hint: &FaceHint, mask: MaskOptions) -> Result<Reconstruction> {
+    pub fn reconstruct(
+        &self,
+        image: &RgbImage,
+        hint: &FaceHint,
+        mask: MaskOptions,
+    ) -> Result<Reconstruction> {
         let pixels = image.to_u8();
-        let crop_of = |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, CROP_SIZE);
+        let crop_of =
+            |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, CROP_SIZE);
         let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
             (Some(l), _) => {
                 check_landmarks(l, image)?;
-                (CropTransform::from_landmarks(l, INFERENCE_SCALE, CROP_SIZE)?, Some(l.clone()))
+                (
+                    CropTransform::from_landmarks(l, INFERENCE_SCALE, CROP_SIZE)?,
+                    Some(l.clone()),
+                )
             }
             (None, Some(b)) => (box_crop(b, image)?, None),
-            (None, None) => (box_crop([0.0, 0.0, image.width as f32, image.height as f32], image)?, None),
+            (None, None) => (
+                box_crop([0.0, 0.0, image.width as f32, image.height as f32], image)?,
+                None,
+            ),
         };
         let mut tform = tform;
         let mut crop_image = crop_of(&tform)?;
@@ -236,7 +287,9 @@ impl Smirk {
                     params = self.encode(&crop_image)?;
                     posed = self.pose(&params)?;
                 }
-                Err(e) => warnings.push(format!("self-crop skipped ({e}); the first crop was kept")),
+                Err(e) => {
+                    warnings.push(format!("self-crop skipped ({e}); the first crop was kept"))
+                }
             }
         }
         let hull_points = match &hull_image_points {
@@ -246,39 +299,80 @@ impl Smirk {
         let landmarks_mp_image = tform.points_to_image(&posed.landmarks_mp_crop);
         let (masked, synth) = if self.translator.is_some() {
             let samples = self.sample(&posed, mask)?;
-            let pts = masking::locate_points(&posed.screen_vertices, self.flame.faces(), &samples, CROP_SIZE)?;
+            let pts = masking::locate_points(
+                &posed.screen_vertices,
+                self.flame.faces(),
+                &samples,
+                CROP_SIZE,
+            )?;
             let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
             let synth = self.translate(&posed.render, &masked)?;
             (Some(masked), Some(synth))
         } else {
             (None, None)
         };
-        Ok(Reconstruction { params, crop: tform, crop_image, posed, landmarks_mp_image, hull_points, masked, synth, warnings })
+        Ok(Reconstruction {
+            params,
+            crop: tform,
+            crop_image,
+            posed,
+            landmarks_mp_image,
+            hull_points,
+            masked,
+            synth,
+            warnings,
+        })
     }
 
     /// Re-synthesise the photo of `recon` with new parameters (SPEC §5 pixel transfer).
-    pub fn edit(&self, recon: &Reconstruction, params: &FaceParams, mask: MaskOptions) -> Result<Edit> {
+    pub fn edit(
+        &self,
+        recon: &Reconstruction,
+        params: &FaceParams,
+        mask: MaskOptions,
+    ) -> Result<Edit> {
         if self.translator.is_none() {
-            return Err(SmirkError::Invalid("this bundle has no translator weights: edits need the neural renderer".into()));
+            return Err(SmirkError::Invalid(
+                "this bundle has no translator weights: edits need the neural renderer".into(),
+            ));
         }
         let posed = self.pose(params)?;
         let samples = self.sample(&recon.posed, mask)?;
         let faces = self.flame.faces();
-        let from = masking::locate_points(&recon.posed.screen_vertices, faces, &samples, CROP_SIZE)?;
+        let from =
+            masking::locate_points(&recon.posed.screen_vertices, faces, &samples, CROP_SIZE)?;
         let to = masking::locate_points(&posed.screen_vertices, faces, &samples, CROP_SIZE)?;
-        let masked = self.masked(&recon.crop_image, &recon.hull_points, &posed.render, &from, &to, mask)?;
+        let masked = self.masked(
+            &recon.crop_image,
+            &recon.hull_points,
+            &posed.render,
+            &from,
+            &to,
+            mask,
+        )?;
         let synth = self.translate(&posed.render, &masked)?;
-        Ok(Edit { posed, masked, synth })
+        Ok(Edit {
+            posed,
+            masked,
+            synth,
+        })
     }
 
     fn sample(&self, posed: &Posed, mask: MaskOptions) -> Result<MeshSamples> {
-        let weights = masking::sampling_weights(&posed.screen_vertices, self.flame.faces(), &self.region_weights)?;
+        let weights = masking::sampling_weights(
+            &posed.screen_vertices,
+            self.flame.faces(),
+            &self.region_weights,
+        )?;
         let count = masking::num_sample_points(mask.ratio, CROP_SIZE);
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed);
         match masking::sample_mesh_points(&weights, count, &mut rng) {
             Ok(s) => Ok(s),
             // A face turned fully away has no visible triangle: no extra points.
-            Err(_) if weights.iter().all(|w| *w == 0.0) => Ok(MeshSamples { faces: vec![], bary: vec![] }),
+            Err(_) if weights.iter().all(|w| *w == 0.0) => Ok(MeshSamples {
+                faces: vec![],
+                bary: vec![],
+            }),
             Err(e) => Err(e),
         }
     }
@@ -293,7 +387,8 @@ impl Smirk {
         mask: MaskOptions,
     ) -> Result<Vec<f32>> {
         let hull = masking::hull_mask(hull_points, CROP_SIZE)?;
-        let hole = masking::face_hole_mask(&hull, &render.mask, CROP_SIZE, masking::DILATION_RADIUS)?;
+        let hole =
+            masking::face_hole_mask(&hull, &render.mask, CROP_SIZE, masking::DILATION_RADIUS)?;
         let extra = masking::transfer_pixels(crop_image, CROP_SIZE, from, to)?;
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed.wrapping_add(1));
         masking::masked_image(crop_image, &hole, &extra, CROP_SIZE, mask.noise, &mut rng)
@@ -302,24 +397,54 @@ impl Smirk {
     fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {
         let t = self.translator.as_ref().expect("checked by callers");
         let input: Vec<f32> = render.image.iter().chain(masked).copied().collect();
-        let x = Tensor::<4>::from_data(TensorData::new(input, [1, 6, CROP_SIZE, CROP_SIZE]), &self.device);
+        let x = Tensor::<4>::from_data(
+            TensorData::new(input, [1, 6, CROP_SIZE, CROP_SIZE]),
+            &self.device,
+        );
         let y = t.forward(x)?;
-        y.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| SmirkError::Backend(format!("{e:?}")))
+        y.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| SmirkError::Backend(format!("{e:?}")))
     }
 
     /// The render pasted onto the photo where it covers the face.
-    pub fn overlay(&self, image: &RgbImage, crop: &CropTransform, render: &Render) -> Result<RgbImage> {
-        let data = crop::paste_to_image(&image.data, image.width, image.height, &render.image, &render.mask, CROP_SIZE, crop)?;
-        Ok(RgbImage { width: image.width, height: image.height, data })
+    pub fn overlay(
+        &self,
+        image: &RgbImage,
+        crop: &CropTransform,
+        render: &Render,
+    ) -> Result<RgbImage> {
+        let data = crop::paste_to_image(
+            &image.data,
+            image.width,
+            image.height,
+            &render.image,
+            &render.mask,
+            CROP_SIZE,
+            crop,
+        )?;
+        Ok(RgbImage {
+            width: image.width,
+            height: image.height,
+            data,
+        })
     }
 }
 
 /// MediaPipe landmarks: 478 finite points, at least partly inside the photo.
 fn check_landmarks(l: &[[f32; 2]], image: &RgbImage) -> Result<()> {
     if l.len() != MEDIAPIPE_POINTS {
-        return Err(SmirkError::shape("landmarks", format!("{MEDIAPIPE_POINTS} x 2 (MediaPipe face mesh)"), format!("{} points", l.len())));
+        return Err(SmirkError::shape(
+            "landmarks",
+            format!("{MEDIAPIPE_POINTS} x 2 (MediaPipe face mesh)"),
+            format!("{} points", l.len()),
+        ));
     }
-    if let Some(i) = l.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
+    if let Some(i) = l
+        .iter()
+        .position(|p| !(p[0].is_finite() && p[1].is_finite()))
+    {
         return Err(SmirkError::Invalid(format!("landmark {i} is {:?}", l[i])));
     }
     check_found(l, image)
@@ -327,10 +452,17 @@ fn check_landmarks(l: &[[f32; 2]], image: &RgbImage) -> Result<()> {
 
 /// A face box that is a few pixels large and overlaps the photo; otherwise there is no face.
 fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
-    let (mut x0, mut y0, mut x1, mut y1) = (f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY);
+    let (mut x0, mut y0, mut x1, mut y1) = (
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    );
     for p in points {
         if !(p[0].is_finite() && p[1].is_finite()) {
-            return Err(SmirkError::Invalid("no face found: the model's landmarks are not finite".into()));
+            return Err(SmirkError::Invalid(
+                "no face found: the model's landmarks are not finite".into(),
+            ));
         }
         x0 = x0.min(p[0]);
         y0 = y0.min(p[1]);
@@ -349,7 +481,9 @@ fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
 /// The crop of a box (x, y, w, h): its corners as the crop box, at scale 1 (the box is the crop).
 fn box_crop(b: [f32; 4], image: &RgbImage) -> Result<CropTransform> {
     if b.iter().any(|v| !v.is_finite()) || b[2] < 4.0 || b[3] < 4.0 {
-        return Err(SmirkError::Invalid(format!("box {b:?}: need finite x, y and width, height ≥ 4")));
+        return Err(SmirkError::Invalid(format!(
+            "box {b:?}: need finite x, y and width, height ≥ 4"
+        )));
     }
     let corners = [[b[0], b[1]], [b[0] + b[2], b[1] + b[3]]];
     check_found(&corners, image)?;
@@ -401,10 +535,16 @@ impl Smirk {
             return Err(SmirkError::Invalid("crop_transform is not finite".into()));
         }
         if s.hull_points.len() < 3 {
-            return Err(SmirkError::Invalid(format!("hull_points: {} points, need at least 3", s.hull_points.len())));
+            return Err(SmirkError::Invalid(format!(
+                "hull_points: {} points, need at least 3",
+                s.hull_points.len()
+            )));
         }
-        let crop = CropTransform { matrix: s.crop_transform };
-        let crop_image = crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
+        let crop = CropTransform {
+            matrix: s.crop_transform,
+        };
+        let crop_image =
+            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
         let posed = self.pose(&s.params)?;
         Ok(Reconstruction {
             params: s.params.clone(),

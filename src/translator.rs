@@ -27,19 +27,29 @@ pub struct TranslatorConfig {
 impl TranslatorConfig {
     /// The released SMIRK generator.
     pub fn released() -> Self {
-        TranslatorConfig { in_channels: 6, out_channels: 3, init_features: 32, res_blocks: 5 }
+        TranslatorConfig {
+            in_channels: 6,
+            out_channels: 3,
+            init_features: 32,
+            res_blocks: 5,
+        }
     }
 
     /// Read the sizes off checkpoint shapes: `shape_of(key)` gives a key's shape (keys without
     /// the `smirk_generator.` prefix, PyTorch names).
     pub fn infer(shape_of: impl Fn(&str) -> Option<Vec<usize>>) -> Result<Self> {
         let need = |k: &str| {
-            shape_of(k).ok_or_else(|| SmirkError::missing("translator weights", vec![k.to_string()]))
+            shape_of(k)
+                .ok_or_else(|| SmirkError::missing("translator weights", vec![k.to_string()]))
         };
         let first = need("encoder1.enc1conv1.weight")?;
         let last = need("conv.weight")?;
         if first.len() != 4 || last.len() != 4 {
-            return Err(SmirkError::shape("translator conv weights", "4-D", format!("{first:?}, {last:?}")));
+            return Err(SmirkError::shape(
+                "translator conv weights",
+                "4-D",
+                format!("{first:?}, {last:?}"),
+            ));
         }
         let mut res_blocks = 0;
         while shape_of(&format!("resnet_blocks.{res_blocks}.conv_block.1.weight")).is_some() {
@@ -57,7 +67,10 @@ impl TranslatorConfig {
     pub fn num_params(&self) -> usize {
         let f = self.init_features;
         let block = |a: usize, b: usize| 9 * a * b + 2 * b + 9 * b * b + 2 * b;
-        let enc = block(self.in_channels, f) + block(f, 2 * f) + block(2 * f, 4 * f) + block(4 * f, 8 * f);
+        let enc = block(self.in_channels, f)
+            + block(f, 2 * f)
+            + block(2 * f, 4 * f)
+            + block(4 * f, 8 * f);
         let bott = block(8 * f, 16 * f);
         let res = self.res_blocks * 2 * (9 * 256 * f * f + 32 * f);
         let mut dec = 0;
@@ -69,7 +82,10 @@ impl TranslatorConfig {
 }
 
 fn conv3(c_in: usize, c_out: usize, padding: PaddingConfig2d, device: &Device) -> Conv2d {
-    Conv2dConfig::new([c_in, c_out], [3, 3]).with_padding(padding).with_bias(false).init(device)
+    Conv2dConfig::new([c_in, c_out], [3, 3])
+        .with_padding(padding)
+        .with_bias(false)
+        .init(device)
 }
 
 fn bn(c: usize, device: &Device) -> BatchNorm {
@@ -151,7 +167,9 @@ pub struct SmirkGenerator {
 }
 
 fn up(c: usize, device: &Device) -> ConvTranspose2d {
-    ConvTranspose2dConfig::new([c, c / 2], [2, 2]).with_stride([2, 2]).init(device)
+    ConvTranspose2dConfig::new([c, c / 2], [2, 2])
+        .with_stride([2, 2])
+        .init(device)
 }
 
 impl SmirkGenerator {
@@ -163,7 +181,9 @@ impl SmirkGenerator {
             encoder3: UNetBlock::new(2 * f, 4 * f, device),
             encoder4: UNetBlock::new(4 * f, 8 * f, device),
             bottleneck: UNetBlock::new(8 * f, 16 * f, device),
-            resnet_blocks: (0..config.res_blocks).map(|_| ResBlock::new(16 * f, device)).collect(),
+            resnet_blocks: (0..config.res_blocks)
+                .map(|_| ResBlock::new(16 * f, device))
+                .collect(),
             upconv4: up(16 * f, device),
             decoder4: UNetBlock::new(16 * f, 8 * f, device),
             upconv3: up(8 * f, device),
@@ -193,10 +213,13 @@ impl SmirkGenerator {
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         let d = x.dims();
         let c = self.config();
-        if d[1] != c.in_channels || d[2] % 16 != 0 || d[3] % 16 != 0 || d[2] == 0 || d[3] == 0 {
+        if d[1] != c.in_channels || !d[2].is_multiple_of(16) || !d[3].is_multiple_of(16) || d[2] == 0 || d[3] == 0 {
             return Err(SmirkError::shape(
                 "translator input",
-                format!("[N, {}, H, W] with H, W positive multiples of 16", c.in_channels),
+                format!(
+                    "[N, {}, H, W] with H, W positive multiples of 16",
+                    c.in_channels
+                ),
                 format!("{d:?}"),
             ));
         }
@@ -233,7 +256,12 @@ mod tests {
     #[test]
     fn num_params_counts_the_module() {
         let device = Device::default();
-        let cfg = TranslatorConfig { in_channels: 6, out_channels: 3, init_features: 4, res_blocks: 2 };
+        let cfg = TranslatorConfig {
+            in_channels: 6,
+            out_channels: 3,
+            init_features: 4,
+            res_blocks: 2,
+        };
         let g = SmirkGenerator::new(cfg, &device);
         // burn counts BatchNorm running statistics too: 2 per channel per norm.
         let norms: usize = 2 * (4 + 8 + 16 + 32 + 64 + 64 * 2 * 2 / 2 + 32 + 16 + 8 + 4) * 2;

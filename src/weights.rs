@@ -4,9 +4,11 @@
 //! `num_batches_tracked`) is an error that names it.
 
 use burn::module::Module;
-use burn::tensor::Device;
-use burn::store::{ApplyResult, FloatCastAdapter, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore};
+use burn::store::{
+    ApplyResult, FloatCastAdapter, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore,
+};
 use burn::tensor::DType;
+use burn::tensor::Device;
 
 use crate::encoder::{EncoderConfig, SmirkEncoder};
 use crate::error::{Result, SmirkError};
@@ -15,12 +17,30 @@ use crate::translator::{SmirkGenerator, TranslatorConfig};
 /// Renames the generator's per-block layer names (`encoder1.enc1conv1`) to `UNetBlock`/`ResBlock`
 /// fields, after the `smirk_generator.` prefix is stripped.
 pub const GENERATOR_REMAP: &[(&str, &str)] = &[
-    (r"^(encoder\d|decoder\d)\.(?:enc|dec)\d(conv|norm)(\d)\.", "${1}.${2}${3}."),
-    (r"^bottleneck\.bottleneck(conv|norm)(\d)\.", "bottleneck.${1}${2}."),
-    (r"^resnet_blocks\.(\d+)\.conv_block\.1\.", "resnet_blocks.${1}.conv1."),
-    (r"^resnet_blocks\.(\d+)\.conv_block\.2\.", "resnet_blocks.${1}.norm1."),
-    (r"^resnet_blocks\.(\d+)\.conv_block\.5\.", "resnet_blocks.${1}.conv2."),
-    (r"^resnet_blocks\.(\d+)\.conv_block\.6\.", "resnet_blocks.${1}.norm2."),
+    (
+        r"^(encoder\d|decoder\d)\.(?:enc|dec)\d(conv|norm)(\d)\.",
+        "${1}.${2}${3}.",
+    ),
+    (
+        r"^bottleneck\.bottleneck(conv|norm)(\d)\.",
+        "bottleneck.${1}${2}.",
+    ),
+    (
+        r"^resnet_blocks\.(\d+)\.conv_block\.1\.",
+        "resnet_blocks.${1}.conv1.",
+    ),
+    (
+        r"^resnet_blocks\.(\d+)\.conv_block\.2\.",
+        "resnet_blocks.${1}.norm1.",
+    ),
+    (
+        r"^resnet_blocks\.(\d+)\.conv_block\.5\.",
+        "resnet_blocks.${1}.conv2.",
+    ),
+    (
+        r"^resnet_blocks\.(\d+)\.conv_block\.6\.",
+        "resnet_blocks.${1}.norm2.",
+    ),
 ];
 
 pub const ENCODER_PREFIX: &str = "smirk_encoder.";
@@ -61,12 +81,19 @@ impl Networks {
         if f16 {
             store = store.with_to_adapter(HalfPrecisionAdapter::new());
         }
-        self.save_into(&mut store).map_err(|e| SmirkError::format("network weights", e.to_string()))?;
-        store.get_bytes().map_err(|e| SmirkError::format("network weights", e.to_string()))
+        self.save_into(&mut store)
+            .map_err(|e| SmirkError::format("network weights", e.to_string()))?;
+        store
+            .get_bytes()
+            .map_err(|e| SmirkError::format("network weights", e.to_string()))
     }
 
     /// Load from safetensors bytes written by [`Networks::to_safetensors`].
-    pub fn from_safetensors(bytes: Vec<u8>, config: NetworkConfig, device: &Device) -> Result<Self> {
+    pub fn from_safetensors(
+        bytes: Vec<u8>,
+        config: NetworkConfig,
+        device: &Device,
+    ) -> Result<Self> {
         let mut net = Networks::new(config, device);
         let mut store = SafetensorsStore::from_bytes(Some(bytes))
             // Target-driven: f16 or f32 storage both load as f32 (HalfPrecisionAdapter would
@@ -97,7 +124,10 @@ fn strict(what: &str, result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool
         .cloned()
         .collect();
     if !unused.is_empty() {
-        return Err(SmirkError::Unexpected { what: what.to_string(), keys: unused });
+        return Err(SmirkError::Unexpected {
+            what: what.to_string(),
+            keys: unused,
+        });
     }
     Ok(())
 }
@@ -114,8 +144,13 @@ pub mod checkpoint {
     /// Keys and shapes of a checkpoint, for inferring network sizes.
     pub fn shapes(path: &Path) -> Result<BTreeMap<String, Vec<usize>>> {
         let what = path.display().to_string();
-        let reader = PytorchReader::new(path).map_err(|e| SmirkError::format(&what, e.to_string()))?;
-        Ok(reader.tensors().iter().map(|(k, t)| (k.clone(), t.shape().to_vec())).collect())
+        let reader =
+            PytorchReader::new(path).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+        Ok(reader
+            .tensors()
+            .iter()
+            .map(|(k, t)| (k.clone(), t.shape().to_vec()))
+            .collect())
     }
 
     /// Sizes of the networks a checkpoint holds, and an error for keys outside both.
@@ -126,7 +161,10 @@ pub mod checkpoint {
             .cloned()
             .collect();
         if !stray.is_empty() {
-            return Err(SmirkError::Unexpected { what: "checkpoint".into(), keys: stray });
+            return Err(SmirkError::Unexpected {
+                what: "checkpoint".into(),
+                keys: stray,
+            });
         }
         let has = |p: &str| shapes.keys().any(|k| k.starts_with(p));
         let encoder = if has(ENCODER_PREFIX) {
@@ -139,21 +177,34 @@ pub mod checkpoint {
             };
             let n_exp = out("expression_encoder.expression_layers.0.weight")?;
             if n_exp <= 5 {
-                return Err(SmirkError::Invalid(format!("checkpoint: expression head has {n_exp} outputs, need > 5")));
+                return Err(SmirkError::Invalid(format!(
+                    "checkpoint: expression head has {n_exp} outputs, need > 5"
+                )));
             }
-            Some(EncoderConfig { n_shape: out("shape_encoder.shape_layers.0.weight")?, n_exp: n_exp - 5 })
+            Some(EncoderConfig {
+                n_shape: out("shape_encoder.shape_layers.0.weight")?,
+                n_exp: n_exp - 5,
+            })
         } else {
             None
         };
         let translator = if has(GENERATOR_PREFIX) {
-            Some(TranslatorConfig::infer(|k| shapes.get(&format!("{GENERATOR_PREFIX}{k}")).cloned())?)
+            Some(TranslatorConfig::infer(|k| {
+                shapes.get(&format!("{GENERATOR_PREFIX}{k}")).cloned()
+            })?)
         } else {
             None
         };
         if encoder.is_none() && translator.is_none() {
-            return Err(SmirkError::missing("checkpoint", vec!["smirk_encoder.*".into(), "smirk_generator.*".into()]));
+            return Err(SmirkError::missing(
+                "checkpoint",
+                vec!["smirk_encoder.*".into(), "smirk_generator.*".into()],
+            ));
         }
-        Ok(NetworkConfig { encoder, translator })
+        Ok(NetworkConfig {
+            encoder,
+            translator,
+        })
     }
 
     /// Load `SMIRK_em1.pt` (or any checkpoint in its layout) strictly.
@@ -166,7 +217,9 @@ pub mod checkpoint {
                 .with_key_remapping(r"^smirk_encoder\.", "")
                 .map_indices_contiguous(false)
                 .allow_partial(true);
-            let r = enc.load_from(&mut store).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+            let r = enc
+                .load_from(&mut store)
+                .map_err(|e| SmirkError::format(&what, e.to_string()))?;
             strict(&what, &r, |k| k.starts_with(GENERATOR_PREFIX))?;
         }
         if let Some(generator) = net.smirk_generator.as_mut() {
@@ -177,7 +230,9 @@ pub mod checkpoint {
             for (from, to) in GENERATOR_REMAP {
                 store = store.with_key_remapping(from, *to);
             }
-            let r = generator.load_from(&mut store).map_err(|e| SmirkError::format(&what, e.to_string()))?;
+            let r = generator
+                .load_from(&mut store)
+                .map_err(|e| SmirkError::format(&what, e.to_string()))?;
             strict(&what, &r, |k| k.starts_with(ENCODER_PREFIX))?;
         }
         Ok(net)

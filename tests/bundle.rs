@@ -11,8 +11,16 @@ use smirk::flame::FlameConfig;
 use smirk::weights::checkpoint;
 
 fn provenance() -> (Provenance, Provenance, Option<Provenance>) {
-    let p = |n: &str| Provenance { name: n.into(), licence: format!("{n} licence"), source: "test".into() };
-    (p("synthetic FLAME"), p("SMIRK assets"), Some(p("random SMIRK")))
+    let p = |n: &str| Provenance {
+        name: n.into(),
+        licence: format!("{n} licence"),
+        source: "test".into(),
+    };
+    (
+        p("synthetic FLAME"),
+        p("SMIRK assets"),
+        Some(p("random SMIRK")),
+    )
 }
 
 fn bundle_bytes(storage: Storage) -> &'static [u8] {
@@ -20,8 +28,17 @@ fn bundle_bytes(storage: Storage) -> &'static [u8] {
     static F16: OnceLock<Vec<u8>> = OnceLock::new();
     let cell = if storage == Storage::F32 { &F32 } else { &F16 };
     cell.get_or_init(|| {
-        let net = checkpoint::load(&shared("reference/smirk_random.pt"), &Device::default()).unwrap();
-        let b = Bundle::new(flame_data().clone(), assets().clone(), Some(&net), storage, provenance(), FlameConfig::default()).unwrap();
+        let net =
+            checkpoint::load(&shared("reference/smirk_random.pt"), &Device::default()).unwrap();
+        let b = Bundle::new(
+            flame_data().clone(),
+            assets().clone(),
+            Some(&net),
+            storage,
+            provenance(),
+            FlameConfig::default(),
+        )
+        .unwrap();
         b.to_bytes().unwrap()
     })
 }
@@ -32,10 +49,15 @@ fn f32_round_trip_is_exact() {
     assert_eq!(&b.flame, flame_data());
     assert_eq!(&b.assets, assets());
     let m = &b.manifest;
-    assert_eq!((m.version, m.storage, m.num_vertices, m.num_faces), (1, Storage::F32, 5023, 9976));
+    assert_eq!(
+        (m.version, m.storage, m.num_vertices, m.num_faces),
+        (1, Storage::F32, 5023, 9976)
+    );
     assert_eq!(m.model.name, "synthetic FLAME");
     assert_eq!(m.weights.as_ref().unwrap().licence, "random SMIRK licence");
-    assert!(m.parameter_counts["encoder"] > 3_599_000 && m.parameter_counts.contains_key("translator"));
+    assert!(
+        m.parameter_counts["encoder"] > 3_599_000 && m.parameter_counts.contains_key("translator")
+    );
     let net = b.networks(&Device::default()).unwrap().unwrap();
     assert_eq!(net.config().translator.unwrap().init_features, 8);
 }
@@ -43,7 +65,12 @@ fn f32_round_trip_is_exact() {
 #[test]
 fn f16_bundle_is_smaller_and_close() {
     let (full, half) = (bundle_bytes(Storage::F32), bundle_bytes(Storage::F16));
-    assert!(half.len() * 10 < full.len() * 6, "{} vs {}", half.len(), full.len());
+    assert!(
+        half.len() * 10 < full.len() * 6,
+        "{} vs {}",
+        half.len(),
+        full.len()
+    );
     let b = Bundle::from_bytes(half).unwrap();
     assert_eq!(b.manifest.storage, Storage::F16);
     // Template, regressor and skinning weights stay f32; bases are f16.
@@ -74,12 +101,18 @@ fn truncated_and_corrupt_bundles_are_errors() {
 
 #[test]
 fn foreign_safetensors_and_newer_versions_are_refused() {
-    let plain = safetensors::serialize(Vec::<(String, safetensors::tensor::TensorView)>::new(), None).unwrap();
+    let plain = safetensors::serialize(
+        Vec::<(String, safetensors::tensor::TensorView)>::new(),
+        None,
+    )
+    .unwrap();
     let e = Bundle::from_bytes(&plain).unwrap_err().to_string();
     assert!(e.contains("not a smirk bundle"), "{e}");
     let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
     b.manifest.version = 99;
-    let e = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap_err().to_string();
+    let e = Bundle::from_bytes(&b.to_bytes().unwrap())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("version 99"), "{e}");
 }
 
@@ -88,6 +121,8 @@ fn a_missing_array_is_named() {
     let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
     b.assets.vertex_masks.clear();
     let back = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap();
-    let e = smirk::pipeline::Smirk::from_bundle(&back, &Device::default()).unwrap_err().to_string();
+    let e = smirk::pipeline::Smirk::from_bundle(&back, &Device::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("face"), "{e}");
 }

@@ -11,7 +11,10 @@ use common::*;
 use smirk::io::{fs, read_npz};
 
 fn smirk(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_smirk")).args(args).output().expect("run smirk")
+    Command::new(env!("CARGO_BIN_EXE_smirk"))
+        .args(args)
+        .output()
+        .expect("run smirk")
 }
 
 fn ok(args: &[&str]) -> String {
@@ -26,7 +29,10 @@ fn fails(args: &[&str]) -> String {
     let o = smirk(args);
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(!o.status.success(), "smirk {args:?} succeeded");
-    assert!(err.starts_with("error: ") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.starts_with("error: ") && !err.contains("panicked"),
+        "{err}"
+    );
     err
 }
 
@@ -46,11 +52,15 @@ fn bundle() -> &'static PathBuf {
         let out = tmp("fixtures.bundle");
         ok(&[
             "convert",
-            "--flame", s(&shared("reference/flame_synthetic_py2.pkl")),
-            "--assets", s(&shared("assets/smirk")),
-            "--checkpoint", s(&shared("reference/smirk_random.pt")),
+            "--flame",
+            s(&shared("reference/flame_synthetic_py2.pkl")),
+            "--assets",
+            s(&shared("assets/smirk")),
+            "--checkpoint",
+            s(&shared("reference/smirk_random.pt")),
             "--f16",
-            "--out", s(&out),
+            "--out",
+            s(&out),
         ]);
         out
     })
@@ -60,11 +70,30 @@ fn bundle() -> &'static PathBuf {
 fn reconstruct_and_edit_a_photo() {
     let out = tmp("rec");
     let image = shared("assets/smirk/samples/test_image2.png");
-    ok(&["reconstruct", "--bundle", s(bundle()), "--image", s(&image), "--box", "20,20,220,220", "--out", s(&out)]);
-    for f in ["params.json", "mesh.obj", "render.png", "overlay.png", "synth.png", "crop.png", "masked.png"] {
+    ok(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--box",
+        "20,20,220,220",
+        "--out",
+        s(&out),
+    ]);
+    for f in [
+        "params.json",
+        "mesh.obj",
+        "render.png",
+        "overlay.png",
+        "synth.png",
+        "crop.png",
+        "masked.png",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
-    let p: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("params.json")).unwrap()).unwrap();
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("params.json")).unwrap()).unwrap();
     assert_eq!(p["landmarks_mp_image"].as_array().unwrap().len(), 105);
     assert_eq!(p["expression"].as_array().unwrap().len(), 50);
     assert_eq!(p["crop_transform"].as_array().unwrap().len(), 3);
@@ -74,14 +103,53 @@ fn reconstruct_and_edit_a_photo() {
 
     let edited = tmp("edit.png");
     let params = out.join("params.json");
-    ok(&["edit", "--bundle", s(bundle()), "--image", s(&image), "--params", s(&params), "--set", "jaw=0.3,expression.3=1.5", "--out", s(&edited)]);
+    ok(&[
+        "edit",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--params",
+        s(&params),
+        "--set",
+        "jaw=0.3,expression.3=1.5",
+        "--out",
+        s(&edited),
+    ]);
     assert!(smirk::image_io::RgbImage::decode(&std::fs::read(&edited).unwrap()).is_ok());
-    let e = fails(&["edit", "--bundle", s(bundle()), "--image", s(&image), "--params", s(&params), "--set", "nose=2", "--out", s(&edited)]);
+    let e = fails(&[
+        "edit",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--params",
+        s(&params),
+        "--set",
+        "nose=2",
+        "--out",
+        s(&edited),
+    ]);
     assert!(e.contains("nose"), "{e}");
     // The parameters belong to a photo of another size.
     let other = shared("assets/smirk/samples/test_image1.png");
-    let o = smirk(&["edit", "--bundle", s(bundle()), "--image", s(&other), "--params", s(&params), "--set", "jaw=0.1", "--out", s(&edited)]);
-    let same_size = smirk::image_io::RgbImage::decode(&std::fs::read(&other).unwrap()).unwrap().width == 256;
+    let o = smirk(&[
+        "edit",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&other),
+        "--params",
+        s(&params),
+        "--set",
+        "jaw=0.1",
+        "--out",
+        s(&edited),
+    ]);
+    let same_size = smirk::image_io::RgbImage::decode(&std::fs::read(&other).unwrap())
+        .unwrap()
+        .width
+        == 256;
     assert!(same_size || !o.status.success());
 }
 
@@ -90,15 +158,41 @@ fn eval_flame_and_render_match_the_fixtures() {
     let model = s(&shared("reference/flame_synthetic_py2.pkl")).to_string();
     let assets = s(&shared("assets/smirk")).to_string();
     let out = tmp("flame_out.npz");
-    ok(&["eval", "flame", "--model", &model, "--assets", &assets, "--params", s(&shared("reference/flame_ref.npz")), "--out", s(&out)]);
+    ok(&[
+        "eval",
+        "flame",
+        "--model",
+        &model,
+        "--assets",
+        &assets,
+        "--params",
+        s(&shared("reference/flame_ref.npz")),
+        "--out",
+        s(&out),
+    ]);
     let ours = read_npz(&fs::read(&out).unwrap()).unwrap();
     let r = npz("flame_ref.npz");
-    for (k, tol) in [("vertices", 2e-6), ("landmarks_fan", 2e-6), ("landmarks_mp", 2e-6), ("transformed_vertices", 1e-5), ("landmarks_mp_2d", 1e-5)] {
+    for (k, tol) in [
+        ("vertices", 2e-6),
+        ("landmarks_fan", 2e-6),
+        ("landmarks_mp", 2e-6),
+        ("transformed_vertices", 1e-5),
+        ("landmarks_mp_2d", 1e-5),
+    ] {
         assert_close(k, &f32s(&ours, k), &f32s(&r, k), tol);
     }
     // Render through a bundle, too.
     let out = tmp("render_out.npz");
-    ok(&["eval", "render", "--model", s(bundle()), "--params", s(&shared("reference/render_ref.npz")), "--out", s(&out)]);
+    ok(&[
+        "eval",
+        "render",
+        "--model",
+        s(bundle()),
+        "--params",
+        s(&shared("reference/render_ref.npz")),
+        "--out",
+        s(&out),
+    ]);
     let ours = read_npz(&fs::read(&out).unwrap()).unwrap();
     let r = npz("render_ref.npz");
     let (a, b) = (f32s(&ours, "rendered_mask"), f32s(&r, "rendered_mask"));
@@ -110,16 +204,46 @@ fn eval_flame_and_render_match_the_fixtures() {
 fn eval_networks_match_the_fixtures() {
     let ckpt = s(&shared("reference/smirk_random.pt")).to_string();
     let out = tmp("enc_out.npz");
-    ok(&["eval", "encoder", "--checkpoint", &ckpt, "--images", s(&shared("reference/encoder_ref.npz")), "--out", s(&out)]);
+    ok(&[
+        "eval",
+        "encoder",
+        "--checkpoint",
+        &ckpt,
+        "--images",
+        s(&shared("reference/encoder_ref.npz")),
+        "--out",
+        s(&out),
+    ]);
     let ours = read_npz(&fs::read(&out).unwrap()).unwrap();
     let r = npz("encoder_ref.npz");
-    for k in ["pose_params", "cam", "shape_params", "expression_params", "eyelid_params", "jaw_params"] {
+    for k in [
+        "pose_params",
+        "cam",
+        "shape_params",
+        "expression_params",
+        "eyelid_params",
+        "jaw_params",
+    ] {
         assert_close(k, &f32s(&ours, k), &f32s(&r, k), 2e-4);
     }
     let out = tmp("gen_out.npz");
-    ok(&["eval", "translator", "--checkpoint", &ckpt, "--input", s(&shared("reference/generator_ref.npz")), "--out", s(&out)]);
+    ok(&[
+        "eval",
+        "translator",
+        "--checkpoint",
+        &ckpt,
+        "--input",
+        s(&shared("reference/generator_ref.npz")),
+        "--out",
+        s(&out),
+    ]);
     let ours = read_npz(&fs::read(&out).unwrap()).unwrap();
-    assert_close("output", &f32s(&ours, "output"), &f32s(&npz("generator_ref.npz"), "output"), 2e-4);
+    assert_close(
+        "output",
+        &f32s(&ours, "output"),
+        &f32s(&npz("generator_ref.npz"), "output"),
+        2e-4,
+    );
 }
 
 #[test]
@@ -128,16 +252,67 @@ fn bad_files_fail_cleanly() {
     let pkl = std::fs::read(shared("reference/flame_synthetic_py2.pkl")).unwrap();
     std::fs::write(&cut, &pkl[..pkl.len() / 2]).unwrap();
     let out = tmp("never.bundle");
-    fails(&["convert", "--flame", s(&cut), "--assets", s(&shared("assets/smirk")), "--out", s(&out)]);
-    let e = fails(&["convert", "--flame", s(&shared("reference/flame_synthetic.npz")), "--assets", "/nonexistent", "--out", s(&out)]);
+    fails(&[
+        "convert",
+        "--flame",
+        s(&cut),
+        "--assets",
+        s(&shared("assets/smirk")),
+        "--out",
+        s(&out),
+    ]);
+    let e = fails(&[
+        "convert",
+        "--flame",
+        s(&shared("reference/flame_synthetic.npz")),
+        "--assets",
+        "/nonexistent",
+        "--out",
+        s(&out),
+    ]);
     assert!(e.contains("l_eyelid.npy"), "{e}");
     let not_image = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
-    let e = fails(&["reconstruct", "--bundle", s(bundle()), "--image", s(&not_image), "--out", s(&tmp("x"))]);
+    let e = fails(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&not_image),
+        "--out",
+        s(&tmp("x")),
+    ]);
     assert!(e.contains("image"), "{e}");
-    let e = fails(&["reconstruct", "--bundle", s(&not_image), "--image", s(&not_image), "--out", s(&tmp("x"))]);
+    let e = fails(&[
+        "reconstruct",
+        "--bundle",
+        s(&not_image),
+        "--image",
+        s(&not_image),
+        "--out",
+        s(&tmp("x")),
+    ]);
     assert!(e.contains("bundle"), "{e}");
-    let e = fails(&["eval", "flame", "--model", s(bundle()), "--params", s(&shared("reference/generator_ref.npz")), "--out", s(&tmp("y.npz"))]);
+    let e = fails(&[
+        "eval",
+        "flame",
+        "--model",
+        s(bundle()),
+        "--params",
+        s(&shared("reference/generator_ref.npz")),
+        "--out",
+        s(&tmp("y.npz")),
+    ]);
     assert!(e.contains("shape_params"), "{e}");
-    let e = fails(&["reconstruct", "--bundle", s(bundle()), "--image", s(&shared("assets/smirk/samples/test_image2.png")), "--device", "tpu", "--out", s(&tmp("x"))]);
+    let e = fails(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&shared("assets/smirk/samples/test_image2.png")),
+        "--device",
+        "tpu",
+        "--out",
+        s(&tmp("x")),
+    ]);
     assert!(e.contains("tpu"), "{e}");
 }

@@ -14,10 +14,30 @@ fn matches_official_flame_layer() {
     let device = Device::default();
     let r = npz("flame_ref.npz");
     let out = flame(&device).forward(&params(&r, &device)).unwrap();
-    assert_close("vertices", &to_vec(out.vertices.clone()), &f32s(&r, "vertices"), 2e-6);
-    assert_close("landmarks_fan", &to_vec(out.landmarks_fan), &f32s(&r, "landmarks_fan"), 2e-6);
-    assert_close("landmarks_fan_3d", &to_vec(out.landmarks_fan_3d), &f32s(&r, "landmarks_fan_3d"), 2e-6);
-    assert_close("landmarks_mp", &to_vec(out.landmarks_mp.clone()), &f32s(&r, "landmarks_mp"), 2e-6);
+    assert_close(
+        "vertices",
+        &to_vec(out.vertices.clone()),
+        &f32s(&r, "vertices"),
+        2e-6,
+    );
+    assert_close(
+        "landmarks_fan",
+        &to_vec(out.landmarks_fan),
+        &f32s(&r, "landmarks_fan"),
+        2e-6,
+    );
+    assert_close(
+        "landmarks_fan_3d",
+        &to_vec(out.landmarks_fan_3d),
+        &f32s(&r, "landmarks_fan_3d"),
+        2e-6,
+    );
+    assert_close(
+        "landmarks_mp",
+        &to_vec(out.landmarks_mp.clone()),
+        &f32s(&r, "landmarks_mp"),
+        2e-6,
+    );
 
     // Screen-space projection with each row's camera (SPEC §4).
     let cam = f32s(&r, "cam");
@@ -32,7 +52,12 @@ fn matches_official_flame_layer() {
         let p = camera::project_vertices(&lmk[b * l..(b + 1) * l], c).unwrap();
         l2.extend(p.chunks(3).flat_map(|q| [q[0], q[1]]));
     }
-    assert_close("transformed_vertices", &tv, &f32s(&r, "transformed_vertices"), 1e-5);
+    assert_close(
+        "transformed_vertices",
+        &tv,
+        &f32s(&r, "transformed_vertices"),
+        1e-5,
+    );
     assert_close("landmarks_mp_2d", &l2, &f32s(&r, "landmarks_mp_2d"), 1e-5);
 }
 
@@ -40,7 +65,15 @@ fn matches_official_flame_layer() {
 fn zero_parameters_give_the_template() {
     let device = Device::default();
     let z = |k| Tensor::<2>::zeros([1, k], &device);
-    let p = FlameParams { shape: z(300), expression: z(50), pose: z(3), jaw: z(3), eyelid: z(2), neck: None, eyes: None };
+    let p = FlameParams {
+        shape: z(300),
+        expression: z(50),
+        pose: z(3),
+        jaw: z(3),
+        eyelid: z(2),
+        neck: None,
+        eyes: None,
+    };
     let out = flame(&device).forward(&p).unwrap();
     let d = flame_data();
     // Rodrigues of 0 is I up to the 1e-8 offset: the mesh is the template to float precision.
@@ -51,10 +84,16 @@ fn zero_parameters_give_the_template() {
 fn npz_model_gives_the_same_mesh() {
     let device = Device::default();
     let r = npz("flame_ref.npz");
-    let npz_model = load_flame(&fs::read(&shared("reference/flame_synthetic.npz")).unwrap()).unwrap();
+    let npz_model =
+        load_flame(&fs::read(&shared("reference/flame_synthetic.npz")).unwrap()).unwrap();
     let a = Flame::new(&npz_model, assets(), FlameConfig::default(), &device).unwrap();
     let out = a.forward(&params(&r, &device)).unwrap();
-    assert_close("vertices from npz", &to_vec(out.vertices), &f32s(&r, "vertices"), 2e-6);
+    assert_close(
+        "vertices from npz",
+        &to_vec(out.vertices),
+        &f32s(&r, "vertices"),
+        2e-6,
+    );
 }
 
 #[test]
@@ -62,14 +101,50 @@ fn bad_parameters_are_errors() {
     let device = Device::default();
     let f = flame(&device);
     let z = |k| Tensor::<2>::zeros([2, k], &device);
-    let good = FlameParams { shape: z(300), expression: z(50), pose: z(3), jaw: z(3), eyelid: z(2), neck: None, eyes: None };
+    let good = FlameParams {
+        shape: z(300),
+        expression: z(50),
+        pose: z(3),
+        jaw: z(3),
+        eyelid: z(2),
+        neck: None,
+        eyes: None,
+    };
     // Fewer coefficients are zero-padded; more are refused.
-    assert!(f.forward(&FlameParams { shape: z(10), expression: z(5), ..good.clone() }).is_ok());
-    let e = f.forward(&FlameParams { expression: z(51), ..good.clone() }).unwrap_err().to_string();
+    assert!(
+        f.forward(&FlameParams {
+            shape: z(10),
+            expression: z(5),
+            ..good.clone()
+        })
+        .is_ok()
+    );
+    let e = f
+        .forward(&FlameParams {
+            expression: z(51),
+            ..good.clone()
+        })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("expression_params"), "{e}");
-    let e = f.forward(&FlameParams { jaw: z(2), ..good.clone() }).unwrap_err().to_string();
+    let e = f
+        .forward(&FlameParams {
+            jaw: z(2),
+            ..good.clone()
+        })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("jaw_params"), "{e}");
     // A model with fewer components than asked.
-    let e = Flame::new(flame_data(), assets(), FlameConfig { n_shape: 301, n_exp: 50 }, &device).unwrap_err();
+    let e = Flame::new(
+        flame_data(),
+        assets(),
+        FlameConfig {
+            n_shape: 301,
+            n_exp: 50,
+        },
+        &device,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("301"), "{e}");
 }

@@ -24,7 +24,10 @@ fn networks() -> &'static Networks {
 fn encoder_outputs(net: &Networks) -> Vec<(&'static str, Vec<f32>)> {
     let device = Device::default();
     let r = npz("encoder_ref.npz");
-    let x = Tensor::<4>::from_data(TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]), &device);
+    let x = Tensor::<4>::from_data(
+        TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]),
+        &device,
+    );
     let o = net.smirk_encoder.as_ref().unwrap().forward(x).unwrap();
     vec![
         ("pose_params", to_vec(o.pose_params)),
@@ -41,7 +44,10 @@ fn encoder_outputs(net: &Networks) -> Vec<(&'static str, Vec<f32>)> {
 
 fn translator_output(net: &Networks) -> Vec<f32> {
     let r = npz("generator_ref.npz");
-    let x = Tensor::<4>::from_data(TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]), &Device::default());
+    let x = Tensor::<4>::from_data(
+        TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]),
+        &Device::default(),
+    );
     to_vec(net.smirk_generator.as_ref().unwrap().forward(x).unwrap())
 }
 
@@ -56,7 +62,12 @@ fn encoder_matches_official() {
 #[test]
 fn translator_matches_official() {
     let r = npz("generator_ref.npz");
-    assert_close("translator", &translator_output(networks()), &f32s(&r, "output"), 2e-4);
+    assert_close(
+        "translator",
+        &translator_output(networks()),
+        &f32s(&r, "output"),
+        2e-4,
+    );
 }
 
 #[test]
@@ -65,7 +76,10 @@ fn sizes_are_inferred_from_the_checkpoint() {
     let e = c.encoder.unwrap();
     assert_eq!((e.n_shape, e.n_exp), (300, 50));
     let t = c.translator.unwrap();
-    assert_eq!((t.in_channels, t.out_channels, t.init_features, t.res_blocks), (6, 3, 8, 2));
+    assert_eq!(
+        (t.in_channels, t.out_channels, t.init_features, t.res_blocks),
+        (6, 3, 8, 2)
+    );
     // SPEC §1: 3,599,921 encoder parameters; burn also counts BatchNorm running statistics.
     let enc = burn::module::Module::num_params(networks().smirk_encoder.as_ref().unwrap());
     assert!(enc >= 3_599_921, "{enc}");
@@ -78,7 +92,8 @@ fn safetensors_round_trip_f32_exact_f16_close() {
     let bytes = net.to_safetensors(false).unwrap();
     let back = Networks::from_safetensors(bytes, net.config(), &device).unwrap();
     assert_eq!(translator_output(&back), translator_output(net));
-    let half = Networks::from_safetensors(net.to_safetensors(true).unwrap(), net.config(), &device).unwrap();
+    let half = Networks::from_safetensors(net.to_safetensors(true).unwrap(), net.config(), &device)
+        .unwrap();
     let r = npz("generator_ref.npz");
     // f16 weights: outputs within a few 1e-3 of the f32 network (sigmoid outputs in (0, 1)).
     let e = rel_err(&translator_output(&half), &f32s(&r, "output"));
@@ -91,16 +106,24 @@ fn renamed_key_checkpoint(from: &str, to: &str) -> PathBuf {
     assert_eq!(from.len(), to.len());
     let src = std::fs::File::open(checkpoint_path()).unwrap();
     let mut zin = zip::ZipArchive::new(src).unwrap();
-    let out = std::env::temp_dir().join(format!("smirk_renamed_{}_{}.pt", std::process::id(), to.len()));
+    let out = std::env::temp_dir().join(format!(
+        "smirk_renamed_{}_{}.pt",
+        std::process::id(),
+        to.len()
+    ));
     let mut zout = zip::ZipWriter::new(std::fs::File::create(&out).unwrap());
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for i in 0..zin.len() {
         let mut f = zin.by_index(i).unwrap();
         let name = f.name().unwrap().to_string();
         let mut data = Vec::new();
         f.read_to_end(&mut data).unwrap();
         if name.ends_with("data.pkl") {
-            let pos = data.windows(from.len()).position(|w| w == from.as_bytes()).expect("key in data.pkl");
+            let pos = data
+                .windows(from.len())
+                .position(|w| w == from.as_bytes())
+                .expect("key in data.pkl");
             data[pos..pos + from.len()].copy_from_slice(to.as_bytes());
         }
         zout.start_file(name, opts).unwrap();
@@ -115,9 +138,14 @@ fn missing_and_unexpected_keys_are_named() {
     let key = "smirk_encoder.pose_encoder.pose_cam_layers.0.bias";
     let bad = "smirk_encoder.pose_encoder.pose_cam_layers.0.bxas";
     let path = renamed_key_checkpoint(key, bad);
-    let e = checkpoint::load(&path, &Device::default()).unwrap_err().to_string();
+    let e = checkpoint::load(&path, &Device::default())
+        .unwrap_err()
+        .to_string();
     std::fs::remove_file(&path).ok();
-    assert!(e.contains("pose_cam_layers.0.bias") || e.contains("pose_cam_layers.0.bxas"), "{e}");
+    assert!(
+        e.contains("pose_cam_layers.0.bias") || e.contains("pose_cam_layers.0.bxas"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -132,7 +160,10 @@ fn stray_top_level_keys_are_named() {
 fn truncated_and_foreign_checkpoints_are_errors() {
     let bytes = std::fs::read(checkpoint_path()).unwrap();
     let dir = std::env::temp_dir();
-    for (i, cut) in [10usize, 4096, bytes.len() / 2, bytes.len() - 10].into_iter().enumerate() {
+    for (i, cut) in [10usize, 4096, bytes.len() / 2, bytes.len() - 10]
+        .into_iter()
+        .enumerate()
+    {
         let p = dir.join(format!("smirk_cut_{}_{i}.pt", std::process::id()));
         std::fs::write(&p, &bytes[..cut]).unwrap();
         let r = checkpoint::load(&p, &Device::default());

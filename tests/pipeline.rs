@@ -21,20 +21,34 @@ fn smirk() -> &'static Smirk {
         let device = Device::default();
         let net = checkpoint::load(&shared("reference/smirk_random.pt"), &device).unwrap();
         let p = Provenance::default();
-        let b = Bundle::new(flame_data().clone(), assets().clone(), Some(&net), Storage::F32, (p.clone(), p, None), FlameConfig::default()).unwrap();
+        let b = Bundle::new(
+            flame_data().clone(),
+            assets().clone(),
+            Some(&net),
+            Storage::F32,
+            (p.clone(), p, None),
+            FlameConfig::default(),
+        )
+        .unwrap();
         Smirk::from_bundle(&b, &device).unwrap()
     })
 }
 
 fn photo() -> RgbImage {
-    RgbImage::decode(&std::fs::read(shared("assets/smirk/samples/test_image2.png")).unwrap()).unwrap()
+    RgbImage::decode(&std::fs::read(shared("assets/smirk/samples/test_image2.png")).unwrap())
+        .unwrap()
 }
 
 #[test]
 fn reconstruct_gives_every_output_and_is_deterministic() {
     let img = photo();
-    let hint = FaceHint { landmarks: None, bbox: Some([40.0, 30.0, 180.0, 190.0]) };
-    let a = smirk().reconstruct(&img, &hint, MaskOptions::default()).unwrap();
+    let hint = FaceHint {
+        landmarks: None,
+        bbox: Some([40.0, 30.0, 180.0, 190.0]),
+    };
+    let a = smirk()
+        .reconstruct(&img, &hint, MaskOptions::default())
+        .unwrap();
     let n = CROP_SIZE * CROP_SIZE;
     assert_eq!(a.crop_image.len(), 3 * n);
     assert_eq!(a.posed.render.image.len(), 3 * n);
@@ -43,7 +57,9 @@ fn reconstruct_gives_every_output_and_is_deterministic() {
     assert!(synth.iter().all(|v| (0.0..=1.0).contains(v)));
     assert_eq!(a.landmarks_mp_image.len(), 105);
     assert_eq!(a.params.expression.len(), 50);
-    let b = smirk().reconstruct(&img, &hint, MaskOptions::default()).unwrap();
+    let b = smirk()
+        .reconstruct(&img, &hint, MaskOptions::default())
+        .unwrap();
     assert_eq!(a.synth, b.synth);
     // The summary restores the same mesh and crop without the encoder.
     let s = a.summary(&img, &assets().mediapipe_indices);
@@ -62,10 +78,22 @@ fn landmarks_drive_the_crop_and_the_hull() {
             [128.0 + 60.0 * t.cos(), 120.0 + 80.0 * t.sin()]
         })
         .collect();
-    let r = smirk().reconstruct(&img, &FaceHint { landmarks: Some(l.clone()), bbox: None }, MaskOptions::default()).unwrap();
+    let r = smirk()
+        .reconstruct(
+            &img,
+            &FaceHint {
+                landmarks: Some(l.clone()),
+                bbox: None,
+            },
+            MaskOptions::default(),
+        )
+        .unwrap();
     // The crop maps the landmark box centre to the crop centre.
     let c = r.crop.points_to_crop(&[[128.0, 120.0]])[0];
-    assert!((c[0] - 111.5).abs() < 0.6 && (c[1] - 111.5).abs() < 0.6, "{c:?}");
+    assert!(
+        (c[0] - 111.5).abs() < 0.6 && (c[1] - 111.5).abs() < 0.6,
+        "{c:?}"
+    );
     assert_eq!(r.hull_points.len(), 478);
     assert!(r.warnings.is_empty());
 }
@@ -73,8 +101,13 @@ fn landmarks_drive_the_crop_and_the_hull() {
 #[test]
 fn edit_changes_the_render_and_keeps_the_photo_outside_the_face() {
     let img = photo();
-    let hint = FaceHint { landmarks: None, bbox: Some([0.0, 0.0, 256.0, 256.0]) };
-    let rec = smirk().reconstruct(&img, &hint, MaskOptions::default()).unwrap();
+    let hint = FaceHint {
+        landmarks: None,
+        bbox: Some([0.0, 0.0, 256.0, 256.0]),
+    };
+    let rec = smirk()
+        .reconstruct(&img, &hint, MaskOptions::default())
+        .unwrap();
     let mut p = rec.params.clone();
     p.apply_edits("jaw=0.4,expression.0=3").unwrap();
     let e = smirk().edit(&rec, &p, MaskOptions::default()).unwrap();
@@ -86,18 +119,46 @@ fn edit_changes_the_render_and_keeps_the_photo_outside_the_face() {
 fn bad_hints_are_clear_errors() {
     let img = photo();
     let opts = MaskOptions::default();
-    let few = FaceHint { landmarks: Some(vec![[10.0, 10.0]; 68]), bbox: None };
-    let e = smirk().reconstruct(&img, &few, opts).unwrap_err().to_string();
+    let few = FaceHint {
+        landmarks: Some(vec![[10.0, 10.0]; 68]),
+        bbox: None,
+    };
+    let e = smirk()
+        .reconstruct(&img, &few, opts)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("478"), "{e}");
     let mut nan = vec![[100.0, 100.0]; 478];
     nan[7] = [f32::NAN, 3.0];
-    let e = smirk().reconstruct(&img, &FaceHint { landmarks: Some(nan), bbox: None }, opts).unwrap_err().to_string();
+    let e = smirk()
+        .reconstruct(
+            &img,
+            &FaceHint {
+                landmarks: Some(nan),
+                bbox: None,
+            },
+            opts,
+        )
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("landmark 7"), "{e}");
-    let outside = FaceHint { landmarks: Some(vec![[-5000.0, -5000.0]; 478]), bbox: None };
-    let e = smirk().reconstruct(&img, &outside, opts).unwrap_err().to_string();
+    let outside = FaceHint {
+        landmarks: Some(vec![[-5000.0, -5000.0]; 478]),
+        bbox: None,
+    };
+    let e = smirk()
+        .reconstruct(&img, &outside, opts)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("no face"), "{e}");
-    let tiny = FaceHint { landmarks: None, bbox: Some([10.0, 10.0, 1.0, 1.0]) };
+    let tiny = FaceHint {
+        landmarks: None,
+        bbox: Some([10.0, 10.0, 1.0, 1.0]),
+    };
     assert!(smirk().reconstruct(&img, &tiny, opts).is_err());
-    let far = FaceHint { landmarks: None, bbox: Some([9000.0, 9000.0, 50.0, 50.0]) };
+    let far = FaceHint {
+        landmarks: None,
+        bbox: Some([9000.0, 9000.0, 50.0, 50.0]),
+    };
     assert!(smirk().reconstruct(&img, &far, opts).is_err());
 }

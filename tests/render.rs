@@ -57,7 +57,10 @@ fn test_inputs() -> &'static TestInputs {
             .zip(f32s(&r, "vertices"))
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
-        assert!(err < 1e-5, "FLAME disagrees with render_ref vertices by {err}");
+        assert!(
+            err < 1e-5,
+            "FLAME disagrees with render_ref vertices by {err}"
+        );
         let p2 = FlameParams {
             expression: t2("expression_params_2"),
             jaw: t2("jaw_params_2"),
@@ -224,7 +227,10 @@ fn second_expression_render_matches_official() {
 fn sampling_weights_match_official() {
     let inputs = test_inputs();
     let r = render_ref();
-    let (tv, ref_w) = (f32s(&r, "transformed_vertices"), f32s(&r, "sampling_weights"));
+    let (tv, ref_w) = (
+        f32s(&r, "transformed_vertices"),
+        f32s(&r, "sampling_weights"),
+    );
     let nf = inputs.faces.len();
     let region = masking::region_weights(&inputs.triangle_masks, nf).unwrap();
     for i in 0..ROWS {
@@ -281,7 +287,10 @@ fn compare_points(name: &str, ours: &[PixelPoint], refp: &[i64], cont: &[[f32; 3
 }
 
 fn samples(r: &BTreeMap<String, NdArray>, i: usize) -> MeshSamples {
-    let (idx, bary) = (i64s(r, "sampled_faces_indices"), f32s(r, "barycentric_coords"));
+    let (idx, bary) = (
+        i64s(r, "sampled_faces_indices"),
+        f32s(r, "barycentric_coords"),
+    );
     MeshSamples {
         faces: row(&idx, i, N_SAMPLES).iter().map(|&f| f as u32).collect(),
         bary: row(&bary, i, 3 * N_SAMPLES)
@@ -295,8 +304,16 @@ fn samples(r: &BTreeMap<String, NdArray>, i: usize) -> MeshSamples {
 fn points_and_transfer_match_official() {
     let inputs = test_inputs();
     let r = render_ref();
-    let (tv, cam, image) = (f32s(&r, "transformed_vertices"), f32s(&r, "cam"), f32s(&r, "image"));
-    let (np1, np2, transferred) = (i64s(&r, "npoints"), i64s(&r, "npoints_2"), f32s(&r, "transferred"));
+    let (tv, cam, image) = (
+        f32s(&r, "transformed_vertices"),
+        f32s(&r, "cam"),
+        f32s(&r, "image"),
+    );
+    let (np1, np2, transferred) = (
+        i64s(&r, "npoints"),
+        i64s(&r, "npoints_2"),
+        f32s(&r, "transferred"),
+    );
     for i in 0..ROWS {
         let s = samples(&r, i);
         let screen = row(&tv, i, 3 * V);

@@ -51,7 +51,12 @@ impl Variant {
                 vec![Ds { stride: 1, out: 16 }],
                 vec![ir(2, 4.0, 24), ir(1, 3.0, 24)],
                 vec![ir(2, 3.0, 40), ir(1, 3.0, 40), ir(1, 3.0, 40)],
-                vec![ir(2, 6.0, 80), ir(1, 2.5, 80), ir(1, 2.3, 80), ir(1, 2.3, 80)],
+                vec![
+                    ir(2, 6.0, 80),
+                    ir(1, 2.5, 80),
+                    ir(1, 2.3, 80),
+                    ir(1, 2.3, 80),
+                ],
                 vec![ir(1, 6.0, 112), ir(1, 6.0, 112)],
                 vec![ir(2, 6.0, 160), ir(1, 6.0, 160), ir(1, 6.0, 160)],
                 vec![Cn { out: 960 }],
@@ -78,7 +83,14 @@ fn make_divisible(v: f64) -> usize {
     n.max(d) as usize
 }
 
-fn conv(c_in: usize, c_out: usize, k: usize, stride: usize, groups: usize, device: &Device) -> Conv2d {
+fn conv(
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    groups: usize,
+    device: &Device,
+) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [k, k])
         .with_stride([stride, stride])
         .with_groups(groups)
@@ -161,7 +173,8 @@ impl Block {
     /// # Shapes
     /// `[N, C_in, H, W]` → `[N, C_out, H/stride, W/stride]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let bn_opt = |b: &Option<BatchNorm>, x| b.as_ref().expect("block built with its norms").forward(x);
+        let bn_opt =
+            |b: &Option<BatchNorm>, x| b.as_ref().expect("block built with its norms").forward(x);
         let y = if let Some(c) = &self.conv {
             relu(self.bn1.forward(c.forward(x.clone())))
         } else if let Some(pwl) = &self.conv_pwl {
@@ -205,7 +218,11 @@ impl MobileNetV3 {
                     .collect()
             })
             .collect();
-        MobileNetV3 { conv_stem: conv(3, 16, 3, 2, 1, device), bn1: bn(16, device), blocks }
+        MobileNetV3 {
+            conv_stem: conv(3, 16, 3, 2, 1, device),
+            bn1: bn(16, device),
+            blocks,
+        }
     }
 
     /// Global-average-pooled features of the last stage.

@@ -22,7 +22,10 @@ pub struct EncoderConfig {
 
 impl Default for EncoderConfig {
     fn default() -> Self {
-        EncoderConfig { n_shape: 300, n_exp: 50 }
+        EncoderConfig {
+            n_shape: 300,
+            n_exp: 50,
+        }
     }
 }
 
@@ -109,7 +112,11 @@ impl SmirkEncoder {
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         let dims = images.dims();
         if dims[1] != 3 || dims[2] < 32 || dims[3] < 32 {
-            return Err(SmirkError::shape("encoder input", "[N, 3, H>=32, W>=32]", format!("{dims:?}")));
+            return Err(SmirkError::shape(
+                "encoder input",
+                "[N, 3, H>=32, W>=32]",
+                format!("{dims:?}"),
+            ));
         }
         let n_exp = self.config().n_exp;
         let features_pose = self.pose_encoder.encoder.pooled_features(images.clone());
@@ -122,7 +129,10 @@ impl SmirkEncoder {
 
         let n = dims[0];
         let jaw_open = relu(e.clone().slice([0..n, n_exp + 2..n_exp + 3]));
-        let jaw_side = e.clone().slice([0..n, n_exp + 3..n_exp + 5]).clamp(-0.2, 0.2);
+        let jaw_side = e
+            .clone()
+            .slice([0..n, n_exp + 3..n_exp + 5])
+            .clamp(-0.2, 0.2);
         Ok(EncoderOutput {
             pose_params: pose_cam.clone().slice([0..n, 0..3]),
             cam: pose_cam.slice([0..n, 3..6]),

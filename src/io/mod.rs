@@ -284,12 +284,18 @@ pub mod fs {
 
     /// Read a whole file, with the path in the error.
     pub fn read(path: &Path) -> Result<Vec<u8>> {
-        std::fs::read(path).map_err(|source| SmirkError::Io { path: path.display().to_string(), source })
+        std::fs::read(path).map_err(|source| SmirkError::Io {
+            path: path.display().to_string(),
+            source,
+        })
     }
 
     /// Write a whole file, with the path in the error.
     pub fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-        std::fs::write(path, bytes).map_err(|source| SmirkError::Io { path: path.display().to_string(), source })
+        std::fs::write(path, bytes).map_err(|source| SmirkError::Io {
+            path: path.display().to_string(),
+            source,
+        })
     }
 
     /// The six SMIRK asset files under `dir` (the official repository's `assets/` layout).
@@ -302,11 +308,21 @@ pub mod fs {
             "FLAME_masks.pkl",
             "FLAME_masks_triangles.npy",
         ];
-        let missing: Vec<String> = names.iter().filter(|n| !dir.join(n).is_file()).map(|n| n.to_string()).collect();
+        let missing: Vec<String> = names
+            .iter()
+            .filter(|n| !dir.join(n).is_file())
+            .map(|n| n.to_string())
+            .collect();
         if !missing.is_empty() {
-            return Err(SmirkError::missing(format!("assets directory {}", dir.display()), missing));
+            return Err(SmirkError::missing(
+                format!("assets directory {}", dir.display()),
+                missing,
+            ));
         }
-        let b: Vec<Vec<u8>> = names.iter().map(|n| read(&dir.join(n))).collect::<Result<_>>()?;
+        let b: Vec<Vec<u8>> = names
+            .iter()
+            .map(|n| read(&dir.join(n)))
+            .collect::<Result<_>>()?;
         let files = AssetFiles {
             l_eyelid: &b[0],
             r_eyelid: &b[1],

@@ -24,7 +24,10 @@ pub fn npz(name: &str) -> BTreeMap<String, NdArray> {
 }
 
 pub fn f32s(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<f32> {
-    a.get(k).unwrap_or_else(|| panic!("fixture has no {k}")).to_f32().unwrap()
+    a.get(k)
+        .unwrap_or_else(|| panic!("fixture has no {k}"))
+        .to_f32()
+        .unwrap()
 }
 
 pub fn shape(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<usize> {
@@ -34,7 +37,9 @@ pub fn shape(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<usize> {
 /// The synthetic FLAME 2020-structured model, read from the Python 2 pickle.
 pub fn flame_data() -> &'static FlameData {
     static F: OnceLock<FlameData> = OnceLock::new();
-    F.get_or_init(|| load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap())
+    F.get_or_init(|| {
+        load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap()
+    })
 }
 
 pub fn assets() -> &'static SmirkAssets {
@@ -65,14 +70,20 @@ pub fn params(a: &BTreeMap<String, NdArray>, device: &Device) -> FlameParams {
 }
 
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
 }
 
 /// `max |ours − ref| / max(1, max |ref|)` — the rule of `reference/README.md`.
 pub fn rel_err(ours: &[f32], reference: &[f32]) -> f32 {
     assert_eq!(ours.len(), reference.len(), "lengths differ");
     let scale = reference.iter().fold(1f32, |m, v| m.max(v.abs()));
-    let d = ours.iter().zip(reference).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    let d = ours
+        .iter()
+        .zip(reference)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     if ours.iter().any(|v| !v.is_finite()) {
         return f32::INFINITY;
     }
