@@ -190,6 +190,43 @@ mod tests {
         assert!(RgbImage::decode(&ok[..ok.len() / 2]).is_err());
     }
 
+    /// A valid PNG header claiming `w x h` (the pixel data is never reached).
+    fn png_header(w: u32, h: u32) -> Vec<u8> {
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = !0u32;
+            for &b in bytes {
+                c ^= b as u32;
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let chunk = |out: &mut Vec<u8>, kind: &[u8], data: &[u8]| {
+            let body: Vec<u8> = kind.iter().chain(data).copied().collect();
+            out.extend((data.len() as u32).to_be_bytes());
+            out.extend(&body);
+            out.extend(crc32(&body).to_be_bytes());
+        };
+        let mut ihdr = w.to_be_bytes().to_vec();
+        ihdr.extend(h.to_be_bytes());
+        ihdr.extend([8, 2, 0, 0, 0]);
+        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+        chunk(&mut out, b"IHDR", &ihdr);
+        chunk(&mut out, b"IDAT", &[]);
+        chunk(&mut out, b"IEND", &[]);
+        out
+    }
+
+    #[test]
+    fn a_12000_square_photo_is_refused_from_its_header() {
+        let e = RgbImage::decode(&png_header(12000, 12000)).unwrap_err().to_string();
+        assert!(e.contains("12000x12000") && e.contains("downscale"), "{e}");
+        // The same header at a sane size gets past the size check (and fails on missing data).
+        let e = RgbImage::decode(&png_header(64, 64)).unwrap_err().to_string();
+        assert!(!e.contains("limit"), "{e}");
+    }
+
     #[test]
     fn chw_round_trip() {
         let img = RgbImage {
