@@ -531,20 +531,36 @@ impl Smirk {
                 format!("{}x{}", image.width, image.height),
             ));
         }
+        let crop = CropTransform {
+            matrix: s.crop_transform,
+        };
+        let crop_image =
+            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
+        self.restore_crop(crop_image, s)
+    }
+
+    /// Rebuild a reconstruction from its summary and the 224 crop (CHW in [0, 1]) alone —
+    /// what a caller that kept the crop but not the photo can do.
+    pub fn restore_crop(&self, crop_image: Vec<f32>, s: &Summary) -> Result<Reconstruction> {
+        if crop_image.len() != 3 * CROP_SIZE * CROP_SIZE {
+            return Err(SmirkError::shape(
+                "crop image",
+                format!("3x{CROP_SIZE}x{CROP_SIZE}"),
+                format!("{} values", crop_image.len()),
+            ));
+        }
         if s.crop_transform.iter().flatten().any(|v| !v.is_finite()) {
             return Err(SmirkError::Invalid("crop_transform is not finite".into()));
         }
-        if s.hull_points.len() < 3 {
+        if s.hull_points.len() < 3 || s.hull_points.iter().flatten().any(|v| !v.is_finite()) {
             return Err(SmirkError::Invalid(format!(
-                "hull_points: {} points, need at least 3",
+                "hull_points: need at least 3 finite points, got {}",
                 s.hull_points.len()
             )));
         }
         let crop = CropTransform {
             matrix: s.crop_transform,
         };
-        let crop_image =
-            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
         let posed = self.pose(&s.params)?;
         Ok(Reconstruction {
             params: s.params.clone(),
