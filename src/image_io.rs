@@ -197,7 +197,11 @@ mod tests {
             for &b in bytes {
                 c ^= b as u32;
                 for _ in 0..8 {
-                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                    c = if c & 1 != 0 {
+                        0xEDB8_8320 ^ (c >> 1)
+                    } else {
+                        c >> 1
+                    };
                 }
             }
             !c
@@ -220,10 +224,14 @@ mod tests {
 
     #[test]
     fn a_12000_square_photo_is_refused_from_its_header() {
-        let e = RgbImage::decode(&png_header(12000, 12000)).unwrap_err().to_string();
+        let e = RgbImage::decode(&png_header(12000, 12000))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("12000x12000") && e.contains("downscale"), "{e}");
         // The same header at a sane size gets past the size check (and fails on missing data).
-        let e = RgbImage::decode(&png_header(64, 64)).unwrap_err().to_string();
+        let e = RgbImage::decode(&png_header(64, 64))
+            .unwrap_err()
+            .to_string();
         assert!(!e.contains("limit"), "{e}");
     }
 

@@ -213,7 +213,12 @@ impl SmirkGenerator {
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         let d = x.dims();
         let c = self.config();
-        if d[1] != c.in_channels || !d[2].is_multiple_of(16) || !d[3].is_multiple_of(16) || d[2] == 0 || d[3] == 0 {
+        if d[1] != c.in_channels
+            || !d[2].is_multiple_of(16)
+            || !d[3].is_multiple_of(16)
+            || d[2] == 0
+            || d[3] == 0
+        {
             return Err(SmirkError::shape(
                 "translator input",
                 format!(
