@@ -1,0 +1,177 @@
+// End-to-end test of the demo page (www/) in Debian's chromium, driven by playwright-core.
+// Expects the page served at SMIRK_E2E_URL (scripts/test-e2e.sh starts the server). Runs the same
+// scenario twice: with WebGPU (SwiftShader's Vulkan adapter) and forced to the CPU backend.
+// Screenshots go to tests/e2e/artifacts/.
+
+import { test } from "node:test";
+import assert from "node:assert/strict";
+import fs from "node:fs";
+import os from "node:os";
+import path from "node:path";
+import { fileURLToPath } from "node:url";
+import { chromium } from "playwright-core";
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const repo = path.resolve(here, "../..");
+const shared = process.env.SMIRK_SHARED || path.resolve(repo, "../shared");
+const BASE = process.env.SMIRK_E2E_URL || "http://127.0.0.1:8080/";
+const IMAGE = path.join(shared, "assets/smirk/samples/test_image2.png");
+const ARTIFACTS = path.join(here, "artifacts");
+const CHROMIUM = process.env.CHROMIUM || "/usr/bin/chromium";
+const TIMEOUT = Number(process.env.SMIRK_E2E_TIMEOUT_MS || 240000); // per long step; wasm on 2 cores is slow
+
+const COMMON_FLAGS = [
+  "--no-sandbox",
+  "--disable-quic",
+  "--no-first-run",
+  "--disable-background-networking",
+  "--disable-component-update",
+  "--disable-sync",
+];
+
+const MODES = [
+  {
+    name: "webgpu",
+    query: "?backend=auto",
+    flags: ["--enable-unsafe-webgpu", "--use-webgpu-adapter=swiftshader", "--enable-features=Vulkan"],
+  },
+  { name: "cpu", query: "?backend=cpu", flags: ["--disable-gpu"] },
+];
+
+fs.mkdirSync(ARTIFACTS, { recursive: true });
+
+/** Reads a canvas's pixels into a small summary: a hash and the spread of its values. */
+async function canvasSummary(page, id) {
+  return page.evaluate((id) => {
+    const c = document.getElementById(id);
+    const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+    let h = 2166136261, min = 255, max = 0;
+    for (let i = 0; i < d.length; i++) {
+      h = Math.imul(h ^ d[i], 16777619);
+      if ((i & 3) !== 3) { min = Math.min(min, d[i]); max = Math.max(max, d[i]); }
+    }
+    return { hash: h >>> 0, spread: max - min, width: c.width, height: c.height };
+  }, id);
+}
+
+async function waitState(page, states, timeout = TIMEOUT) {
+  await page.waitForFunction(
+    (states) => states.includes(document.body.dataset.state) || document.body.dataset.errors,
+    states,
+    { timeout, polling: 250 },
+  );
+  const errors = await page.locator("#errors p").allTextContents();
+  assert.deepEqual(errors, [], `the page shows errors: ${errors.join(" | ")}`);
+  return page.evaluate(() => document.body.dataset.state);
+}
+
+for (const mode of MODES) {
+  test(`demo page end to end (${mode.name})`, { timeout: 6 * TIMEOUT }, async (t) => {
+    const profile = fs.mkdtempSync(path.join(os.tmpdir(), "smirk-e2e-"));
+    const context = await chromium.launchPersistentContext(profile, {
+      executablePath: CHROMIUM,
+      headless: true,
+      args: [...COMMON_FLAGS, ...mode.flags],
+      viewport: { width: 1280, height: 1400 },
+      acceptDownloads: true,
+    });
+    const consoleErrors = [];
+    const shot = (name) => page.screenshot({ path: path.join(ARTIFACTS, `${mode.name}-${name}.png`), fullPage: true });
+    let page;
+    try {
+      page = context.pages()[0] || (await context.newPage());
+      page.on("console", (m) => {
+        if (m.type() === "error") consoleErrors.push(m.text());
+        if (process.env.SMIRK_E2E_VERBOSE) t.diagnostic(`console.${m.type()}: ${m.text()}`);
+      });
+      page.on("pageerror", (e) => consoleErrors.push(`page error: ${e.message}`));
+      page.on("requestfailed", (r) => consoleErrors.push(`request failed: ${r.url()} ${r.failure()?.errorText}`));
+      page.on("request", (r) => {
+        const u = new URL(r.url());
+        if (!["127.0.0.1", "localhost"].includes(u.hostname) && !["data:", "blob:"].includes(u.protocol)) {
+          consoleErrors.push(`request off this machine: ${r.url()}`);
+        }
+      });
+
+      // 1. the default bundle loads, with the random-weights warning
+      await page.goto(BASE + mode.query);
+      await waitState(page, ["ready"]);
+      const backend = await page.evaluate(() => document.body.dataset.backend);
+      const gpuAvailable = await page.evaluate(async () => !!(navigator.gpu && (await navigator.gpu.requestAdapter())));
+      t.diagnostic(`backend: ${backend} (${await page.locator("#adapter").textContent()}); WebGPU adapter available: ${gpuAvailable}`);
+      if (mode.name === "cpu") assert.equal(backend, "cpu");
+      else assert.equal(backend, gpuAvailable ? "webgpu" : "cpu", "auto picks WebGPU exactly when the browser has an adapter");
+      assert.ok(await page.locator("#random-warning").isVisible(), "the page says the default weights are random");
+      assert.match(await page.locator("#weights-name").textContent(), /RANDOM/);
+      await shot("1-loaded");
+
+      // 2. upload the photo; MediaPipe finds the face, or the test drags a box around it
+      await page.setInputFiles("#photo-input", IMAGE);
+      const state = await waitState(page, ["reconstructed", "need-box"]);
+      if (state === "need-box") {
+        t.diagnostic(`no landmarks: ${await page.locator("#face-status").textContent()}`);
+        await shot("2-no-face");
+        const r = await page.locator("#photo").boundingBox();
+        // test_image2.png is 256 px with the face in about x 30..220, y 20..235
+        const px = (x, y) => [r.x + (x / 256) * r.width, r.y + (y / 256) * r.height];
+        await page.mouse.move(...px(30, 20));
+        await page.mouse.down();
+        await page.mouse.move(...px(120, 120), { steps: 5 });
+        await page.mouse.move(...px(222, 236), { steps: 5 });
+        await page.mouse.up();
+        await waitState(page, ["reconstructed"]);
+      }
+      const face = await page.evaluate(() => document.body.dataset.face);
+      t.diagnostic(`face from: ${face}`);
+      assert.ok(["landmarks", "box"].includes(face));
+      for (const id of ["render", "masked", "synth"]) {
+        const s = await canvasSummary(page, id);
+        assert.equal(s.width, 224, `${id} is 224 wide`);
+        assert.ok(s.spread > 0, `${id} is not blank`);
+      }
+      const photo = await canvasSummary(page, "photo");
+      assert.deepEqual([photo.width, photo.height], [256, 256]);
+      const timings = await page.locator("#timings-table tbody tr").count();
+      assert.ok(timings >= 3, "per-stage timings are shown");
+      await shot("3-reconstructed");
+
+      // 3. move the jaw slider: a new re-render comes back
+      const before = await canvasSummary(page, "synth");
+      const version = Number(await page.locator("#synth").getAttribute("data-version"));
+      const slider = page.locator("#slider-jaw-0");
+      const sb = await slider.boundingBox();
+      await page.mouse.click(sb.x + sb.width * 0.9, sb.y + sb.height / 2);
+      const jaw = Number(await slider.inputValue());
+      t.diagnostic(`jaw slider → ${jaw}`);
+      await page.waitForFunction((v) => Number(document.getElementById("synth").dataset.version) > v && document.body.dataset.state === "reconstructed", version, { timeout: TIMEOUT, polling: 250 });
+      await waitState(page, ["reconstructed"]);
+      const after = await canvasSummary(page, "synth");
+      assert.notEqual(after.hash, before.hash, "the re-render changed with the jaw");
+      t.diagnostic(`edit timings: ${await page.evaluate(() => JSON.stringify(window.smirkDemo.timings.edit))}`);
+
+      // 4. turn the 3D view, download the OBJ
+      const mb = await page.locator("#mesh3d").boundingBox();
+      const mesh0 = await canvasSummary(page, "mesh3d");
+      await page.mouse.move(mb.x + mb.width / 2, mb.y + mb.height / 2);
+      await page.mouse.down();
+      await page.mouse.move(mb.x + mb.width * 0.8, mb.y + mb.height * 0.45, { steps: 6 });
+      await page.mouse.up();
+      await page.waitForTimeout(200);
+      assert.notEqual((await canvasSummary(page, "mesh3d")).hash, mesh0.hash, "the 3D view turned");
+      const [download] = await Promise.all([page.waitForEvent("download"), page.click("#dl-obj")]);
+      const obj = fs.readFileSync(await download.path(), "utf8");
+      assert.match(obj, /^v /m, "the OBJ has vertices");
+      assert.match(obj, /^f /m, "the OBJ has faces");
+      await shot("4-edited");
+
+      assert.deepEqual(consoleErrors, [], "no console errors");
+      assert.deepEqual(await page.locator("#errors p").allTextContents(), []);
+    } catch (e) {
+      if (page) await shot("failure").catch(() => {});
+      throw e;
+    } finally {
+      await context.close();
+      fs.rmSync(profile, { recursive: true, force: true });
+    }
+  });
+}
