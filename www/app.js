@@ -96,7 +96,7 @@ function drawPhoto() {
   else ctx.drawImage(photo, 0, 0);
   const r = Math.max(1.5, photo.width / 350);
   if ($("show-landmarks").checked) {
-    if (app.mpLandmarks) dots(ctx, app.mpLandmarks, r * 0.7, "#19c3ff");
+    if (app.mpLandmarks && (!rec || app.faceInput?.landmarks)) dots(ctx, app.mpLandmarks, r * 0.7, "#19c3ff");
     if (rec) dots(ctx, rec.landmarks, r, "#ff3d7f");
   }
   const box = app.dragBox || (app.faceInput && app.faceInput.box);

@@ -54,6 +54,17 @@ async function canvasSummary(page, id) {
   }, id);
 }
 
+/** Drags a box around the face in test_image2.png (256 px, the face in about x 30..220, y 20..235). */
+async function dragFaceBox(page) {
+  const r = await page.locator("#photo").boundingBox();
+  const px = (x, y) => [r.x + (x / 256) * r.width, r.y + (y / 256) * r.height];
+  await page.mouse.move(...px(30, 20));
+  await page.mouse.down();
+  await page.mouse.move(...px(120, 120), { steps: 5 });
+  await page.mouse.move(...px(222, 236), { steps: 5 });
+  await page.mouse.up();
+}
+
 async function waitState(page, states, timeout = TIMEOUT) {
   await page.waitForFunction(
     (states) => states.includes(document.body.dataset.state) || document.body.dataset.errors,
@@ -111,14 +122,7 @@ for (const mode of MODES) {
       if (state === "need-box") {
         t.diagnostic(`no landmarks: ${await page.locator("#face-status").textContent()}`);
         await shot("2-no-face");
-        const r = await page.locator("#photo").boundingBox();
-        // test_image2.png is 256 px with the face in about x 30..220, y 20..235
-        const px = (x, y) => [r.x + (x / 256) * r.width, r.y + (y / 256) * r.height];
-        await page.mouse.move(...px(30, 20));
-        await page.mouse.down();
-        await page.mouse.move(...px(120, 120), { steps: 5 });
-        await page.mouse.move(...px(222, 236), { steps: 5 });
-        await page.mouse.up();
+        await dragFaceBox(page);
         await waitState(page, ["reconstructed"]);
       }
       const face = await page.evaluate(() => document.body.dataset.face);
@@ -163,6 +167,20 @@ for (const mode of MODES) {
       assert.match(obj, /^v /m, "the OBJ has vertices");
       assert.match(obj, /^f /m, "the OBJ has faces");
       await shot("4-edited");
+
+      // 5. reset brings back the reconstruction's own re-render
+      await page.click("#reset");
+      assert.equal((await canvasSummary(page, "synth")).hash, before.hash, "reset restores the re-render");
+
+      // 6. the box fallback, when MediaPipe found the face above (once, on the CPU run: it is slow)
+      if (face === "landmarks" && mode.name === "cpu") {
+        await page.click("#box-draw");
+        await dragFaceBox(page);
+        await page.waitForFunction(() => document.body.dataset.face === "box" && document.body.dataset.state === "reconstructed", null, { timeout: TIMEOUT, polling: 250 });
+        await waitState(page, ["reconstructed"]);
+        assert.ok((await canvasSummary(page, "synth")).spread > 0);
+        await shot("5-box");
+      }
 
       assert.deepEqual(consoleErrors, [], "no console errors");
       assert.deepEqual(await page.locator("#errors p").allTextContents(), []);
