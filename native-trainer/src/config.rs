@@ -1,0 +1,359 @@
+//! One TOML file for a training run, mirroring the official `configs/config_train.yaml` and
+//! `config_pretrain.yaml` (every weight, ratio, radius, learning rate, batch and scale); the
+//! defaults are the paper's (SPEC §6). Unknown keys are errors, so a typo never silently falls
+//! back to a default.
+
+use serde::{Deserialize, Serialize};
+
+/// Which stage of the official recipe runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// All three encoders with the landmark loss (and shape regularisation); no translator.
+    Pretrain,
+    /// Expression encoder + translator with both paths; pose and shape frozen.
+    Core,
+}
+
+/// A folder of photos with landmarks and its share of each batch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSource {
+    /// A folder with `landmarks.npz` + `images/`, or an image folder (see `mediapipe_dir`).
+    pub path: String,
+    /// Per-image MediaPipe `.npy` folder (the official layout); absent for `landmarks.npz`.
+    #[serde(default)]
+    pub mediapipe_dir: Option<String>,
+    /// Per-image FAN-68 `.npy` folder, optional.
+    #[serde(default)]
+    pub fan_dir: Option<String>,
+    /// File-name prefixes to keep (all when empty), e.g. `["neutral_front_", "canada_"]`.
+    #[serde(default)]
+    pub include: Vec<String>,
+    /// Share of samples drawn from this source; shares are normalised over the sources.
+    #[serde(default = "one")]
+    pub percentage: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    pub train: Vec<DataSource>,
+    pub validation: Vec<DataSource>,
+    /// Crop side in pixels (224 in the paper; smaller for CPU runs).
+    pub image_size: usize,
+    pub train_scale_min: f64,
+    pub train_scale_max: f64,
+    pub test_scale: f64,
+    /// The official photometric + affine augmentations.
+    pub augment: bool,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            train: vec![],
+            validation: vec![],
+            image_size: 224,
+            train_scale_min: 1.2,
+            train_scale_max: 1.8,
+            test_scale: 1.6,
+            augment: true,
+        }
+    }
+}
+
+/// Loss weights (`train.loss_weights` of the official config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossWeights {
+    pub landmark_loss: f64,
+    pub perceptual_vgg_loss: f64,
+    pub reconstruction_loss: f64,
+    pub emotion_loss: f64,
+    pub jaw_regularization: f64,
+    pub expression_regularization: f64,
+    pub shape_regularization: f64,
+    pub cycle_loss: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights {
+            landmark_loss: 100.0,
+            perceptual_vgg_loss: 10.0,
+            reconstruction_loss: 10.0,
+            emotion_loss: 0.0,
+            jaw_regularization: 1e-2,
+            expression_regularization: 1e-3,
+            shape_regularization: 100.0,
+            cycle_loss: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stage: Stage,
+    /// Base learning rate: the translator uses it, the encoder 0.25 of it.
+    pub lr: f64,
+    pub encoder_lr_scale: f64,
+    /// Cosine annealing to this fraction of each learning rate over the run.
+    pub min_lr_fraction: f64,
+    pub translator_betas: [f64; 2],
+    pub batch_size: usize,
+    pub iterations: u64,
+    pub seed: u64,
+    /// Share of face pixels kept as "extra points" in the reconstruction path.
+    pub mask_ratio: f64,
+    pub mask_dilation_radius: usize,
+    /// Random 11x11 patch removal probability in the cycle path.
+    pub cycle_random_mask: f64,
+    /// Gradient-norm clip of the translator in the cycle path.
+    pub translator_grad_clip: f64,
+    pub optimize_pose: bool,
+    pub optimize_shape: bool,
+    pub optimize_expression: bool,
+    pub loss_weights: LossWeights,
+    pub log_losses_every: u64,
+    pub visualize_every: u64,
+    pub validate_every: u64,
+    pub save_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            stage: Stage::Core,
+            lr: 1e-3,
+            encoder_lr_scale: 0.25,
+            min_lr_fraction: 0.01,
+            translator_betas: [0.5, 0.999],
+            batch_size: 32,
+            iterations: 50 * 50_000 / 32,
+            seed: 0,
+            mask_ratio: 0.01,
+            mask_dilation_radius: 10,
+            cycle_random_mask: 0.005,
+            translator_grad_clip: 0.1,
+            optimize_pose: false,
+            optimize_shape: false,
+            optimize_expression: true,
+            loss_weights: LossWeights::default(),
+            log_losses_every: 10,
+            visualize_every: 50,
+            validate_every: 500,
+            save_every: 1000,
+        }
+    }
+}
+
+/// Network sizes (`arch` of the official config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ArchConfig {
+    pub num_expression: usize,
+    pub num_shape: usize,
+    pub use_eyelids: bool,
+    pub enable_fuse_generator: bool,
+    pub translator_init_features: usize,
+    pub translator_res_blocks: usize,
+}
+
+impl Default for ArchConfig {
+    fn default() -> Self {
+        ArchConfig {
+            num_expression: 50,
+            num_shape: 300,
+            use_eyelids: true,
+            enable_fuse_generator: true,
+            translator_init_features: 32,
+            translator_res_blocks: 5,
+        }
+    }
+}
+
+/// A whole run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// The face model + assets (a bundle; its weights, if any, initialise the networks).
+    pub model: String,
+    /// Where logs, grids and checkpoints go.
+    pub output_dir: String,
+    /// Folder of expression templates in the FaMoS-fit format (optional).
+    pub templates: Option<String>,
+    pub data: DataConfig,
+    pub train: TrainConfig,
+    pub arch: ArchConfig,
+}
+
+impl Config {
+    /// Parse TOML, refusing unknown keys and invalid values.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let c: Config = toml::from_str(text).map_err(|e| format!("config: {e}"))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Apply `section.key=value` overrides (values in TOML syntax), then validate.
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<Self, String> {
+        let mut doc: toml::Table = toml::from_str(&self.to_toml()).map_err(|e| e.to_string())?;
+        for o in overrides {
+            let (path, value) = o
+                .split_once('=')
+                .ok_or_else(|| format!("override {o:?}: expected key=value"))?;
+            let keys: Vec<&str> = path.trim().split('.').collect();
+            let parsed: toml::Value = match format!("v = {}", value.trim()).parse::<toml::Table>() {
+                Ok(mut t) => t.remove("v").expect("parsed key"),
+                Err(_) => toml::Value::String(value.trim().to_string()),
+            };
+            let (last, parents) = keys
+                .split_last()
+                .ok_or_else(|| format!("override {o:?}: empty key"))?;
+            let mut table = &mut doc;
+            for k in parents {
+                table = table
+                    .entry(k.to_string())
+                    .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                    .as_table_mut()
+                    .ok_or_else(|| format!("override {o:?}: {k} is not a section"))?;
+            }
+            table.insert(last.to_string(), parsed);
+        }
+        Self::from_toml(&toml::to_string(&doc).map_err(|e| e.to_string())?)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let t = &self.train;
+        let d = &self.data;
+        let check = |ok: bool, msg: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(format!("config: {msg}"))
+            }
+        };
+        check(t.batch_size >= 1, "train.batch_size must be at least 1")?;
+        check(t.lr > 0.0 && t.lr.is_finite(), "train.lr must be positive")?;
+        check(
+            (0.0..=1.0).contains(&t.min_lr_fraction),
+            "train.min_lr_fraction must be in [0, 1]",
+        )?;
+        check(
+            t.translator_betas.iter().all(|b| (0.0..1.0).contains(b)),
+            "train.translator_betas must be in [0, 1)",
+        )?;
+        check(
+            (0.0..=1.0).contains(&t.mask_ratio),
+            "train.mask_ratio must be in [0, 1]",
+        )?;
+        check(
+            d.image_size >= 32 && d.image_size % 16 == 0,
+            "data.image_size must be a multiple of 16, at least 32",
+        )?;
+        check(
+            0.0 < d.train_scale_min && d.train_scale_min <= d.train_scale_max,
+            "data.train_scale_min must be positive and at most train_scale_max",
+        )?;
+        check(d.test_scale > 0.0, "data.test_scale must be positive")?;
+        check(
+            d.train
+                .iter()
+                .chain(&d.validation)
+                .all(|s| s.percentage >= 0.0),
+            "data percentages must be ≥ 0",
+        )?;
+        check(
+            self.arch.num_expression >= 1 && self.arch.num_shape >= 1,
+            "arch sizes must be positive",
+        )?;
+        let w = &t.loss_weights;
+        let weights = [
+            w.landmark_loss,
+            w.perceptual_vgg_loss,
+            w.reconstruction_loss,
+            w.emotion_loss,
+            w.jaw_regularization,
+            w.expression_regularization,
+            w.shape_regularization,
+            w.cycle_loss,
+        ];
+        check(
+            weights.iter().all(|x| x.is_finite() && *x >= 0.0),
+            "loss weights must be finite and ≥ 0",
+        )?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = Config::default();
+        assert_eq!(c.train.batch_size, 32);
+        assert_eq!(c.train.lr * c.train.encoder_lr_scale, 0.25e-3);
+        assert_eq!(c.train.translator_betas, [0.5, 0.999]);
+        assert_eq!(
+            (
+                c.data.train_scale_min,
+                c.data.train_scale_max,
+                c.data.test_scale
+            ),
+            (1.2, 1.8, 1.6)
+        );
+        assert_eq!(c.train.loss_weights.landmark_loss, 100.0);
+        assert_eq!(c.train.translator_grad_clip, 0.1);
+    }
+
+    #[test]
+    fn round_trip_and_overrides() {
+        let c = Config {
+            model: "m.bundle".into(),
+            ..Config::default()
+        };
+        assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c);
+        let o = c
+            .with_overrides(&[
+                "train.batch_size=4".into(),
+                "data.image_size=128".into(),
+                "output_dir=runs/x".into(),
+            ])
+            .unwrap();
+        assert_eq!(
+            (o.train.batch_size, o.data.image_size, o.output_dir.as_str()),
+            (4, 128, "runs/x")
+        );
+        let o = c
+            .with_overrides(&["train.loss_weights.cycle_loss=0.5".into()])
+            .unwrap();
+        assert_eq!(o.train.loss_weights.cycle_loss, 0.5);
+    }
+
+    #[test]
+    fn bad_configs_are_errors_that_say_why() {
+        let e = Config::from_toml("[train]\nbatchsize = 3\n").unwrap_err();
+        assert!(e.contains("batchsize"), "{e}");
+        let e = Config::from_toml("[train]\nbatch_size = 0\n").unwrap_err();
+        assert!(e.contains("batch_size"), "{e}");
+        let e = Config::from_toml("[data]\nimage_size = 100\n").unwrap_err();
+        assert!(e.contains("image_size"), "{e}");
+        let e = Config::default()
+            .with_overrides(&["train.lr".into()])
+            .unwrap_err();
+        assert!(e.contains("key=value"), "{e}");
+        assert!(Config::from_toml("[train]\nstage = \"finetune\"\n").is_err());
+    }
+}

@@ -1,0 +1,5 @@
+//! smirk-trainer: SMIRK's training (SPEC §6) on the smirk core's own modules — data, the
+//! differentiable render, both paths, and export to the library's bundle.
+
+pub mod config;
+pub mod cycle;
