@@ -1,5 +1,8 @@
 //! smirk-trainer: SMIRK's training (SPEC §6) on the smirk core's own modules — data, the
 //! differentiable render, both paths, and export to the library's bundle.
 
+pub mod augment;
 pub mod config;
 pub mod cycle;
+pub mod data;
+pub mod losses;

@@ -1,0 +1,147 @@
+//! The losses of both paths (SPEC §6) as tensor functions, plus the weight-free perceptual
+//! substitute used when no VGG16 weights are supplied: 1 − MS-SSIM (Wang et al. 2003) with a
+//! Gaussian window, over as many scales as the image size allows.
+
+use burn::tensor::module::{avg_pool2d, conv2d};
+use burn::tensor::ops::{AvgPoolOptions, ConvOptions};
+use burn::tensor::{Tensor, TensorData};
+
+/// Mean squared error over all elements.
+pub fn mse<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
+    (a - b).powi_scalar(2).mean()
+}
+
+/// Mean absolute error over all elements.
+pub fn l1<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
+    (a - b).abs().mean()
+}
+
+/// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
+/// `use_base_model_for_regularization: False`).
+pub fn regularizer(x: Tensor<2>) -> Tensor<1> {
+    x.powi_scalar(2).mean()
+}
+
+/// MSE of the 17 FAN contour points over the samples that have FAN landmarks
+/// (`pred`, `gt`: `[N, 68, 2]`); `None` when no sample has them.
+pub fn fan_contour_loss(pred: Tensor<3>, gt: Tensor<3>, valid: &[bool]) -> Option<Tensor<1>> {
+    let rows: Vec<i64> = valid.iter().enumerate().filter(|(_, v)| **v).map(|(i, _)| i as i64).collect();
+    if rows.is_empty() {
+        return None;
+    }
+    let device = pred.device();
+    let idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(rows.clone(), [rows.len()]), &device);
+    let [_, _, c] = pred.dims();
+    let p = pred.select(0, idx.clone()).slice([0..rows.len(), 0..17, 0..c]);
+    let g = gt.select(0, idx).slice([0..rows.len(), 0..17, 0..c]);
+    Some(mse(p, g))
+}
+
+/// A normalised 1-D Gaussian, as the separable SSIM window.
+fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
+    let c = (size as f32 - 1.0) / 2.0;
+    let g: Vec<f32> = (0..size).map(|i| (-((i as f32 - c).powi(2)) / (2.0 * sigma * sigma)).exp()).collect();
+    let s: f32 = g.iter().sum();
+    g.into_iter().map(|v| v / s).collect()
+}
+
+/// Per-channel blur with a `win x win` Gaussian (valid padding).
+fn blur(x: Tensor<4>, win: usize) -> Tensor<4> {
+    let [_, c, _, _] = x.dims();
+    let g = gaussian(win, 1.5);
+    let k: Vec<f32> = (0..c).flat_map(|_| g.iter().flat_map(|a| g.iter().map(move |b| a * b))).collect();
+    let w = Tensor::<4>::from_data(TensorData::new(k, [c, 1, win, win]), &x.device());
+    conv2d(x, w, None, ConvOptions::new([1, 1], [0, 0], [1, 1], c))
+}
+
+/// (mean SSIM, mean contrast-structure term) at one scale.
+fn ssim_terms(a: Tensor<4>, b: Tensor<4>, win: usize) -> (Tensor<1>, Tensor<1>) {
+    let (c1, c2) = (0.01f32.powi(2), 0.03f32.powi(2));
+    let mu_a = blur(a.clone(), win);
+    let mu_b = blur(b.clone(), win);
+    let (aa, bb, ab) = (mu_a.clone().powi_scalar(2), mu_b.clone().powi_scalar(2), mu_a * mu_b);
+    let s_a = blur(a.clone().powi_scalar(2), win) - aa.clone();
+    let s_b = blur(b.clone().powi_scalar(2), win) - bb.clone();
+    let s_ab = blur(a * b, win) - ab.clone();
+    let cs = (s_ab * 2.0 + c2) / (s_a + s_b + c2);
+    let l = (ab * 2.0 + c1) / (aa + bb + c1);
+    ((l * cs.clone()).mean(), cs.mean())
+}
+
+/// 1 − MS-SSIM of images in [0, 1] (`[N, C, H, W]`). Scales halve the image while the coarsest
+/// stays at least twice the 11-px window (4 scales at 224, 2 at 64), with the standard weights
+/// renormalised over the scales used.
+pub fn ms_ssim_loss(a: Tensor<4>, b: Tensor<4>) -> Tensor<1> {
+    const WEIGHTS: [f32; 5] = [0.0448, 0.2856, 0.3001, 0.2363, 0.1333];
+    let win = 11;
+    let [_, _, h, w] = a.dims();
+    let mut scales = 1;
+    while scales < 5 && (h.min(w) >> scales) >= 2 * win {
+        scales += 1;
+    }
+    let total: f32 = WEIGHTS[..scales].iter().sum();
+    let (mut a, mut b) = (a, b);
+    let mut loss = None::<Tensor<1>>;
+    for (s, wgt) in WEIGHTS[..scales].iter().enumerate() {
+        let (ssim, cs) = ssim_terms(a.clone(), b.clone(), win);
+        let term = if s + 1 == scales { ssim } else { cs };
+        // Weighted arithmetic combination (a stable stand-in for the product of powers).
+        let t = term * (wgt / total);
+        loss = Some(match loss {
+            Some(l) => l + t,
+            None => t,
+        });
+        if s + 1 < scales {
+            let half = || AvgPoolOptions::new([2, 2]).with_stride([2, 2]);
+            a = avg_pool2d(a, half());
+            b = avg_pool2d(b, half());
+        }
+    }
+    -loss.expect("at least one scale") + 1.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Device;
+
+    fn scalar(t: Tensor<1>) -> f32 {
+        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]
+    }
+
+    #[test]
+    fn hand_computed_values() {
+        let d = Device::default();
+        let a = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [2, 2]), &d);
+        let b = Tensor::<2>::zeros([2, 2], &d);
+        assert!((scalar(mse(a.clone(), b.clone())) - 7.5).abs() < 1e-6);
+        assert!((scalar(l1(a.clone(), b)) - 2.5).abs() < 1e-6);
+        assert!((scalar(regularizer(a)) - 7.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fan_loss_uses_valid_rows_and_the_contour_only() {
+        let d = Device::default();
+        let pred = Tensor::<3>::zeros([2, 68, 2], &d);
+        // Row 0 is off by 1 on the contour and by 100 elsewhere; row 1 is invalid and way off.
+        let mut g = vec![0f32; 2 * 68 * 2];
+        for k in 0..68 * 2 {
+            g[k] = if k < 17 * 2 { 1.0 } else { 100.0 };
+            g[68 * 2 + k] = 1e6;
+        }
+        let gt = Tensor::<3>::from_data(TensorData::new(g, [2, 68, 2]), &d);
+        assert!((scalar(fan_contour_loss(pred.clone(), gt.clone(), &[true, false]).unwrap()) - 1.0).abs() < 1e-6);
+        assert!(fan_contour_loss(pred, gt, &[false, false]).is_none());
+    }
+
+    #[test]
+    fn ms_ssim_is_zero_for_equal_images_and_grows_with_noise() {
+        let d = Device::default();
+        let x = Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Uniform(0.0, 1.0), &d);
+        assert!(scalar(ms_ssim_loss(x.clone(), x.clone())).abs() < 1e-4);
+        let small = x.clone() + Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 0.02), &d);
+        let big = x.clone() + Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 0.3), &d);
+        let (ls, lb) = (scalar(ms_ssim_loss(small, x.clone())), scalar(ms_ssim_loss(big, x)));
+        assert!(0.0 < ls && ls < lb, "{ls} {lb}");
+    }
+}
