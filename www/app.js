@@ -31,6 +31,7 @@ const app = {
   editing: false,
   editPending: false,
   editTimer: 0,
+  reconstructions: 0, // how many have finished, for the end-to-end test
 };
 globalThis.smirkDemo = app; // for the console and the end-to-end test
 
@@ -60,6 +61,14 @@ window.addEventListener("error", (e) => showError(e.error || e.message, "unexpec
 window.addEventListener("unhandledrejection", (e) => showError(e.reason, "unexpected error"));
 
 function setState(s) { document.body.dataset.state = s; }
+
+/** Lets the browser paint (a status line, a busy mark) before a long synchronous wasm call. */
+function nextPaint() {
+  return new Promise((resolve) => {
+    const t = setTimeout(resolve, 100); // rAF does not fire in a hidden tab
+    requestAnimationFrame(() => setTimeout(() => { clearTimeout(t); resolve(); }, 0));
+  });
+}
 function faceStatus(text) { $("face-status").textContent = text; }
 
 // ---------------------------------------------------------------- pictures
@@ -201,8 +210,16 @@ async function loadModel(source) {
     if (app.photo && app.faceInput) await reconstruct(app.faceInput);
   } catch (e) {
     label.textContent = "Model not loaded";
+    showError(e, `loading the model (backend ${app.backend})`);
+    if (app.backend === "webgpu" && app.Smirk) {
+      // WebGPU asked for but not to be had: say so, and carry on on the CPU
+      app.backend = "cpu";
+      $("backend-select").value = "cpu";
+      showError("loading on the CPU backend instead", "WebGPU");
+      setTimeout(() => loadModel(source), 0);
+      return;
+    }
     setState(app.smirk ? "ready" : "no-model");
-    showError(e, "loading the model");
   } finally {
     for (const b of document.querySelectorAll("#backend-apply, #own-convert")) b.disabled = false;
   }
@@ -281,10 +298,12 @@ async function reconstruct(input, extraTimings = {}) {
   document.body.dataset.face = input.landmarks ? "landmarks" : input.box ? "box" : "whole";
   const t0 = performance.now();
   try {
-    const image = app.photo.getContext("2d").getImageData(0, 0, app.photo.width, app.photo.height);
+    await nextPaint();
+    const image = app.photo.getContext("2d", { willReadFrequently: true }).getImageData(0, 0, app.photo.width, app.photo.height);
     const rec = await app.smirk.reconstruct(image, input);
     const wall = performance.now() - t0;
     app.rec = rec;
+    app.reconstructions++;
     app.faceInput = input;
     app.lastEdit = null;
     app.editGen++;
@@ -459,6 +478,7 @@ async function runEdit() {
       app.editPending = false;
       const gen = app.editGen;
       const rec = app.rec;
+      await nextPaint();
       const t0 = performance.now();
       const result = await app.smirk.edit(rec, collectChanges());
       if (gen !== app.editGen || rec !== app.rec) continue; // reset or a new photo meanwhile
