@@ -9,6 +9,8 @@
 //!
 //! Every other module converts between these frames only through the functions here.
 
+use burn::tensor::{Tensor, TensorData};
+
 use crate::error::{Result, SmirkError};
 
 /// Side of the square crop that SMIRK's networks read and its renderer draws, in pixels.
@@ -17,13 +19,46 @@ pub const CROP_SIZE: usize = 224;
 /// What SMIRK adds to the screen-space depth before rasterising (PyTorch3D's near plane is 0).
 pub const RASTER_DEPTH_OFFSET: f32 = 10.0;
 
+/// Signs taking the camera frame `(X, Y, Z)` to screen space `(X, −Y, −Z)`.
+///
+/// Both [`project_point`] and [`project_tensor`] are written as
+/// `SCREEN_SIGNS[d] · (s · (p[d] + t[d]))` with `t = (tx, ty, 0)`, so the host and tensor
+/// projections are the same float operations in the same order.
+pub const SCREEN_SIGNS: [f32; 3] = [1.0, -1.0, -1.0];
+
+/// The camera's translation `(tx, ty)` as a 3-vector (no translation in depth).
+#[inline]
+fn camera_translation(cam: [f32; 3]) -> [f32; 3] {
+    [cam[1], cam[2], 0.0]
+}
+
 /// Projects one model-space point with `cam = (s, tx, ty)` into screen space `(X, −Y, −Z)`.
 ///
 /// Same operation order as the official `batch_orth_proj`: translate, then scale.
 #[inline]
 pub fn project_point(p: [f32; 3], cam: [f32; 3]) -> [f32; 3] {
-    let [s, tx, ty] = cam;
-    [s * (p[0] + tx), -(s * (p[1] + ty)), -(s * p[2])]
+    let s = cam[0];
+    let t = camera_translation(cam);
+    std::array::from_fn(|d| SCREEN_SIGNS[d] * (s * (p[d] + t[d])))
+}
+
+/// Tensor version of [`project_vertices`]: model-space vertices `[N, V, 3]` and cameras
+/// `[N, 3]` (`s, tx, ty` per row) to screen space `[N, V, 3]`, differentiable in both.
+///
+/// The same operations as [`project_point`] (translate, scale, then the [`SCREEN_SIGNS`]), so
+/// the two agree bit for bit.
+pub fn project_tensor(vertices: Tensor<3>, cam: Tensor<2>) -> Tensor<3> {
+    let [n, _, _] = vertices.dims();
+    let device = vertices.device();
+    let scale = cam.clone().slice([0..n, 0..1]).reshape([n, 1, 1]);
+    // t = (tx, ty, 0), as `camera_translation`.
+    let translation = Tensor::cat(
+        vec![cam.slice([0..n, 1..3]), Tensor::zeros([n, 1], &device)],
+        1,
+    )
+    .reshape([n, 1, 3]);
+    let signs = Tensor::<3>::from_data(TensorData::new(SCREEN_SIGNS.to_vec(), [1, 1, 3]), &device);
+    (vertices + translation) * scale * signs
 }
 
 /// Projects model-space vertices (`V x 3`, row-major) into screen space (`V x 3`).
@@ -80,6 +115,16 @@ pub fn ndc_to_pixel(u: f32, size: usize) -> f32 {
     0.5 * (1.0 + u) * size as f32
 }
 
+/// Tensor version of [`ndc_to_pixel`] (e.g. projected landmarks to pixels), the same operations.
+pub fn ndc_to_pixel_tensor<const D: usize>(u: Tensor<D>, size: usize) -> Tensor<D> {
+    (u + 1.0) * 0.5 * size as f32
+}
+
+/// Tensor version of [`pixel_to_ndc`] (e.g. ground-truth landmarks to `[−1, 1]`).
+pub fn pixel_to_ndc_tensor<const D: usize>(p: Tensor<D>, size: usize) -> Tensor<D> {
+    p / size as f32 * 2.0 - 1.0
+}
+
 /// Integer pixel of a normalised coordinate, truncated towards zero like torch's `.long()` and
 /// not clamped (callers clamp x and y; the depth column stays as is).
 #[inline]
@@ -129,6 +174,37 @@ mod tests {
         assert!((p[0] - 1.2).abs() < 1e-6);
         assert!((p[1] - 0.6).abs() < 1e-6);
         assert!((p[2] + 0.6).abs() < 1e-6);
+    }
+
+    #[test]
+    fn tensor_projection_equals_host_projection() {
+        let device = burn::tensor::Device::default();
+        let verts: Vec<f32> = (0..2 * 4 * 3)
+            .map(|k| ((k * 37 % 23) as f32 - 11.0) * 0.0137)
+            .collect();
+        let cams = [[8.3f32, 0.011, -0.027], [5.1, -0.04, 0.002]];
+        let vt = Tensor::<3>::from_data(TensorData::new(verts.clone(), [2, 4, 3]), &device);
+        let ct = Tensor::<2>::from_data(TensorData::new(cams.concat(), [2, 3]), &device);
+        let got: Vec<f32> = project_tensor(vt.clone(), ct)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        for (b, cam) in cams.iter().enumerate() {
+            let want = project_vertices(&verts[b * 12..(b + 1) * 12], *cam).unwrap();
+            assert_eq!(&got[b * 12..(b + 1) * 12], &want[..]);
+        }
+        let px: Vec<f32> = ndc_to_pixel_tensor(vt.clone(), CROP_SIZE)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let back: Vec<f32> = pixel_to_ndc_tensor(ndc_to_pixel_tensor(vt, CROP_SIZE), CROP_SIZE)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        for (k, &u) in verts.iter().enumerate() {
+            assert_eq!(px[k], ndc_to_pixel(u, CROP_SIZE));
+            assert_eq!(back[k], pixel_to_ndc(ndc_to_pixel(u, CROP_SIZE), CROP_SIZE));
+        }
     }
 
     #[test]

@@ -6,6 +6,7 @@ pub mod bundle;
 pub mod camera;
 pub mod crop;
 pub mod device;
+pub mod diff_render;
 pub mod encoder;
 pub mod error;
 pub mod flame;
