@@ -24,14 +24,7 @@ use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 
 use crate::camera::pixel_center_ndc;
 use crate::error::{Result, SmirkError};
-use crate::render::{self, ALBEDO, LIGHT_DIRECTIONS, LIGHT_INTENSITY};
-
-/// PyTorch3D's `kEpsilon`, added to the signed area in the barycentrics (as in
-/// `render::rasterize`, where the constant is private).
-const K_EPSILON: f32 = 1e-8;
-
-/// `F.normalize`'s eps for the vertex normals (as in `render::vertex_normals`).
-const NORMAL_EPS: f32 = 1e-6;
+use crate::render::{self, ALBEDO, K_EPSILON, LIGHT_DIRECTIONS, LIGHT_INTENSITY, NORMAL_EPS};
 
 /// A differentiable render of a batch.
 #[derive(Debug, Clone)]
@@ -83,10 +76,9 @@ impl DiffRenderer {
         let int = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [3 * nt]), device);
         // Normalised exactly as `render::shade` does.
         let mut lights = vec![0f32; 3 * LIGHT_DIRECTIONS.len()];
-        for (k, l) in LIGHT_DIRECTIONS.iter().enumerate() {
-            let len = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt().max(1e-12);
+        for (k, l) in render::unit_lights().iter().enumerate() {
             for d in 0..3 {
-                lights[d * LIGHT_DIRECTIONS.len() + k] = l[d] / len;
+                lights[d * LIGHT_DIRECTIONS.len() + k] = l[d];
             }
         }
         Ok(DiffRenderer {

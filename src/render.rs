@@ -11,7 +11,7 @@ use crate::camera::{check_points3, pixel_center_ndc, pixel_span, raster_depth};
 use crate::error::{Result, SmirkError};
 
 /// PyTorch3D's `kEpsilon`: added to the triangle area in barycentrics, and the degenerate-area cut.
-const K_EPSILON: f32 = 1e-8;
+pub(crate) const K_EPSILON: f32 = 1e-8;
 
 /// Albedo of SMIRK's render, the same for all three channels.
 pub const ALBEDO: f32 = 180.0 / 255.0;
@@ -103,7 +103,9 @@ pub fn vertex_normals(vertices: &[f32], faces: &[[u32; 3]], triangles: &[u32]) -
     }
     let mut out = Vec::with_capacity(3 * nv);
     for n in acc {
-        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-6);
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+            .sqrt()
+            .max(NORMAL_EPS);
         out.extend_from_slice(&[n[0] / len, n[1] / len, n[2] / len]);
     }
     Ok(out)
@@ -244,13 +246,22 @@ pub fn render(
     })
 }
 
+/// `F.normalize`'s eps for vertex normals.
+pub(crate) const NORMAL_EPS: f32 = 1e-6;
+
+/// The light directions of [`LIGHT_DIRECTIONS`], normalised.
+pub(crate) fn unit_lights() -> [[f32; 3]; 5] {
+    LIGHT_DIRECTIONS.map(|l| {
+        let len = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt().max(1e-12);
+        [l[0] / len, l[1] / len, l[2] / len]
+    })
+}
+
 /// Shading of a (not necessarily unit) normal: mean over the five lights of
 /// `clamp(n · l̂, 0, 1) · 1.7` (the official `add_directionlight`).
 pub fn shade(normal: [f32; 3]) -> f32 {
     let mut sum = 0.0f32;
-    for l in LIGHT_DIRECTIONS {
-        let len = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt().max(1e-12);
-        let d = [l[0] / len, l[1] / len, l[2] / len];
+    for d in unit_lights() {
         let dot = normal[0] * d[0] + normal[1] * d[1] + normal[2] * d[2];
         sum += dot.clamp(0.0, 1.0) * LIGHT_INTENSITY;
     }

@@ -315,6 +315,13 @@ fn npz_round_trip() {
         ("bool", arr(&[2], ArrayData::Bool(vec![false, true]))),
         ("scalar", arr(&[], ArrayData::F32(vec![7.0]))),
         ("empty", arr(&[0, 3], ArrayData::F32(vec![]))),
+        (
+            "names",
+            arr(
+                &[3],
+                ArrayData::Str(vec!["a.jpg".into(), "".into(), "ünï_çødé.png".into()]),
+            ),
+        ),
     ];
     let refs: Vec<(&str, &NdArray)> = arrays.iter().map(|(k, v)| (*k, v)).collect();
     let bytes = write_npz(&refs).unwrap();
@@ -323,6 +330,51 @@ fn npz_round_trip() {
     for (k, v) in &arrays {
         assert_eq!(&back[*k], v, "{k}");
     }
+}
+
+/// A version-1 `.npy` with this header dict and raw data.
+fn npy_v1(header: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = header.to_string();
+    h.push_str(&" ".repeat((64 - (10 + h.len() + 1) % 64) % 64));
+    h.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((h.len() as u16).to_le_bytes());
+    out.extend(h.as_bytes());
+    out.extend(data);
+    out
+}
+
+#[test]
+fn string_arrays() {
+    // numpy's own `<U24` names of a dataset.
+    let npz = read(shared("data/london/landmarks.npz"));
+    let names = read_npz(&npz).unwrap()["names"].to_strings().unwrap();
+    assert_eq!(names.len(), 244);
+    assert_eq!(names[0], "canada_003f.jpg");
+    // Byte strings, and big-endian unicode, with trailing NULs stripped.
+    let s = read_npy(&npy_v1(
+        "{'descr': '|S3', 'fortran_order': False, 'shape': (2,), }",
+        b"ab\0xyz",
+    ))
+    .unwrap();
+    assert_eq!(s.to_strings().unwrap(), ["ab", "xyz"]);
+    let u = read_npy(&npy_v1(
+        "{'descr': '>U2', 'fortran_order': False, 'shape': (1,), }",
+        &[0, 0, 0, b'h', 0, 0, 0, 0],
+    ))
+    .unwrap();
+    assert_eq!(u.to_strings().unwrap(), ["h"]);
+    // Strings are not numbers, numbers are not strings.
+    assert!(u.to_f32().unwrap_err().to_string().contains("str array"));
+    assert!(arr(&[1], ArrayData::F32(vec![1.0])).to_strings().is_err());
+    let bad = npy_v1(
+        "{'descr': '<U1', 'fortran_order': False, 'shape': (1,), }",
+        &0xD800u32.to_le_bytes(),
+    );
+    assert!(
+        read_npy(&bad).is_err(),
+        "a lone surrogate is not a character"
+    );
 }
 
 /// The tiny FLAME-structured model of tests/data, as named arrays.

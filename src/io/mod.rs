@@ -37,6 +37,9 @@ pub enum ArrayData {
     Bool(Vec<bool>),
     /// Python objects of an `dtype=object` array (e.g. the dict inside `landmark_embedding.npy`).
     Object(Vec<Value>),
+    /// Fixed-width strings (`<U…` unicode or `|S…` bytes, trailing NULs stripped), e.g. the
+    /// `names` of a dataset's `landmarks.npz`.
+    Str(Vec<String>),
 }
 
 /// Applies `$body` to the vector inside any numeric variant (binding it as `$v`).
@@ -55,6 +58,7 @@ macro_rules! numeric {
             ArrayData::U64($v) => $body,
             ArrayData::Bool($v) => $body,
             ArrayData::Object($obj) => $other,
+            ArrayData::Str($obj) => $other,
         }
     };
 }
@@ -84,6 +88,7 @@ impl ArrayData {
             ArrayData::U64(_) => "uint64",
             ArrayData::Bool(_) => "bool",
             ArrayData::Object(_) => "object",
+            ArrayData::Str(_) => "str",
         }
     }
 
@@ -107,6 +112,7 @@ impl ArrayData {
             ArrayData::U64(v) => g!(U64, v),
             ArrayData::Bool(v) => g!(Bool, v),
             ArrayData::Object(v) => g!(Object, v),
+            ArrayData::Str(v) => g!(Str, v),
         }
     }
 }
@@ -217,8 +223,22 @@ impl NdArray {
         numeric!(&self.data, v => ints(v, t, "uint32"), _o => Err(self.not_numeric()))
     }
 
+    /// All elements as strings (string arrays only).
+    pub fn to_strings(&self) -> Result<Vec<String>> {
+        match &self.data {
+            ArrayData::Str(v) => Ok(v.clone()),
+            d => Err(SmirkError::Invalid(format!(
+                "{} array where strings were expected",
+                d.dtype_name()
+            ))),
+        }
+    }
+
     fn not_numeric(&self) -> SmirkError {
-        SmirkError::Invalid("object array where numbers were expected".into())
+        SmirkError::Invalid(format!(
+            "{} array where numbers were expected",
+            self.data.dtype_name()
+        ))
     }
 
     /// Reorders Fortran-order (column-major) elements of this shape into C order.

@@ -16,7 +16,8 @@ fn bad(msg: impl Into<String>) -> SmirkError {
     SmirkError::format("npy", msg)
 }
 
-/// An element type: NumPy kind (`f`, `i`, `u`, `b`, `O`), size in bytes, byte order.
+/// An element type: NumPy kind (`f`, `i`, `u`, `b`, `O`, `U`, `S`), size in bytes (4 per
+/// character for `U`), byte order.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Dtype {
     pub kind: char,
@@ -39,11 +40,19 @@ impl Dtype {
                 .parse()
                 .map_err(|_| bad(format!("unsupported dtype {s:?}")))?,
         };
+        // `<U7` counts characters of 4 bytes (UTF-32).
+        let size = if kind == 'U' {
+            size.checked_mul(4)
+                .ok_or_else(|| bad(format!("unsupported dtype {s:?}")))?
+        } else {
+            size
+        };
         let ok = match kind {
             'f' => matches!(size, 4 | 8),
             'i' | 'u' => matches!(size, 1 | 2 | 4 | 8),
             'b' => size == 1,
             'O' => size == 8,
+            'U' | 'S' => size >= 1,
             _ => false,
         };
         if !ok {
@@ -94,6 +103,37 @@ pub(crate) fn decode(dt: Dtype, raw: &[u8], n: usize) -> Result<ArrayData> {
         ('u', 4) => num!(U32, u32),
         ('u', 8) => num!(U64, u64),
         ('b', 1) => ArrayData::Bool(raw.iter().map(|&b| b != 0).collect()),
+        ('U', _) => ArrayData::Str(
+            raw.chunks_exact(dt.size)
+                .map(|c| {
+                    let units = c.chunks_exact(4).map(|u| {
+                        let a = [u[0], u[1], u[2], u[3]];
+                        if dt.big_endian {
+                            u32::from_be_bytes(a)
+                        } else {
+                            u32::from_le_bytes(a)
+                        }
+                    });
+                    let mut s = units
+                        .map(|u| {
+                            char::from_u32(u)
+                                .ok_or_else(|| bad(format!("invalid code point {u:#x} in string")))
+                        })
+                        .collect::<Result<String>>()?;
+                    s.truncate(s.trim_end_matches('\0').len());
+                    Ok(s)
+                })
+                .collect::<Result<_>>()?,
+        ),
+        ('S', _) => ArrayData::Str(
+            raw.chunks_exact(dt.size)
+                .map(|c| {
+                    let end = c.iter().rposition(|&b| b != 0).map_or(0, |k| k + 1);
+                    String::from_utf8(c[..end].to_vec())
+                        .map_err(|_| bad("byte string that is not UTF-8"))
+                })
+                .collect::<Result<_>>()?,
+        ),
         _ => return Err(bad(format!("cannot decode dtype {dt:?} from bytes"))),
     })
 }
@@ -314,8 +354,20 @@ pub fn read_npz(bytes: &[u8]) -> Result<BTreeMap<String, NdArray>> {
 }
 
 /// Writes one array as `.npy` (format 1.0, or 2.0 for huge headers), little-endian C order.
+/// Strings are written as `<U…` of the longest string's length.
 pub fn write_npy(a: &NdArray) -> Result<Vec<u8>> {
+    let str_width = match &a.data {
+        ArrayData::Str(v) => v
+            .iter()
+            .map(|s| s.chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(1),
+        _ => 0,
+    };
+    let str_descr = format!("<U{str_width}");
     let descr = match &a.data {
+        ArrayData::Str(_) => str_descr.as_str(),
         ArrayData::F32(_) => "<f4",
         ArrayData::F64(_) => "<f8",
         ArrayData::I8(_) => "|i1",
@@ -363,6 +415,13 @@ pub fn write_npy(a: &NdArray) -> Result<Vec<u8>> {
                 $(ArrayData::$var(v) => out.extend(v.iter().flat_map(|x| x.to_le_bytes())),)*
                 ArrayData::Bool(v) => out.extend(v.iter().map(|&b| b as u8)),
                 ArrayData::Object(_) => unreachable!("rejected above"),
+                ArrayData::Str(v) => {
+                    for s in v {
+                        let n = s.chars().count();
+                        out.extend(s.chars().flat_map(|c| (c as u32).to_le_bytes()));
+                        out.extend(std::iter::repeat_n(0u8, 4 * (str_width - n)));
+                    }
+                }
             }
         };
     }

@@ -1,0 +1,605 @@
+//! The data pipeline on `../shared/data` (or `$SMIRK_SHARED/data`) and on small synthetic folders
+//! written to the temp directory: shapes and ranges, determinism, the crop against an independent
+//! recomputation, the mask following the landmarks through the affine augmentation, percentage
+//! mixing, the per-image layout with FAN, and bad folders.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rand_chacha::ChaCha8Rng;
+use rand_core::SeedableRng;
+use smirk::crop::CropTransform;
+use smirk::image_io::RgbImage;
+use smirk::io::{ArrayData, NdArray, read_npz, write_npy, write_npz};
+use smirk::masking::hull_mask;
+use smirk_trainer::augment::{AugmentConfig, ShiftScaleRotate, warp_mask};
+use smirk_trainer::data::{Batch, Dataset, DatasetConfig, Loader, LoaderConfig};
+
+fn shared(p: &str) -> PathBuf {
+    let root = std::env::var_os("SMIRK_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    root.join(p)
+}
+
+/// SMIRK's 105 MediaPipe indices (`landmark_indices` of the embedding).
+fn mp_indices() -> Vec<u32> {
+    let bytes = std::fs::read(shared("assets/smirk/mediapipe_landmark_embedding.npz")).unwrap();
+    read_npz(&bytes).unwrap()["landmark_indices"]
+        .to_u32()
+        .unwrap()
+}
+
+fn london() -> DatasetConfig {
+    DatasetConfig::npz(shared("data/london"))
+}
+
+/// A loader config at `size` with the given augmentation.
+fn config(size: usize, augment: AugmentConfig) -> LoaderConfig {
+    LoaderConfig {
+        size,
+        augment,
+        ..LoaderConfig::new(mp_indices())
+    }
+}
+
+/// `names` → 478 landmarks of a `landmarks.npz`, read directly.
+fn table(dir: &Path) -> BTreeMap<String, Vec<[f32; 2]>> {
+    let a = read_npz(&std::fs::read(dir.join("landmarks.npz")).unwrap()).unwrap();
+    let names = a["names"].to_strings().unwrap();
+    let lm = a["landmarks"].to_f32().unwrap();
+    let p = a["landmarks"].shape[1];
+    names
+        .into_iter()
+        .enumerate()
+        .map(|(i, n)| {
+            let pts = (0..p)
+                .map(|k| [lm[(i * p + k) * 2], lm[(i * p + k) * 2 + 1]])
+                .collect();
+            (n, pts)
+        })
+        .collect()
+}
+
+fn check_shapes(b: &Batch, n: usize, size: usize) {
+    assert_eq!((b.len, b.size), (n, size));
+    assert_eq!(b.images.len(), n * 3 * size * size);
+    assert_eq!(b.landmarks_mp.len(), n * 105 * 2);
+    assert_eq!(b.landmarks_fan.len(), n * 68 * 2);
+    assert_eq!(b.hull_masks.len(), n * size * size);
+    assert_eq!(
+        (b.fan_valid.len(), b.names.len(), b.datasets.len()),
+        (n, n, n)
+    );
+    assert!(b.images.iter().all(|v| (0.0..=1.0).contains(v)));
+    assert!(b.hull_masks.iter().all(|&v| v == 0.0 || v == 1.0));
+    assert!(
+        b.landmarks_mp
+            .iter()
+            .all(|v| v.is_finite() && v.abs() < 2.0)
+    );
+}
+
+#[test]
+fn utkface_and_london_batches() {
+    let utk = Dataset::open(&DatasetConfig::npz(shared("data/utkface"))).unwrap();
+    let lon = Dataset::open(&london().include(["neutral_front_", "canada_*"])).unwrap();
+    assert_eq!(utk.len(), 5000);
+    assert_eq!(lon.len(), 142);
+    assert!(
+        lon.item_names()
+            .all(|n| n.starts_with("neutral_front_") || n.starts_with("canada_"))
+    );
+    let loader = Loader::new(vec![utk, lon], config(128, AugmentConfig::default())).unwrap();
+    let b = loader.batch(0, 12).unwrap();
+    check_shapes(&b, 12, 128);
+    assert!(b.fan_valid.iter().all(|v| !v));
+    assert!(b.landmarks_fan.iter().all(|&v| v == 0.0));
+    for k in 0..b.len {
+        let mask = &b.hull_masks[k * 128 * 128..(k + 1) * 128 * 128];
+        let hole = mask.iter().filter(|&&v| v == 0.0).count();
+        assert!(hole > 128 * 128 / 10 && hole < 128 * 128 * 9 / 10, "{hole}");
+        // The landmarks moved with the mask: nearly all lie in (or at the edge of) the hole.
+        let lm = &b.landmarks_mp[k * 210..(k + 1) * 210];
+        let inside = lm
+            .chunks(2)
+            .filter(|p| {
+                let px = |u: f32| (((u + 1.0) / 2.0 * 128.0).round() as i64).clamp(0, 127);
+                let (x, y) = (px(p[0]), px(p[1]));
+                (-1..=1).any(|dy| {
+                    (-1..=1).any(|dx| {
+                        let (xx, yy) = ((x + dx).clamp(0, 127), (y + dy).clamp(0, 127));
+                        mask[(yy * 128 + xx) as usize] == 0.0
+                    })
+                })
+            })
+            .count();
+        assert!(inside >= 100, "{}: {inside} of 105 in the hole", b.names[k]);
+        let ds = &loader.datasets()[b.datasets[k]];
+        assert!(ds.item_names().any(|n| n == b.names[k]));
+    }
+    assert_eq!(loader.skipped(), 0);
+}
+
+#[test]
+fn batches_are_a_pure_function_of_seed_and_iteration() {
+    let make = |threads| {
+        let lon = Dataset::open(&london()).unwrap();
+        Loader::new(
+            vec![lon],
+            LoaderConfig {
+                threads,
+                seed: 7,
+                ..config(64, AugmentConfig::default())
+            },
+        )
+        .unwrap()
+    };
+    let (a, b) = (make(2), make(1));
+    let x = a.batch(5, 6).unwrap();
+    assert_eq!(x, a.batch(5, 6).unwrap(), "same loader, same iteration");
+    assert_eq!(
+        x,
+        b.batch(5, 6).unwrap(),
+        "fresh loader, other thread count"
+    );
+    let y = a.batch(6, 6).unwrap();
+    assert_ne!(x.images, y.images);
+    assert_ne!(x.names, y.names);
+    let other_seed = Loader::new(
+        vec![Dataset::open(&london()).unwrap()],
+        LoaderConfig {
+            seed: 8,
+            ..config(64, AugmentConfig::default())
+        },
+    )
+    .unwrap();
+    assert_ne!(x.images, other_seed.batch(5, 6).unwrap().images);
+}
+
+/// The crop of the box around `lm` at `scale`, recomputed from the formulas of SPEC §7 (not the
+/// core's transform): `(top-left corner, pixels of photo per crop pixel)`.
+fn reference_crop(lm: &[[f32; 2]], scale: f64, size: usize) -> ([f64; 2], f64) {
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for p in lm {
+        for c in 0..2 {
+            lo[c] = lo[c].min(p[c] as f64);
+            hi[c] = hi[c].max(p[c] as f64);
+        }
+    }
+    let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let side = (((hi[0] - lo[0]) + (hi[1] - lo[1])) / 2.0 * scale).trunc();
+    let corner = [centre[0] - side / 2.0, centre[1] - side / 2.0];
+    (corner, side / (size - 1) as f64)
+}
+
+#[test]
+fn unaugmented_crops_match_a_recomputation() {
+    let size = 96;
+    let dir = shared("data/london");
+    let lm = table(&dir);
+    let smiling = || london().include(["smiling_front_"]);
+    let val = vec![Dataset::open(&smiling()).unwrap()];
+    let train = Loader::new(
+        vec![Dataset::open(&smiling()).unwrap()],
+        LoaderConfig {
+            scale_min: 1.6,
+            scale_max: 1.6,
+            ..config(size, AugmentConfig::none())
+        },
+    )
+    .unwrap();
+    let first_val = train.validation_batches(&val, 3).next().unwrap().unwrap();
+    let first_train = train.batch(3, 3).unwrap();
+    let idx = mp_indices();
+    for b in [&first_val, &first_train] {
+        check_shapes(b, 3, size);
+        for k in 0..3 {
+            let pts = &lm[&b.names[k]];
+            let (corner, step) = reference_crop(pts, 1.6, size);
+            let to_crop = |p: [f32; 2]| {
+                [
+                    (p[0] as f64 - corner[0]) / step,
+                    (p[1] as f64 - corner[1]) / step,
+                ]
+            };
+            // The box centre lands on the crop centre.
+            let c = to_crop([
+                (pts.iter().map(|p| p[0]).fold(f32::MAX, f32::min)
+                    + pts.iter().map(|p| p[0]).fold(f32::MIN, f32::max))
+                    / 2.0,
+                (pts.iter().map(|p| p[1]).fold(f32::MAX, f32::min)
+                    + pts.iter().map(|p| p[1]).fold(f32::MIN, f32::max))
+                    / 2.0,
+            ]);
+            let mid = (size - 1) as f64 / 2.0;
+            assert!(
+                (c[0] - mid).abs() < 1e-3 && (c[1] - mid).abs() < 1e-3,
+                "{c:?}"
+            );
+            // Normalised landmarks: pixel / size · 2 − 1.
+            for (j, &i) in idx.iter().enumerate() {
+                let q = to_crop(pts[i as usize]);
+                for (d, qd) in q.iter().enumerate() {
+                    let want = (qd / size as f64 * 2.0 - 1.0) as f32;
+                    let got = b.landmarks_mp[(k * 105 + j) * 2 + d];
+                    assert!((got - want).abs() < 1e-4, "{} point {j}", b.names[k]);
+                }
+            }
+            // Pixels: the bilinear sample of the photo at the recomputed position, truncated
+            // to 8 bits.
+            let photo =
+                RgbImage::decode(&std::fs::read(dir.join("images").join(&b.names[k])).unwrap())
+                    .unwrap();
+            let u8s = photo.to_u8();
+            let at = |x: i64, y: i64, ch: usize| -> f64 {
+                if x < 0 || y < 0 || x >= photo.width as i64 || y >= photo.height as i64 {
+                    0.0
+                } else {
+                    u8s[(y as usize * photo.width + x as usize) * 3 + ch] as f64
+                }
+            };
+            let mut exact = 0;
+            let probes = [(0, 0), (size / 2, size / 3), (size - 1, size / 2), (10, 70)];
+            for &(col, row) in &probes {
+                let (x, y) = (corner[0] + col as f64 * step, corner[1] + row as f64 * step);
+                let (x0, y0) = (x.floor(), y.floor());
+                let (fx, fy) = (x - x0, y - y0);
+                for ch in 0..3 {
+                    let (xi, yi) = (x0 as i64, y0 as i64);
+                    let v = (1.0 - fy) * ((1.0 - fx) * at(xi, yi, ch) + fx * at(xi + 1, yi, ch))
+                        + fy * ((1.0 - fx) * at(xi, yi + 1, ch) + fx * at(xi + 1, yi + 1, ch));
+                    let want = v.trunc() / 255.0;
+                    let got = b.images[((k * 3 + ch) * size + row) * size + col] as f64;
+                    assert!((got - want).abs() <= 1.0 / 255.0 + 1e-6);
+                    exact += ((got - want).abs() < 1e-6) as usize;
+                }
+            }
+            assert!(exact >= 3 * probes.len() - 1, "{exact}");
+        }
+    }
+    // Validation covers every item once, in order, the last batch short.
+    let all: Vec<Batch> = train
+        .validation_batches(&val, 40)
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(all.iter().map(|b| b.len).collect::<Vec<_>>(), [40, 40, 22]);
+    let names: Vec<&str> = all
+        .iter()
+        .flat_map(|b| b.names.iter().map(String::as_str))
+        .collect();
+    assert_eq!(names, val[0].item_names().collect::<Vec<_>>());
+}
+
+#[test]
+fn the_mask_follows_the_landmarks_through_the_affine_warp() {
+    let size = 128;
+    let lm = table(&shared("data/london"));
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let strong = AugmentConfig {
+        rotate_limit: 30.0,
+        scale_limit: 0.2,
+        shift_limit: 0.1,
+        ..AugmentConfig::default()
+    };
+    for (name, pts) in lm.iter().step_by(20) {
+        let t = CropTransform::from_landmarks(pts, 1.4, size).unwrap();
+        let cropped = t.points_to_crop(pts);
+        let mask = hull_mask(&cropped, size).unwrap();
+        let ssr = ShiftScaleRotate::sample(&mut rng, &strong);
+        let moved_mask = warp_mask(&mask, size, &ssr.transform(size)).unwrap();
+        let moved_pts = ssr.transform(size).points_to_crop(&cropped);
+        let hull = hull_mask(&moved_pts, size).unwrap();
+        let agree = hull.iter().zip(&moved_mask).filter(|(a, b)| a == b).count();
+        let frac = agree as f64 / (size * size) as f64;
+        assert!(frac >= 0.98, "{name} {ssr:?}: {frac}");
+    }
+}
+
+#[test]
+fn datasets_mix_by_percentage() {
+    let utk = Dataset::open(&DatasetConfig::npz(shared("data/utkface")).percentage(70.0)).unwrap();
+    let lon = Dataset::open(&london().percentage(30.0)).unwrap();
+    let loader = Loader::new(vec![utk, lon], config(64, AugmentConfig::none())).unwrap();
+    let mut counts = [0usize; 2];
+    let mut london_items = std::collections::BTreeSet::new();
+    for it in 0..300 {
+        for (d, i) in loader.plan(it, 32) {
+            counts[d] += 1;
+            if d == 1 {
+                london_items.insert(i);
+            }
+        }
+    }
+    let frac = counts[0] as f64 / 9600.0;
+    assert!((frac - 0.7).abs() < 0.02, "{frac}");
+    // Items are uniform: ~2900 draws from 244 items leave none out.
+    assert_eq!(london_items.len(), 244);
+    let b = loader.batch(4, 16).unwrap();
+    let plan: Vec<usize> = loader.plan(4, 16).into_iter().map(|p| p.0).collect();
+    assert_eq!(b.datasets, plan);
+    // A zero share is never drawn; all-zero shares are an error.
+    let only = Loader::new(
+        vec![
+            Dataset::open(&london().percentage(0.0)).unwrap(),
+            Dataset::open(&london().include(["canada_"])).unwrap(),
+        ],
+        config(64, AugmentConfig::none()),
+    )
+    .unwrap();
+    assert!((0..20).all(|it| only.plan(it, 8).iter().all(|p| p.0 == 1)));
+    let e = Loader::new(
+        vec![Dataset::open(&london().percentage(0.0)).unwrap()],
+        config(64, AugmentConfig::none()),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("sum to 0"), "{e}");
+}
+
+/// A fresh empty folder under the temp directory.
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("smirk-trainer-data-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A 64 x 64 test photo (a colour gradient) as PNG.
+fn png() -> Vec<u8> {
+    let (w, h) = (64, 64);
+    let data = (0..w * h * 3)
+        .map(|i| ((i / 3) % w) as f32 / w as f32 * [1.0, 0.5, 0.25][i % 3])
+        .collect();
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
+    .to_png()
+    .unwrap()
+}
+
+/// `n` points on a ring of radius `r` around (32, 30) with a little structure inside.
+fn ring(n: usize, r: f32) -> Vec<[f32; 2]> {
+    (0..n)
+        .map(|k| {
+            let a = k as f32 * 2.399;
+            let rr = r * (0.3 + 0.7 * ((k * 7919) % 100) as f32 / 99.0);
+            [32.0 + rr * a.cos(), 30.0 + rr * a.sin()]
+        })
+        .collect()
+}
+
+fn f32_array(shape: Vec<usize>, pts: &[[f32; 2]]) -> NdArray {
+    NdArray::new(
+        shape,
+        ArrayData::F32(pts.iter().flatten().copied().collect()),
+    )
+    .unwrap()
+}
+
+/// An npz-layout folder with these names (their images are good PNGs unless listed in `bad`).
+fn npz_folder(tag: &str, names: &[&str], bad: &[&str], nan: &[&str]) -> PathBuf {
+    let d = temp_dir(tag);
+    std::fs::create_dir_all(d.join("images")).unwrap();
+    let mut all = Vec::new();
+    for n in names {
+        let img: Vec<u8> = if bad.contains(n) {
+            b"not an image at all".to_vec()
+        } else {
+            png()
+        };
+        std::fs::write(d.join("images").join(n), img).unwrap();
+        let mut pts = ring(478, 20.0);
+        if nan.contains(n) {
+            pts[3][1] = f32::NAN;
+        }
+        all.extend(pts);
+    }
+    let names = NdArray::new(
+        vec![names.len()],
+        ArrayData::Str(names.iter().map(|s| s.to_string()).collect()),
+    )
+    .unwrap();
+    let lm = f32_array(vec![names.len(), 478, 2], &all);
+    let npz = write_npz(&[("names", &names), ("landmarks", &lm)]).unwrap();
+    std::fs::write(d.join("landmarks.npz"), npz).unwrap();
+    d
+}
+
+#[test]
+fn per_image_layout_with_fan() {
+    let d = temp_dir("per-image");
+    for sub in ["images/sub", "mp/sub", "fan/sub"] {
+        std::fs::create_dir_all(d.join(sub)).unwrap();
+    }
+    for n in ["a.png", "b.png", "sub/c.png", "no_landmarks.png"] {
+        std::fs::write(d.join("images").join(n), png()).unwrap();
+    }
+    std::fs::write(d.join("images/notes.txt"), "not an image").unwrap();
+    let mp = ring(478, 20.0);
+    let with_z: Vec<f32> = mp.iter().flat_map(|p| [p[0], p[1], 0.5]).collect();
+    let mp3 = NdArray::new(vec![478, 3], ArrayData::F32(with_z)).unwrap();
+    std::fs::write(d.join("mp/a.npy"), write_npy(&mp3).unwrap()).unwrap();
+    std::fs::write(
+        d.join("mp/b.npy"),
+        write_npy(&f32_array(vec![478, 2], &mp)).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(d.join("mp/sub/c.npy"), write_npy(&mp3).unwrap()).unwrap();
+    let fan = ring(68, 18.0);
+    // The official `[faces][68][2]` (first face taken) and a plain 68 x 2; b has none.
+    let two_faces: Vec<[f32; 2]> = fan.iter().chain(ring(68, 5.0).iter()).copied().collect();
+    let fan_a = f32_array(vec![2, 68, 2], &two_faces);
+    std::fs::write(d.join("fan/a.npy"), write_npy(&fan_a).unwrap()).unwrap();
+    let fan_c = f32_array(vec![68, 2], &fan);
+    std::fs::write(d.join("fan/sub/c.npy"), write_npy(&fan_c).unwrap()).unwrap();
+
+    let cfg = DatasetConfig::per_image(d.join("images"), d.join("mp")).with_fan(d.join("fan"));
+    let ds = Dataset::open(&cfg).unwrap();
+    assert_eq!(
+        ds.item_names().collect::<Vec<_>>(),
+        ["a.png", "b.png", "sub/c.png"]
+    );
+    assert!(
+        ds.warnings()[0].contains("no_landmarks.png"),
+        "{:?}",
+        ds.warnings()
+    );
+    let size = 32;
+    let loader = Loader::new(vec![ds.clone()], config(size, AugmentConfig::none())).unwrap();
+    let b = loader.validation_batches(&[ds], 8).next().unwrap().unwrap();
+    check_shapes(&b, 3, size);
+    assert_eq!(b.fan_valid, [true, false, true]);
+    assert!(
+        b.landmarks_fan[68 * 2..2 * 68 * 2]
+            .iter()
+            .all(|&v| v == 0.0)
+    );
+    let (corner, step) = reference_crop(&mp, 1.6, size);
+    for k in [0, 2] {
+        for (j, p) in fan.iter().enumerate() {
+            for c in 0..2 {
+                let q = (p[c] as f64 - corner[c]) / step;
+                let want = (q / size as f64 * 2.0 - 1.0) as f32;
+                let got = b.landmarks_fan[(k * 68 + j) * 2 + c];
+                assert!((got - want).abs() < 1e-4);
+            }
+        }
+    }
+    // With augmentation the FAN points move with the MediaPipe ones.
+    let aug = Loader::new(
+        vec![Dataset::open(&cfg).unwrap()],
+        config(size, AugmentConfig::default()),
+    )
+    .unwrap();
+    let b = aug.batch(0, 4).unwrap();
+    check_shapes(&b, 4, size);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn bad_folders_are_errors_naming_them() {
+    let missing = std::env::temp_dir().join("smirk-trainer-no-such-folder");
+    let e = Dataset::open(&DatasetConfig::npz(&missing))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("smirk-trainer-no-such-folder") && e.contains("not a folder"),
+        "{e}"
+    );
+
+    let empty = temp_dir("empty");
+    let e = Dataset::open(&DatasetConfig::npz(&empty))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&*empty.to_string_lossy()) && e.contains("landmarks.npz"),
+        "{e}"
+    );
+
+    // landmarks.npz but no images.
+    let d = npz_folder("no-images", &["x.png"], &[], &[]);
+    std::fs::remove_file(d.join("images/x.png")).unwrap();
+    let e = Dataset::open(&DatasetConfig::npz(&d))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&*d.to_string_lossy()) && e.contains("no usable items"),
+        "{e}"
+    );
+    assert!(e.contains("image missing"), "{e}");
+
+    // A filter that keeps nothing.
+    let e = Dataset::open(&london().include(["nobody_"]))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("london") && e.contains("244 listed, 244 filtered out"),
+        "{e}"
+    );
+
+    // Non-finite landmarks are skipped at open.
+    let d = npz_folder("nan", &["a.png", "b.png"], &[], &["b.png"]);
+    let ds = Dataset::open(&DatasetConfig::npz(&d)).unwrap();
+    assert_eq!(ds.item_names().collect::<Vec<_>>(), ["a.png"]);
+    assert!(
+        ds.warnings()[0].contains("non-finite"),
+        "{:?}",
+        ds.warnings()
+    );
+
+    // An unreadable image is skipped (counted) and its slot draws again.
+    let d = npz_folder(
+        "corrupt",
+        &["good1.png", "bad.png", "good2.png"],
+        &["bad.png"],
+        &[],
+    );
+    let loader = Loader::new(
+        vec![Dataset::open(&DatasetConfig::npz(&d)).unwrap()],
+        config(32, AugmentConfig::default()),
+    )
+    .unwrap();
+    for it in 0..4 {
+        let b = loader.batch(it, 6).unwrap();
+        assert!(b.names.iter().all(|n| n != "bad.png"));
+    }
+    assert!(loader.skipped() > 0);
+    let w = loader.drain_warnings();
+    assert!(w[0].contains("bad.png"), "{w:?}");
+    assert!(loader.drain_warnings().is_empty());
+
+    // Nothing readable: the batch fails after a bounded number of draws.
+    let d = npz_folder("all-bad", &["x.png", "y.png"], &["x.png", "y.png"], &[]);
+    let loader = Loader::new(
+        vec![Dataset::open(&DatasetConfig::npz(&d)).unwrap()],
+        config(32, AugmentConfig::default()),
+    )
+    .unwrap();
+    let e = loader.batch(0, 2).unwrap_err().to_string();
+    assert!(
+        e.contains("no usable item in 16 draws") && e.contains(".png"),
+        "{e}"
+    );
+
+    // The per-image layout: a MediaPipe folder that is not there.
+    let e = Dataset::open(&DatasetConfig::per_image(&d, d.join("nope")))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nope"), "{e}");
+    // Indices beyond the landmarks.
+    let e = Loader::new(
+        vec![Dataset::open(&london()).unwrap()],
+        LoaderConfig::new(vec![0, 478]),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("478"), "{e}");
+}
+
+/// Batch-loading speed (run with `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn bench_batches() {
+    for size in [224, 128] {
+        let loader = Loader::new(
+            vec![
+                Dataset::open(&DatasetConfig::npz(shared("data/utkface"))).unwrap(),
+                Dataset::open(&london().include(["neutral_front_", "canada_"])).unwrap(),
+            ],
+            config(size, AugmentConfig::default()),
+        )
+        .unwrap();
+        loader.batch(0, 32).unwrap();
+        let t = std::time::Instant::now();
+        let n = 10;
+        for it in 1..=n {
+            loader.batch(it, 32).unwrap();
+        }
+        println!(
+            "size {size}: {:.1} ms per batch of 32",
+            t.elapsed().as_secs_f64() * 1e3 / n as f64
+        );
+    }
+}
