@@ -6,3 +6,4 @@ pub mod config;
 pub mod cycle;
 pub mod data;
 pub mod losses;
+pub mod train;

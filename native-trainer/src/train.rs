@@ -1,0 +1,518 @@
+//! One SMIRK training iteration (SPEC §6; `step`, `step1`, `step2` of the official
+//! `smirk_trainer.py`), on the core's encoder, FLAME layer, differentiable render, masking and
+//! translator. Two passes per iteration, each with its own backward and optimiser step:
+//! the reconstruction path, then the augmented cycle path with alternating freezing (even
+//! iterations train the translator through a frozen encoder, odd ones the encoder on a frozen
+//! translator's output).
+
+use std::collections::BTreeMap;
+
+use burn::module::Module;
+use burn::optim::{
+    AdamConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig,
+};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use rand_core::SeedableRng;
+
+use smirk::bundle::Bundle;
+use smirk::camera;
+use smirk::diff_render::DiffRenderer;
+use smirk::encoder::{EncoderConfig, EncoderOutput, SmirkEncoder};
+use smirk::error::{Result, SmirkError};
+use smirk::flame::{Flame, FlameConfig, FlameParams};
+use smirk::masking::{self, MaskingNoise};
+use smirk::render;
+use smirk::translator::{SmirkGenerator, TranslatorConfig};
+use smirk::weights::Networks;
+
+use crate::config::{Config, Stage};
+use crate::cycle::{self, CycleParams, TemplateBank};
+use crate::data::Batch;
+use crate::losses;
+
+/// Host copies of what an iteration produced, for the PNG grid (all `len x 3 x S x S`).
+#[derive(Debug, Clone, Default)]
+pub struct Visuals {
+    pub size: usize,
+    pub len: usize,
+    pub images: Vec<f32>,
+    pub renders: Vec<f32>,
+    pub masked: Vec<f32>,
+    pub reconstructions: Vec<f32>,
+    pub cycle_renders: Vec<f32>,
+    pub cycle_masked: Vec<f32>,
+    pub cycle_outputs: Vec<f32>,
+}
+
+/// The losses of one iteration, by official name (unweighted), plus `total_*` per path.
+pub type Losses = BTreeMap<String, f64>;
+
+/// Networks, optimisers and the fixed parts (FLAME, render topology) of a run.
+pub struct Trainer {
+    pub cfg: Config,
+    device: Device,
+    flame: Flame,
+    /// The same layer on the plain device, for validation.
+    flame_eval: Flame,
+    renderer: DiffRenderer,
+    faces: Vec<[u32; 3]>,
+    render_triangles: Vec<u32>,
+    region_weights: Vec<f32>,
+    pub encoder: Option<SmirkEncoder>,
+    pub translator: Option<SmirkGenerator>,
+    pub encoder_optim: ModuleOptimizer,
+    pub translator_optim: ModuleOptimizer,
+    pub bank: TemplateBank,
+    /// Iterations done.
+    pub iteration: u64,
+}
+
+fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
+}
+
+fn scalar(t: &Tensor<1>) -> Result<f64> {
+    Ok(host(t.clone())?[0] as f64)
+}
+
+/// Cosine annealing from `base` to `base · min_fraction` over `total` iterations.
+pub fn cosine_lr(base: f64, min_fraction: f64, t: u64, total: u64) -> f64 {
+    let min = base * min_fraction;
+    let x = (t.min(total) as f64) / (total.max(1) as f64);
+    min + (base - min) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
+}
+
+impl Trainer {
+    /// Networks from the bundle's weights when it has them (and the sizes match), else fresh.
+    pub fn new(cfg: Config, bundle: &Bundle, bank: TemplateBank, device: &Device) -> Result<Self> {
+        let plain = device.clone();
+        let device = device.clone().autodiff();
+        let a = &cfg.arch;
+        let flame_config = FlameConfig {
+            n_shape: a.num_shape,
+            n_exp: a.num_expression,
+        };
+        let flame = Flame::new(&bundle.flame, &bundle.assets, flame_config, &device)?;
+        let flame_eval = Flame::new(&bundle.flame, &bundle.assets, flame_config, &plain)?;
+        let faces = bundle.flame.faces.clone();
+        let face = bundle
+            .assets
+            .vertex_masks
+            .get("face")
+            .ok_or_else(|| SmirkError::missing("bundle assets", vec!["face".into()]))?;
+        let render_triangles = render::face_region_triangles(&faces, face);
+        let renderer = DiffRenderer::new(
+            &faces,
+            &render_triangles,
+            bundle.flame.num_vertices,
+            &device,
+        )?;
+        let region_weights = masking::region_weights(&bundle.assets.triangle_masks, faces.len())?;
+        let enc_cfg = EncoderConfig {
+            n_shape: a.num_shape,
+            n_exp: a.num_expression,
+        };
+        let gen_cfg = TranslatorConfig {
+            in_channels: 6,
+            out_channels: 3,
+            init_features: a.translator_init_features,
+            res_blocks: a.translator_res_blocks,
+        };
+        let loaded = bundle.networks(&device)?;
+        let (mut encoder, mut translator) = match loaded {
+            Some(n) => (n.smirk_encoder, n.smirk_generator),
+            None => (None, None),
+        };
+        if encoder.as_ref().is_some_and(|e| e.config() != enc_cfg) {
+            encoder = None;
+        }
+        if translator.as_ref().is_some_and(|t| t.config() != gen_cfg) {
+            translator = None;
+        }
+        let encoder = Some(encoder.unwrap_or_else(|| SmirkEncoder::new(enc_cfg, &device)));
+        let translator = if a.enable_fuse_generator && cfg.train.stage == Stage::Core {
+            Some(translator.unwrap_or_else(|| SmirkGenerator::new(gen_cfg, &device)))
+        } else {
+            None
+        };
+        let t = &cfg.train;
+        let encoder_optim = AdamConfig::new().init();
+        let translator_optim = AdamConfig::new()
+            .with_beta_1(t.translator_betas[0] as f32)
+            .with_beta_2(t.translator_betas[1] as f32)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(
+                t.translator_grad_clip as f32,
+            )))
+            .init();
+        Ok(Trainer {
+            cfg,
+            device,
+            flame,
+            flame_eval,
+            renderer,
+            faces,
+            render_triangles,
+            region_weights,
+            encoder,
+            translator,
+            encoder_optim,
+            translator_optim,
+            bank,
+            iteration: 0,
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn lrs(&self) -> (f64, f64) {
+        let t = &self.cfg.train;
+        let base_enc = t.lr * t.encoder_lr_scale;
+        (
+            cosine_lr(base_enc, t.min_lr_fraction, self.iteration, t.iterations),
+            cosine_lr(t.lr, t.min_lr_fraction, self.iteration, t.iterations),
+        )
+    }
+
+    /// The RNG of iteration `it` for one purpose: a pure function of (seed, it, purpose), so a
+    /// resumed run draws exactly what the uninterrupted one did.
+    fn rng(&self, purpose: u64) -> ChaCha8Rng {
+        let s = self.cfg.train.seed
+            ^ self.iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ purpose.wrapping_mul(0xD1B5_4A32_D192_ED03);
+        ChaCha8Rng::seed_from_u64(s)
+    }
+
+    fn tensor4(&self, v: Vec<f32>, shape: [usize; 4]) -> Tensor<4> {
+        Tensor::from_data(TensorData::new(v, shape), &self.device)
+    }
+
+    /// Which encoder outputs carry gradient in this stage (frozen branches are detached).
+    fn gate(&self, mut o: EncoderOutput) -> EncoderOutput {
+        let t = &self.cfg.train;
+        let pretrain = t.stage == Stage::Pretrain;
+        if !(pretrain || t.optimize_pose) {
+            o.pose_params = o.pose_params.detach();
+            o.cam = o.cam.detach();
+        }
+        if !(pretrain || t.optimize_shape) {
+            o.shape_params = o.shape_params.detach();
+        }
+        o
+    }
+
+    fn flame_params(o: &EncoderOutput) -> FlameParams {
+        FlameParams {
+            shape: o.shape_params.clone(),
+            expression: o.expression_params.clone(),
+            pose: o.pose_params.clone(),
+            jaw: o.jaw_params.clone(),
+            eyelid: o.eyelid_params.clone(),
+            neck: None,
+            eyes: None,
+        }
+    }
+
+    /// SMIRK's masked images for a batch (host): the hull hole dilated and cut by the render,
+    /// plus mesh-sampled "extra points" moved from `from` to `to` screen vertices.
+    #[allow(clippy::too_many_arguments)]
+    fn masked_images(
+        &self,
+        batch: &Batch,
+        from: &[f32],
+        to: &[f32],
+        rendered_masks: &[f32],
+        noise: MaskingNoise,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<f32>> {
+        let (s, n) = (batch.size, batch.len);
+        let v3 = from.len() / n;
+        let count = masking::num_sample_points(self.cfg.train.mask_ratio as f32, s);
+        let mut out = Vec::with_capacity(n * 3 * s * s);
+        for i in 0..n {
+            let (a, b) = (&from[i * v3..(i + 1) * v3], &to[i * v3..(i + 1) * v3]);
+            let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
+            let weights = masking::sampling_weights(a, &self.faces, &self.region_weights)?;
+            let samples = match masking::sample_mesh_points(&weights, count, rng) {
+                Ok(x) => x,
+                Err(_) => masking::MeshSamples {
+                    faces: vec![],
+                    bary: vec![],
+                },
+            };
+            let p1 = masking::locate_points(a, &self.faces, &samples, s)?;
+            let p2 = masking::locate_points(b, &self.faces, &samples, s)?;
+            let extra = masking::transfer_pixels(img, s, &p1, &p2)?;
+            let hull = &batch.hull_masks[i * s * s..(i + 1) * s * s];
+            let rmask = &rendered_masks[i * s * s..(i + 1) * s * s];
+            let hole =
+                masking::face_hole_mask(hull, rmask, s, self.cfg.train.mask_dilation_radius)?;
+            out.extend(masking::masked_image(img, &hole, &extra, s, noise, rng)?);
+        }
+        Ok(out)
+    }
+
+    /// One iteration on `batch`; returns the losses and, when asked, pictures.
+    pub fn step(&mut self, batch: &Batch, want_visuals: bool) -> Result<(Losses, Option<Visuals>)> {
+        let (n, s) = (batch.len, batch.size);
+        let w = self.cfg.train.loss_weights.clone();
+        let (lr_enc, lr_gen) = self.lrs();
+        let mut losses = Losses::new();
+        let mut vis = want_visuals.then(|| Visuals {
+            size: s,
+            len: n,
+            images: batch.images.clone(),
+            ..Visuals::default()
+        });
+        let imgs = self.tensor4(batch.images.clone(), [n, 3, s, s]);
+        let k = batch.landmarks_mp.len() / (2 * n);
+        let gt_mp = Tensor::<3>::from_data(
+            TensorData::new(batch.landmarks_mp.clone(), [n, k, 2]),
+            &self.device,
+        );
+        let gt_fan = Tensor::<3>::from_data(
+            TensorData::new(batch.landmarks_fan.clone(), [n, 68, 2]),
+            &self.device,
+        );
+
+        // ---------------- reconstruction path ----------------
+        let mut encoder = self.encoder.take().expect("encoder present");
+        let out = self.gate(encoder.forward(imgs.clone())?);
+        let f = self.flame.forward(&Self::flame_params(&out))?;
+        let screen = camera::project_tensor(f.vertices.clone(), out.cam.clone());
+        let lmk = camera::project_tensor(f.landmarks_mp.clone(), out.cam.clone()).slice([
+            0..n,
+            0..k,
+            0..2,
+        ]);
+        let lmk_mp = losses::mse(lmk, gt_mp);
+        losses.insert("landmark_loss_mp".into(), scalar(&lmk_mp)?);
+        let mut total = lmk_mp * w.landmark_loss;
+        let fan = camera::project_tensor(f.landmarks_fan.clone(), out.cam.clone()).slice([
+            0..n,
+            0..68,
+            0..2,
+        ]);
+        if let Some(l) = losses::fan_contour_loss(fan, gt_fan, &batch.fan_valid) {
+            losses.insert("landmark_loss_fan".into(), scalar(&l)?);
+            total = total + l * w.landmark_loss;
+        }
+        let t = &self.cfg.train;
+        let pretrain = t.stage == Stage::Pretrain;
+        if t.optimize_expression || pretrain {
+            let e = losses::regularizer(out.expression_params.clone());
+            let j = losses::regularizer(out.jaw_params.clone());
+            losses.insert("expression_regularization".into(), scalar(&e)?);
+            losses.insert("jaw_regularization".into(), scalar(&j)?);
+            total = total + e * w.expression_regularization + j * w.jaw_regularization;
+        }
+        if t.optimize_shape || pretrain {
+            let sh = losses::regularizer(out.shape_params.clone());
+            losses.insert("shape_regularization".into(), scalar(&sh)?);
+            total = total + sh * w.shape_regularization;
+        }
+        let screen_host = host(screen.clone().detach())?;
+        let mut translator = self.translator.take();
+        if let Some(g) = translator.as_ref() {
+            let r = self
+                .renderer
+                .render(screen.clone(), f.vertices.clone(), s)?;
+            let rmask = host(r.mask.clone())?;
+            let mut rng = self.rng(1);
+            let masked = self.masked_images(
+                batch,
+                &screen_host,
+                &screen_host,
+                &rmask,
+                MaskingNoise::TRAINING,
+                &mut rng,
+            )?;
+            let masked_t = self.tensor4(masked.clone(), [n, 3, s, s]);
+            let synth = g.forward(Tensor::cat(vec![r.image.clone(), masked_t], 1))?;
+            let rec = losses::l1(synth.clone(), imgs.clone());
+            let perc = losses::ms_ssim_loss(synth.clone(), imgs.clone());
+            losses.insert("reconstruction_loss".into(), scalar(&rec)?);
+            losses.insert("perceptual_msssim_loss".into(), scalar(&perc)?);
+            total = total + rec * w.reconstruction_loss + perc * w.perceptual_vgg_loss;
+            if let Some(v) = vis.as_mut() {
+                v.renders = host(r.image.detach())?;
+                v.masked = masked;
+                v.reconstructions = host(synth.detach())?;
+            }
+        } else if let Some(v) = vis.as_mut() {
+            let r =
+                self.renderer
+                    .render(screen.clone().detach(), f.vertices.clone().detach(), s)?;
+            v.renders = host(r.image)?;
+        }
+        losses.insert("total_first_path".into(), scalar(&total)?);
+        let mut grads = total.backward();
+        if pretrain {
+            let gp = GradientsParams::from_module(&mut grads, &encoder);
+            encoder = self.encoder_optim.step(lr_enc, encoder, gp);
+        } else {
+            let gp = GradientsParams::from_module(&mut grads, &encoder.expression_encoder);
+            encoder.expression_encoder =
+                self.encoder_optim
+                    .step(lr_enc, encoder.expression_encoder, gp);
+        }
+        if let Some(g) = translator.take() {
+            let gp = GradientsParams::from_module(&mut grads, &g);
+            translator = Some(self.translator_optim.step(lr_gen, g, gp));
+        }
+
+        // ---------------- augmented cycle path ----------------
+        if let (Some(g), true) = (translator.take(), w.cycle_loss > 0.0) {
+            let d = |t: &Tensor<2>| t.clone().detach();
+            let rows = |t: &Tensor<2>| -> Result<Vec<Vec<f32>>> {
+                let [_, c] = t.dims();
+                Ok(host(t.clone().detach())?
+                    .chunks(c)
+                    .map(|r| r.to_vec())
+                    .collect())
+            };
+            let expr = rows(&out.expression_params)?;
+            let base = CycleParams {
+                jaw: rows(&out.jaw_params)?
+                    .iter()
+                    .map(|r| [r[0], r[1], r[2]])
+                    .collect(),
+                eyelid: rows(&out.eyelid_params)?
+                    .iter()
+                    .map(|r| [r[0], r[1]])
+                    .collect(),
+                expression: expr.clone(),
+            };
+            if self.cfg.templates.is_none() {
+                self.bank.offer(&expr);
+            }
+            let mut rng = self.rng(2);
+            let (target, _) =
+                cycle::augment(&base, &self.bank, self.cfg.arch.use_eyelids, &mut rng);
+            let ne = self.cfg.arch.num_expression;
+            let flat = |v: Vec<f32>, c: usize| {
+                Tensor::<2>::from_data(TensorData::new(v, [n, c]), &self.device)
+            };
+            let t_expr = flat(target.expression.iter().flatten().copied().collect(), ne);
+            let t_jaw = flat(target.jaw.iter().flatten().copied().collect(), 3);
+            let t_eye = flat(target.eyelid.iter().flatten().copied().collect(), 2);
+            let f2 = self.flame.forward(&FlameParams {
+                shape: d(&out.shape_params),
+                expression: t_expr.clone(),
+                pose: d(&out.pose_params),
+                jaw: t_jaw.clone(),
+                eyelid: t_eye.clone(),
+                neck: None,
+                eyes: None,
+            })?;
+            let screen2 = host(camera::project_tensor(f2.vertices.clone(), d(&out.cam)))?;
+            let verts2 = host(f2.vertices)?;
+            let v3 = verts2.len() / n;
+            let (mut renders2, mut masks2) = (
+                Vec::with_capacity(n * 3 * s * s),
+                Vec::with_capacity(n * s * s),
+            );
+            for i in 0..n {
+                let r = render::render(
+                    &screen2[i * v3..(i + 1) * v3],
+                    &verts2[i * v3..(i + 1) * v3],
+                    &self.faces,
+                    &self.render_triangles,
+                    s,
+                )?;
+                renders2.extend(r.image);
+                masks2.extend(r.mask);
+            }
+            let noise = MaskingNoise {
+                extra_noise_std: 0.05,
+                random_mask: self.cfg.train.cycle_random_mask as f32,
+            };
+            let masked2 =
+                self.masked_images(batch, &screen_host, &screen2, &masks2, noise, &mut rng)?;
+            let input = Tensor::cat(
+                vec![
+                    self.tensor4(renders2.clone(), [n, 3, s, s]),
+                    self.tensor4(masked2.clone(), [n, 3, s, s]),
+                ],
+                1,
+            );
+            let train_translator = self.iteration % 2 == 0;
+            let synth2 = g.forward(input)?;
+            let synth_in = if train_translator {
+                synth2.clone()
+            } else {
+                synth2.clone().detach()
+            };
+            // Not gated: the gradient reaches the translator through every (frozen) branch.
+            let rec = encoder.forward(synth_in)?;
+            let mut cyc = losses::mse(rec.expression_params, t_expr)
+                + losses::mse(rec.jaw_params, t_jaw) * 10.0;
+            if self.cfg.arch.use_eyelids {
+                cyc = cyc + losses::mse(rec.eyelid_params, t_eye) * 10.0;
+            }
+            if train_translator {
+                cyc = cyc + losses::mse(rec.shape_params, d(&out.shape_params));
+            }
+            losses.insert("cycle_loss".into(), scalar(&cyc)?);
+            let mut grads = (cyc * w.cycle_loss).backward();
+            let g = if train_translator {
+                let gp = GradientsParams::from_module(&mut grads, &g);
+                self.translator_optim.step(lr_gen, g, gp)
+            } else {
+                let gp = GradientsParams::from_module(&mut grads, &encoder.expression_encoder);
+                encoder.expression_encoder =
+                    self.encoder_optim
+                        .step(lr_enc, encoder.expression_encoder, gp);
+                g
+            };
+            if let Some(v) = vis.as_mut() {
+                v.cycle_renders = renders2;
+                v.cycle_masked = masked2;
+                v.cycle_outputs = host(synth2.detach())?;
+            }
+            translator = Some(g);
+        }
+        self.encoder = Some(encoder);
+        self.translator = translator;
+        self.iteration += 1;
+        losses.insert("lr_encoder".into(), lr_enc);
+        losses.insert("lr_translator".into(), lr_gen);
+        Ok((losses, vis))
+    }
+
+    /// Validation losses (landmark NME-style MSE and, with a translator, L1) without updates.
+    pub fn validate(&self, batch: &Batch) -> Result<Losses> {
+        let (n, s) = (batch.len, batch.size);
+        let enc = self.encoder.as_ref().expect("encoder").valid();
+        let inner = self.flame_eval.device().clone();
+        let imgs =
+            Tensor::<4>::from_data(TensorData::new(batch.images.clone(), [n, 3, s, s]), &inner);
+        let out = enc.forward(imgs)?;
+        let f = self.flame_eval.forward(&Self::flame_params(&out))?;
+        let k = batch.landmarks_mp.len() / (2 * n);
+        let lmk = camera::project_tensor(f.landmarks_mp, out.cam).slice([0..n, 0..k, 0..2]);
+        let gt = Tensor::<3>::from_data(
+            TensorData::new(batch.landmarks_mp.clone(), [n, k, 2]),
+            &inner,
+        );
+        let mut l = Losses::new();
+        l.insert(
+            "val_landmark_loss_mp".into(),
+            scalar(&losses::mse(lmk, gt))?,
+        );
+        Ok(l)
+    }
+
+    /// The trained networks on a plain (non-autodiff) device, as the library loads them.
+    pub fn networks(&self) -> Networks {
+        Networks {
+            smirk_encoder: self.encoder.as_ref().map(|e| e.valid()),
+            smirk_generator: self.translator.as_ref().map(|g| g.valid()),
+        }
+    }
+}
