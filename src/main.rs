@@ -9,14 +9,13 @@ use std::time::Instant;
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Parser, Subcommand};
 
-use smirk::bundle::{Bundle, Provenance, Storage};
+use smirk::bundle::{self, Bundle, ConvertInfo, Provenance, Storage};
 use smirk::camera::{self, CROP_SIZE};
 use smirk::device::parse_device;
-use smirk::encoder::EncoderConfig;
 use smirk::error::{Result, SmirkError};
 use smirk::flame::{Flame, FlameConfig, FlameParams};
 use smirk::image_io::RgbImage;
-use smirk::io::{self, ArrayData, NdArray, fs};
+use smirk::io::{self, ArrayData, AssetFiles, NdArray, fs};
 use smirk::model_data::{FlameData, SmirkAssets};
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk, Summary};
 use smirk::render;
@@ -59,19 +58,13 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Name and licence recorded in the manifest for the face model.
-        #[arg(long, default_value = "FLAME 2020")]
+        #[arg(long, default_value = bundle::DEFAULT_MODEL_NAME)]
         model_name: String,
-        #[arg(
-            long,
-            default_value = "FLAME licence: non-commercial scientific research only"
-        )]
+        #[arg(long, default_value = bundle::DEFAULT_MODEL_LICENCE)]
         model_licence: String,
-        #[arg(long, default_value = "SMIRK")]
+        #[arg(long, default_value = bundle::DEFAULT_WEIGHTS_NAME)]
         weights_name: String,
-        #[arg(
-            long,
-            default_value = "SMIRK code MIT; the released weights follow FLAME's licence"
-        )]
+        #[arg(long, default_value = bundle::DEFAULT_WEIGHTS_LICENCE)]
         weights_licence: String,
         #[command(flatten)]
         device: DeviceArg,
@@ -204,54 +197,40 @@ fn run(cmd: Command) -> Result<()> {
         } => {
             let device = parse_device(&device.device)?;
             let t = Instant::now();
-            let flame_data = io::load_flame(&fs::read(&flame)?)?;
-            let assets_data = fs::assets_from_dir(&assets, flame_data.num_vertices)?;
-            io::check_assets(&assets_data, &flame_data)?;
             let networks = match &ckpt {
                 Some(p) => Some(checkpoint::load(p, &device)?),
                 None => None,
             };
-            let config = match networks.as_ref().and_then(|n| n.smirk_encoder.as_ref()) {
-                Some(e) => {
-                    let EncoderConfig { n_shape, n_exp } = e.config();
-                    FlameConfig { n_shape, n_exp }
-                }
-                None => FlameConfig {
-                    n_shape: flame_data.shape_total.min(300),
-                    n_exp: flame_data.exp_total.min(50),
-                },
-            };
-            io::check_components(&flame_data, config.n_shape, config.n_exp)?;
             let source = |p: &Path| {
                 p.file_name()
                     .map(|f| f.to_string_lossy().into_owned())
                     .unwrap_or_default()
             };
-            let provenance = (
-                Provenance {
+            let info = ConvertInfo {
+                model: Provenance {
                     name: model_name,
                     licence: model_licence,
                     source: source(&flame),
                 },
-                Provenance {
-                    name: "SMIRK assets".into(),
-                    licence: "MIT (FLAME-derived data: research use)".into(),
+                assets: Provenance {
                     source: source(&assets),
+                    ..ConvertInfo::default().assets
                 },
-                ckpt.as_ref().map(|p| Provenance {
+                weights: Provenance {
                     name: weights_name,
                     licence: weights_licence,
-                    source: source(p),
-                }),
-            );
+                    source: ckpt.as_deref().map(source).unwrap_or_default(),
+                },
+            };
             let storage = if f16 { Storage::F16 } else { Storage::F32 };
-            let bundle = Bundle::new(
-                flame_data,
-                assets_data,
+            let files = fs::read_asset_files(&assets)?;
+            let what = format!("assets directory {}", assets.display());
+            let bundle = bundle::convert(
+                &fs::read(&flame)?,
+                &AssetFiles::from_named(&what, |n| files.get(n).map(Vec::as_slice))?,
                 networks.as_ref(),
                 storage,
-                provenance,
-                config,
+                info,
             )?;
             let bytes = bundle.to_bytes()?;
             fs::write(&out, &bytes)?;

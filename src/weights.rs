@@ -1,18 +1,24 @@
-//! Network weights: the official SMIRK checkpoint (`SMIRK_em1.pt` layout, natively through
-//! burn-store's `PytorchStore`) and the bundle's own safetensors blob (every target, from bytes).
+//! Network weights: the official SMIRK checkpoint (`SMIRK_em1.pt` layout: natively from its file
+//! through burn-store's `PytorchStore`, on every target from its bytes) and the bundle's own
+//! safetensors blob (every target, from bytes).
 //! Loading is strict: a missing key or one nothing reads (other than BatchNorm's
 //! `num_batches_tracked`) is an error that names it.
 
 use burn::module::Module;
+use std::collections::BTreeMap;
+
 use burn::store::{
-    ApplyResult, FloatCastAdapter, HalfPrecisionAdapter, ModuleSnapshot, SafetensorsStore,
+    ApplyResult, FloatCastAdapter, HalfPrecisionAdapter, KeyRemapper, ModuleSnapshot, ModuleStore,
+    PyTorchToBurnAdapter, SafetensorsStore,
 };
 use burn::tensor::DType;
 use burn::tensor::Device;
 
 use crate::encoder::{EncoderConfig, SmirkEncoder};
 use crate::error::{Result, SmirkError};
+use crate::io::ArrayData;
 use crate::translator::{SmirkGenerator, TranslatorConfig};
+use safetensors::tensor::{Dtype, TensorView};
 
 /// Renames the generator's per-block layer names (`encoder1.enc1conv1`) to `UNetBlock`/`ResBlock`
 /// fields, after the `smirk_generator.` prefix is stripped.
@@ -132,13 +138,160 @@ fn strict(what: &str, result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool
     Ok(())
 }
 
-/// The official checkpoint, read natively (burn-store's PyTorch reader works on files).
+/// The stores' key remapping for one network of the official checkpoint: its prefix
+/// (`strip`, a regex) removed and, for the generator, [`GENERATOR_REMAP`].
+fn remapper(strip: &str, extra: &[(&str, &str)]) -> KeyRemapper {
+    std::iter::once((strip, ""))
+        .chain(extra.iter().copied())
+        .try_fold(KeyRemapper::new(), |r, (f, t)| r.add_pattern(f, t))
+        .expect("the remapping patterns are valid regexes")
+}
+
+/// Sizes of the networks a checkpoint holds (from its keys and shapes), and an error for keys
+/// outside both networks.
+pub fn infer_config(shapes: &BTreeMap<String, Vec<usize>>) -> Result<NetworkConfig> {
+    let stray: Vec<String> = shapes
+        .keys()
+        .filter(|k| !k.starts_with(ENCODER_PREFIX) && !k.starts_with(GENERATOR_PREFIX))
+        .cloned()
+        .collect();
+    if !stray.is_empty() {
+        return Err(SmirkError::Unexpected {
+            what: "checkpoint".into(),
+            keys: stray,
+        });
+    }
+    let has = |p: &str| shapes.keys().any(|k| k.starts_with(p));
+    let encoder = if has(ENCODER_PREFIX) {
+        let out = |k: &str| {
+            let key = format!("{ENCODER_PREFIX}{k}");
+            shapes
+                .get(&key)
+                .and_then(|s| s.first().copied())
+                .ok_or_else(|| SmirkError::missing("checkpoint", vec![key]))
+        };
+        let n_exp = out("expression_encoder.expression_layers.0.weight")?;
+        if n_exp <= 5 {
+            return Err(SmirkError::Invalid(format!(
+                "checkpoint: expression head has {n_exp} outputs, need > 5"
+            )));
+        }
+        Some(EncoderConfig {
+            n_shape: out("shape_encoder.shape_layers.0.weight")?,
+            n_exp: n_exp - 5,
+        })
+    } else {
+        None
+    };
+    let translator = if has(GENERATOR_PREFIX) {
+        Some(TranslatorConfig::infer(|k| {
+            shapes.get(&format!("{GENERATOR_PREFIX}{k}")).cloned()
+        })?)
+    } else {
+        None
+    };
+    if encoder.is_none() && translator.is_none() {
+        return Err(SmirkError::missing(
+            "checkpoint",
+            vec!["smirk_encoder.*".into(), "smirk_generator.*".into()],
+        ));
+    }
+    Ok(NetworkConfig {
+        encoder,
+        translator,
+    })
+}
+
+/// Load the networks of a checkpoint in the official layout, one network at a time from
+/// `store_for(prefix, remapper)` (a store over the checkpoint, or at least over its keys
+/// starting with `prefix`, with that key remapping), each strictly: every key of the network read, none left over but the other network's. The
+/// file path and the bytes path differ only in the store they give.
+fn load_official<S: ModuleStore>(
+    what: &str,
+    config: NetworkConfig,
+    device: &Device,
+    mut store_for: impl FnMut(&str, KeyRemapper) -> S,
+) -> Result<Networks> {
+    let mut net = Networks::new(config, device);
+    if let Some(enc) = net.smirk_encoder.as_mut() {
+        let mut store = store_for(ENCODER_PREFIX, remapper(r"^smirk_encoder\.", &[]));
+        let r = enc
+            .load_from(&mut store)
+            .map_err(|e| SmirkError::format(what, e.to_string()))?;
+        strict(what, &r, |k| k.starts_with(GENERATOR_PREFIX))?;
+    }
+    if let Some(generator) = net.smirk_generator.as_mut() {
+        let mut store = store_for(
+            GENERATOR_PREFIX,
+            remapper(r"^smirk_generator\.", GENERATOR_REMAP),
+        );
+        let r = generator
+            .load_from(&mut store)
+            .map_err(|e| SmirkError::format(what, e.to_string()))?;
+        strict(what, &r, |k| k.starts_with(ENCODER_PREFIX))?;
+    }
+    Ok(net)
+}
+
+/// Load `SMIRK_em1.pt` (or any checkpoint in its layout) from its bytes, on every target: the
+/// torch archive is read by [`crate::io::read_checkpoint`], its tensors are repacked under
+/// their PyTorch names as safetensors, and loaded through burn-store with the same adapter
+/// (`PyTorchToBurnAdapter`), remapping and strict checks as the file path
+/// ([`checkpoint::load`]), so both give the same weights.
+pub fn checkpoint_from_bytes(bytes: &[u8], device: &Device) -> Result<Networks> {
+    let what = "checkpoint";
+    let arrays = crate::io::read_checkpoint(bytes)?;
+    let shapes = arrays
+        .iter()
+        .map(|(k, a)| (k.clone(), a.shape.clone()))
+        .collect();
+    let config = infer_config(&shapes)?;
+    // One safetensors blob per network, so neither is copied for the other's store.
+    let mut blobs: BTreeMap<&str, Vec<u8>> = BTreeMap::new();
+    let mut arrays = arrays;
+    for prefix in [ENCODER_PREFIX, GENERATOR_PREFIX] {
+        let keys: Vec<String> = arrays
+            .keys()
+            .filter(|k| k.starts_with(prefix))
+            .cloned()
+            .collect();
+        let mut owned = Vec::with_capacity(keys.len());
+        for k in keys {
+            let a = arrays.remove(&k).expect("listed above");
+            let values = match a.data {
+                ArrayData::F32(v) => v,
+                _ => a.to_f32().map_err(crate::io::in_key(&k))?,
+            };
+            let raw: Vec<u8> = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+            owned.push((k, a.shape, raw));
+        }
+        let views = owned
+            .iter()
+            .map(|(k, shape, raw)| {
+                TensorView::new(Dtype::F32, shape.clone(), raw)
+                    .map(|v| (k.clone(), v))
+                    .map_err(|e| SmirkError::format(what, format!("{k}: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let blob = safetensors::serialize(views, None)
+            .map_err(|e| SmirkError::format(what, e.to_string()))?;
+        blobs.insert(prefix, blob);
+    }
+    load_official(what, config, device, |prefix, remap| {
+        SafetensorsStore::from_bytes(blobs.remove(prefix))
+            .with_from_adapter(PyTorchToBurnAdapter)
+            .skip_enum_variants(true)
+            .remap(remap)
+            .allow_partial(true)
+    })
+}
+
+/// The official checkpoint, read natively from its file by burn-store's `PytorchStore`.
 #[cfg(not(target_arch = "wasm32"))]
 pub mod checkpoint {
     use super::*;
     use burn::store::PytorchStore;
     use burn::store::pytorch_reader::PytorchReader;
-    use std::collections::BTreeMap;
     use std::path::Path;
 
     /// Keys and shapes of a checkpoint, for inferring network sizes.
@@ -153,88 +306,17 @@ pub mod checkpoint {
             .collect())
     }
 
-    /// Sizes of the networks a checkpoint holds, and an error for keys outside both.
-    pub fn infer_config(shapes: &BTreeMap<String, Vec<usize>>) -> Result<NetworkConfig> {
-        let stray: Vec<String> = shapes
-            .keys()
-            .filter(|k| !k.starts_with(ENCODER_PREFIX) && !k.starts_with(GENERATOR_PREFIX))
-            .cloned()
-            .collect();
-        if !stray.is_empty() {
-            return Err(SmirkError::Unexpected {
-                what: "checkpoint".into(),
-                keys: stray,
-            });
-        }
-        let has = |p: &str| shapes.keys().any(|k| k.starts_with(p));
-        let encoder = if has(ENCODER_PREFIX) {
-            let out = |k: &str| {
-                let key = format!("{ENCODER_PREFIX}{k}");
-                shapes
-                    .get(&key)
-                    .and_then(|s| s.first().copied())
-                    .ok_or_else(|| SmirkError::missing("checkpoint", vec![key]))
-            };
-            let n_exp = out("expression_encoder.expression_layers.0.weight")?;
-            if n_exp <= 5 {
-                return Err(SmirkError::Invalid(format!(
-                    "checkpoint: expression head has {n_exp} outputs, need > 5"
-                )));
-            }
-            Some(EncoderConfig {
-                n_shape: out("shape_encoder.shape_layers.0.weight")?,
-                n_exp: n_exp - 5,
-            })
-        } else {
-            None
-        };
-        let translator = if has(GENERATOR_PREFIX) {
-            Some(TranslatorConfig::infer(|k| {
-                shapes.get(&format!("{GENERATOR_PREFIX}{k}")).cloned()
-            })?)
-        } else {
-            None
-        };
-        if encoder.is_none() && translator.is_none() {
-            return Err(SmirkError::missing(
-                "checkpoint",
-                vec!["smirk_encoder.*".into(), "smirk_generator.*".into()],
-            ));
-        }
-        Ok(NetworkConfig {
-            encoder,
-            translator,
-        })
-    }
+    pub use super::infer_config;
 
     /// Load `SMIRK_em1.pt` (or any checkpoint in its layout) strictly.
     pub fn load(path: &Path, device: &Device) -> Result<Networks> {
         let what = path.display().to_string();
         let config = infer_config(&shapes(path)?)?;
-        let mut net = Networks::new(config, device);
-        if let Some(enc) = net.smirk_encoder.as_mut() {
-            let mut store = PytorchStore::from_file(path)
-                .with_key_remapping(r"^smirk_encoder\.", "")
+        load_official(&what, config, device, |_, remap| {
+            PytorchStore::from_file(path)
+                .remap(remap)
                 .map_indices_contiguous(false)
-                .allow_partial(true);
-            let r = enc
-                .load_from(&mut store)
-                .map_err(|e| SmirkError::format(&what, e.to_string()))?;
-            strict(&what, &r, |k| k.starts_with(GENERATOR_PREFIX))?;
-        }
-        if let Some(generator) = net.smirk_generator.as_mut() {
-            let mut store = PytorchStore::from_file(path)
-                .with_key_remapping(r"^smirk_generator\.", "")
-                .map_indices_contiguous(false)
-                .allow_partial(true);
-            for (from, to) in GENERATOR_REMAP {
-                store = store.with_key_remapping(from, *to);
-            }
-            let r = generator
-                .load_from(&mut store)
-                .map_err(|e| SmirkError::format(&what, e.to_string()))?;
-            strict(&what, &r, |k| k.starts_with(ENCODER_PREFIX))?;
-        }
-        Ok(net)
+                .allow_partial(true)
+        })
     }
 }

@@ -2,6 +2,8 @@
 //! `generator_ref.npz` from `smirk_random.pt`), strict checkpoint loading, and the bundle's
 //! weight round trip (f32 exact, f16 within half precision).
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use std::io::{Read, Write};
@@ -10,7 +12,7 @@ use std::sync::OnceLock;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use common::*;
-use smirk::weights::{Networks, checkpoint};
+use smirk::weights::{Networks, checkpoint, checkpoint_from_bytes};
 
 fn checkpoint_path() -> PathBuf {
     shared("reference/smirk_random.pt")
@@ -172,4 +174,60 @@ fn truncated_and_foreign_checkpoints_are_errors() {
     }
     let not_pt = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
     assert!(checkpoint::load(&not_pt, &Device::default()).is_err());
+}
+
+/// The bytes path (every target: our torch archive reader + safetensors) and the file path
+/// (burn-store's PytorchStore) give bit-identical networks.
+#[test]
+fn checkpoint_bytes_give_the_same_weights_as_the_file() {
+    let bytes = std::fs::read(checkpoint_path()).unwrap();
+    let net = checkpoint_from_bytes(&bytes, &Device::default()).unwrap();
+    assert_eq!(net.config(), networks().config());
+    let (a, b) = (
+        net.to_safetensors(false).unwrap(),
+        networks().to_safetensors(false).unwrap(),
+    );
+    let (a, b) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    let mut names = a.names();
+    names.sort();
+    let mut names_b = b.names();
+    names_b.sort();
+    assert_eq!(names, names_b);
+    let differ: Vec<&&str> = names
+        .iter()
+        .filter(|n| a.tensor(n).unwrap().data() != b.tensor(n).unwrap().data())
+        .collect();
+    assert!(
+        differ.is_empty(),
+        "{} tensors differ: {differ:?}",
+        differ.len()
+    );
+    eprintln!("{} tensors, all bit-identical", names.len());
+}
+
+#[test]
+fn bad_checkpoint_bytes_are_errors_naming_the_fault() {
+    let key = "smirk_encoder.pose_encoder.pose_cam_layers.0.bias";
+    let bad = "smirk_encoder.pose_encoder.pose_cam_layers.0.bxas";
+    let path = renamed_key_checkpoint(key, bad);
+    let renamed = std::fs::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    let e = checkpoint_from_bytes(&renamed, &Device::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("pose_cam_layers.0.b"), "{e}");
+    let bytes = std::fs::read(checkpoint_path()).unwrap();
+    for cut in [10usize, 4096, bytes.len() / 2, bytes.len() - 10] {
+        assert!(
+            checkpoint_from_bytes(&bytes[..cut], &Device::default()).is_err(),
+            "cut at {cut} loaded"
+        );
+    }
+    let e = checkpoint_from_bytes(b"not a checkpoint", &Device::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a zip torch checkpoint"), "{e}");
 }

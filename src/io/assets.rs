@@ -27,6 +27,40 @@ pub struct AssetFiles<'a> {
     pub flame_masks_triangles: &'a [u8],
 }
 
+/// The asset files' names in the official repository's `assets/`, in [`AssetFiles`] order.
+pub const ASSET_FILE_NAMES: [&str; 6] = [
+    "l_eyelid.npy",
+    "r_eyelid.npy",
+    "landmark_embedding.npy",
+    "mediapipe_landmark_embedding.npz",
+    "FLAME_masks.pkl",
+    "FLAME_masks_triangles.npy",
+];
+
+impl<'a> AssetFiles<'a> {
+    /// The files by name ([`ASSET_FILE_NAMES`]) from `get`; an error names every one missing
+    /// (`what` says where they were looked for).
+    pub fn from_named(what: &str, get: impl Fn(&str) -> Option<&'a [u8]>) -> Result<Self> {
+        let missing: Vec<String> = ASSET_FILE_NAMES
+            .iter()
+            .filter(|n| get(n).is_none())
+            .map(|n| n.to_string())
+            .collect();
+        if !missing.is_empty() {
+            return Err(SmirkError::missing(what, missing));
+        }
+        let f = |i: usize| get(ASSET_FILE_NAMES[i]).expect("checked above");
+        Ok(AssetFiles {
+            l_eyelid: f(0),
+            r_eyelid: f(1),
+            landmark_embedding: f(2),
+            mediapipe_embedding: f(3),
+            flame_masks: f(4),
+            flame_masks_triangles: f(5),
+        })
+    }
+}
+
 /// Number of MediaPipe face-mesh points (with irises).
 const MEDIAPIPE_POINTS: u32 = 478;
 

@@ -6,11 +6,13 @@ pub mod assets;
 pub mod flame_file;
 pub mod npy;
 pub mod pickle;
+pub mod torch;
 
-pub use assets::{AssetFiles, check_assets, load_assets};
+pub use assets::{ASSET_FILE_NAMES, AssetFiles, check_assets, load_assets};
 pub use flame_file::{FLAME_SHAPE_COMPONENTS, check_components, flame_from_arrays, load_flame};
 pub use npy::{is_zip, read_npy, read_npz, write_npy, write_npz};
 pub use pickle::{Value, arrays_in_dict, loads, to_ndarray};
+pub use torch::read_checkpoint;
 
 use crate::error::{Result, SmirkError};
 
@@ -296,9 +298,10 @@ pub(crate) fn in_key(key: &str) -> impl Fn(SmirkError) -> SmirkError + '_ {
 /// File-system edges for native callers (CLI, tests): read files, then hand bytes to the core.
 #[cfg(not(target_arch = "wasm32"))]
 pub mod fs {
+    use std::collections::BTreeMap;
     use std::path::Path;
 
-    use super::{AssetFiles, load_assets};
+    use super::{ASSET_FILE_NAMES, AssetFiles, load_assets};
     use crate::error::{Result, SmirkError};
     use crate::model_data::SmirkAssets;
 
@@ -318,39 +321,25 @@ pub mod fs {
         })
     }
 
-    /// The six SMIRK asset files under `dir` (the official repository's `assets/` layout).
+    /// The bytes of those of the six SMIRK asset files ([`ASSET_FILE_NAMES`]) that exist
+    /// under `dir` (the official repository's `assets/` layout), by name.
+    pub fn read_asset_files(dir: &Path) -> Result<BTreeMap<String, Vec<u8>>> {
+        ASSET_FILE_NAMES
+            .iter()
+            .map(|n| dir.join(n))
+            .filter(|p| p.is_file())
+            .map(|p| {
+                let name = p.file_name().unwrap_or_default().to_string_lossy().into();
+                Ok((name, read(&p)?))
+            })
+            .collect()
+    }
+
+    /// The SMIRK assets under `dir`, loaded for a model of `num_vertices` vertices.
     pub fn assets_from_dir(dir: &Path, num_vertices: usize) -> Result<SmirkAssets> {
-        let names = [
-            "l_eyelid.npy",
-            "r_eyelid.npy",
-            "landmark_embedding.npy",
-            "mediapipe_landmark_embedding.npz",
-            "FLAME_masks.pkl",
-            "FLAME_masks_triangles.npy",
-        ];
-        let missing: Vec<String> = names
-            .iter()
-            .filter(|n| !dir.join(n).is_file())
-            .map(|n| n.to_string())
-            .collect();
-        if !missing.is_empty() {
-            return Err(SmirkError::missing(
-                format!("assets directory {}", dir.display()),
-                missing,
-            ));
-        }
-        let b: Vec<Vec<u8>> = names
-            .iter()
-            .map(|n| read(&dir.join(n)))
-            .collect::<Result<_>>()?;
-        let files = AssetFiles {
-            l_eyelid: &b[0],
-            r_eyelid: &b[1],
-            landmark_embedding: &b[2],
-            mediapipe_embedding: &b[3],
-            flame_masks: &b[4],
-            flame_masks_triangles: &b[5],
-        };
-        load_assets(&files, num_vertices)
+        let files = read_asset_files(dir)?;
+        let what = format!("assets directory {}", dir.display());
+        let named = AssetFiles::from_named(&what, |n| files.get(n).map(Vec::as_slice))?;
+        load_assets(&named, num_vertices)
     }
 }

@@ -968,6 +968,15 @@ pub fn is_array_like(v: &Value) -> bool {
 /// `numpy.core` and numpy 2 `numpy._core` names, protocol 5 `_frombuffer`), numpy scalars,
 /// chumpy `Ch` (its `x`), scipy CSC/CSR matrices (densified, float64) and torch tensors.
 pub fn to_ndarray(v: &Value) -> Result<NdArray> {
+    to_ndarray_with(v, &mut storage)
+}
+
+/// [`to_ndarray`], with torch tensor storages resolved by `storages` — for a torch archive,
+/// whose tensors name their storage by a persistent id that only the archive can resolve.
+pub(crate) fn to_ndarray_with(
+    v: &Value,
+    storages: &mut dyn FnMut(&Value) -> Result<ArrayData>,
+) -> Result<NdArray> {
     let o = v.as_object().ok_or_else(|| bad("not an array object"))?;
     let Some((m, n)) = o.callable.global() else {
         return Err(bad("not an array object"));
@@ -996,13 +1005,13 @@ pub fn to_ndarray(v: &Value) -> Result<NdArray> {
             let x = v
                 .get("x")
                 .ok_or_else(|| bad(format!("{m}.{n} without 'x'")))?;
-            to_ndarray(x)
+            to_ndarray_with(x, storages)
         }
         "csc_matrix" | "csr_matrix" if m.starts_with("scipy.sparse") => {
             sparse(v, n == "csc_matrix")
         }
-        "_rebuild_parameter" if m == "torch._utils" => to_ndarray(&args(o, 1)?[0]),
-        "_rebuild_tensor_v2" | "_rebuild_tensor" if m == "torch._utils" => tensor(o),
+        "_rebuild_parameter" if m == "torch._utils" => to_ndarray_with(&args(o, 1)?[0], storages),
+        "_rebuild_tensor_v2" | "_rebuild_tensor" if m == "torch._utils" => tensor(o, storages),
         _ => Err(bad(format!("unsupported object {m}.{n}"))),
     }
 }
@@ -1147,9 +1156,9 @@ fn sparse(v: &Value, csc: bool) -> Result<NdArray> {
 }
 
 /// `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, ...)`.
-fn tensor(o: &Object) -> Result<NdArray> {
+fn tensor(o: &Object, storages: &mut dyn FnMut(&Value) -> Result<ArrayData>) -> Result<NdArray> {
     let a = args(o, 4)?;
-    let storage = storage(&a[0])?;
+    let storage = storages(&a[0])?;
     let offset = a[1]
         .as_int()
         .and_then(|i| usize::try_from(i).ok())
@@ -1209,7 +1218,7 @@ fn storage_dtype(v: &Value) -> Result<Dtype> {
 }
 
 /// `('storage', type, key, location, numel, ...)` of a persistent id.
-fn storage_id(v: &Value) -> Result<(Dtype, String, usize)> {
+pub(crate) fn storage_id(v: &Value) -> Result<(Dtype, String, usize)> {
     let Value::PersistentId(t) = v else {
         return Err(bad("expected a storage persistent id"));
     };
