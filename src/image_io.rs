@@ -98,11 +98,31 @@ impl RgbImage {
         })
     }
 
+    /// From interleaved RGBA8 or RGB8 pixels, the channel count told by the length (what a
+    /// caller with `{data, width, height}` has); any other length is an error naming both.
+    pub fn from_pixels(data: &[u8], width: usize, height: usize) -> Result<Self> {
+        let n = width.saturating_mul(height);
+        let channels = if n > 0 && data.len() == n.saturating_mul(3) {
+            3
+        } else {
+            4
+        };
+        Self::from_u8(data, width, height, channels)
+    }
+
     /// As 8-bit RGB (rounded, clamped).
     pub fn to_u8(&self) -> Vec<u8> {
         self.data
             .iter()
             .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect()
+    }
+
+    /// As interleaved 8-bit RGBA, opaque (what a canvas `ImageData` holds).
+    pub fn to_rgba8(&self) -> Vec<u8> {
+        self.to_u8()
+            .chunks_exact(3)
+            .flat_map(|p| [p[0], p[1], p[2], 255])
             .collect()
     }
 
@@ -233,6 +253,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(!e.contains("limit"), "{e}");
+    }
+
+    #[test]
+    fn pixels_are_rgb_or_rgba_by_length() {
+        let rgb = RgbImage::from_pixels(&[255, 0, 0, 0, 255, 0], 2, 1).unwrap();
+        let rgba = RgbImage::from_pixels(&[255, 0, 0, 9, 0, 255, 0, 9], 2, 1).unwrap();
+        assert_eq!(rgb, rgba);
+        let e = RgbImage::from_pixels(&[0; 99], 10, 10)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("10x10") && e.contains("99 bytes"), "{e}");
+        assert!(RgbImage::from_pixels(&[], 0, 0).is_err());
+    }
+
+    #[test]
+    fn rgba8_is_rounded_clamped_and_opaque() {
+        let img = RgbImage {
+            width: 2,
+            height: 1,
+            data: vec![0.0, 0.5, 1.0, -1.0, 2.0, 0.2],
+        };
+        assert_eq!(img.to_rgba8(), vec![0, 128, 255, 255, 0, 255, 51, 255]);
+        let back = RgbImage::from_u8(&img.to_rgba8(), 2, 1, 4).unwrap();
+        assert_eq!(back.to_u8(), img.to_u8());
     }
 
     #[test]

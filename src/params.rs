@@ -22,6 +22,19 @@ pub struct FaceParams {
     pub cam: Vec<f32>,
 }
 
+/// `expression.3` → (`expression`, Some(3)); `jaw` → (`jaw`, None).
+fn parse_key(key: &str) -> Result<(&str, Option<usize>)> {
+    match key.split_once('.') {
+        Some((n, i)) => {
+            let i = i
+                .parse()
+                .map_err(|_| SmirkError::Invalid(format!("{i:?} is not an index")))?;
+            Ok((n, Some(i)))
+        }
+        None => Ok((key, None)),
+    }
+}
+
 impl FaceParams {
     /// The field called `name`.
     fn field_mut(&mut self, name: &str) -> Result<&mut Vec<f32>> {
@@ -78,17 +91,63 @@ impl FaceParams {
             let value: f32 = value.trim().parse().map_err(|_| {
                 SmirkError::Invalid(format!("edit {item:?}: {value:?} is not a number"))
             })?;
-            let (name, index) = match key.trim().split_once('.') {
-                Some((n, i)) => {
-                    let i = i.parse().map_err(|_| {
-                        SmirkError::Invalid(format!("edit {item:?}: {i:?} is not an index"))
-                    })?;
-                    (n, Some(i))
-                }
-                None => (key.trim(), None),
-            };
+            let (name, index) = parse_key(key.trim())
+                .map_err(|e| SmirkError::Invalid(format!("edit {item:?}: {e}")))?;
             self.set(name, index, value)?;
         }
+        Ok(())
+    }
+
+    /// Replace every value of the field `name`; `values` must have its length.
+    pub fn set_values(&mut self, name: &str, values: &[f32]) -> Result<()> {
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(SmirkError::Invalid(format!(
+                "{name}.{i}: value {} is not finite",
+                values[i]
+            )));
+        }
+        let field = self.field_mut(name)?;
+        if field.len() != values.len() {
+            return Err(SmirkError::shape(
+                name,
+                format!("{} values", field.len()),
+                values.len().to_string(),
+            ));
+        }
+        field.copy_from_slice(values);
+        Ok(())
+    }
+
+    /// Apply changes given as a JSON object, what the JavaScript API passes:
+    /// `{"jaw": 0.3, "expression.3": 1.5, "eyelid": [1, 0]}`. A number follows [`Self::set`]'s
+    /// rules (`name` or `name.index`), an array replaces the whole field
+    /// ([`Self::set_values`]); anything else (`null` for a NaN, a string) is an error naming
+    /// the key. Nothing is changed unless every change applies.
+    pub fn apply_changes_json(&mut self, json: &str) -> Result<()> {
+        let changes: serde_json::Map<String, serde_json::Value> = serde_json::from_str(json)
+            .map_err(|e| SmirkError::Invalid(format!("changes: not a JSON object ({e})")))?;
+        let number = |key: &str, v: &serde_json::Value| {
+            v.as_f64()
+                .map(|x| x as f32)
+                .ok_or_else(|| SmirkError::Invalid(format!("changes {key:?}: {v} is not a number")))
+        };
+        let mut out = self.clone();
+        for (key, v) in &changes {
+            let (name, index) =
+                parse_key(key).map_err(|e| SmirkError::Invalid(format!("changes {key:?}: {e}")))?;
+            match (v, index) {
+                (serde_json::Value::Array(items), None) => {
+                    let values = items
+                        .iter()
+                        .enumerate()
+                        .map(|(i, x)| number(&format!("{key}.{i}"), x))
+                        .collect::<Result<Vec<f32>>>()?;
+                    out.set_values(name, &values)?;
+                }
+                (v, index) => out.set(name, index, number(key, v)?)?,
+            }
+        }
+        *self = out;
         Ok(())
     }
 
@@ -166,6 +225,37 @@ mod tests {
         assert_eq!(q.jaw, vec![0.3, 0.0, 0.0]);
         assert_eq!(q.expression, vec![0.0, 0.0, 1.5]);
         assert_eq!(q.eyelid, vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn json_changes_follow_the_same_rules() {
+        let mut q = p();
+        q.apply_changes_json(r#"{"jaw": 0.3, "expression.2": 1.5, "eyelid": [1, 0.5]}"#)
+            .unwrap();
+        assert_eq!(q.jaw, vec![0.3, 0.0, 0.0]);
+        assert_eq!(q.expression, vec![0.0, 0.0, 1.5]);
+        assert_eq!(q.eyelid, vec![1.0, 0.5]);
+        q.apply_changes_json(r#"{"expression": 2}"#).unwrap();
+        assert_eq!(q.expression, vec![2.0; 3]);
+    }
+
+    #[test]
+    fn bad_json_changes_are_errors_and_change_nothing() {
+        for (bad, needle) in [
+            (r#"{"nose": 1}"#, "unknown parameter"),
+            (r#"{"jaw": 0.5, "expression.9": 1}"#, "expression.9"),
+            (r#"{"eyelid": [1, 2, 3]}"#, "eyelid"),
+            (r#"{"jaw": null}"#, "not a number"),
+            (r#"{"cam": [1, null, 0]}"#, "cam.1"),
+            (r#"{"jaw": "x"}"#, "not a number"),
+            (r#"{"expression.a": 1}"#, "not an index"),
+            ("[1]", "not a JSON object"),
+        ] {
+            let mut q = p();
+            let e = q.apply_changes_json(bad).unwrap_err().to_string();
+            assert!(e.contains(needle), "{bad}: {e}");
+            assert_eq!(q, p(), "{bad} changed the parameters");
+        }
     }
 
     #[test]

@@ -9,6 +9,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
+use web_time::Instant;
 
 use crate::bundle::Bundle;
 use crate::camera::{self, CROP_SIZE};
@@ -58,6 +59,36 @@ pub struct FaceHint {
     pub bbox: Option<[f32; 4]>,
 }
 
+impl FaceHint {
+    /// MediaPipe's 478 landmarks from a flat `478 x 2` or `478 x 3` buffer (x, y[, z] per
+    /// point, photo pixels; z is ignored) — what a `.npy` or a JavaScript `Float32Array` holds.
+    pub fn landmarks_from_flat(values: &[f32]) -> Result<Vec<[f32; 2]>> {
+        let columns = match values.len() {
+            n if n == MEDIAPIPE_POINTS * 2 => 2,
+            n if n == MEDIAPIPE_POINTS * 3 => 3,
+            n => {
+                return Err(SmirkError::shape(
+                    "landmarks",
+                    format!("{MEDIAPIPE_POINTS} x 2 or {MEDIAPIPE_POINTS} x 3 values"),
+                    format!("{n} values"),
+                ));
+            }
+        };
+        Ok(values.chunks_exact(columns).map(|p| [p[0], p[1]]).collect())
+    }
+
+    /// A face box from `[x, y, width, height]` (checked when a reconstruction uses it).
+    pub fn bbox_from_slice(values: &[f32]) -> Result<[f32; 4]> {
+        <[f32; 4]>::try_from(values).map_err(|_| {
+            SmirkError::shape(
+                "box",
+                "[x, y, width, height]",
+                format!("{} values", values.len()),
+            )
+        })
+    }
+}
+
 /// One mesh placed in the crop: model-space and screen-space vertices and its render.
 #[derive(Debug, Clone)]
 pub struct Posed {
@@ -88,6 +119,8 @@ pub struct Reconstruction {
     pub synth: Option<Vec<f32>>,
     /// Things the caller should know (e.g. a skipped self-crop).
     pub warnings: Vec<String>,
+    /// Milliseconds per stage, in the order first run (see [`Timings`]).
+    pub timings: Timings,
 }
 
 /// The result of an edit.
@@ -96,6 +129,35 @@ pub struct Edit {
     pub posed: Posed,
     pub masked: Vec<f32>,
     pub synth: Vec<f32>,
+    /// Milliseconds per stage (see [`Timings`]).
+    pub timings: Timings,
+}
+
+/// Wall-clock milliseconds per stage of a run: `crop`, `encoder`, `flame+render` (FLAME,
+/// projection and rasterizer), `mask` (mesh points, pixel transfer, masked photo),
+/// `translator`; a stage run twice (the self-crop) adds up. `web_time` because `std::time`
+/// has no clock on `wasm32-unknown-unknown`; it is `std::time` natively.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Timings {
+    pub stages: Vec<(&'static str, f64)>,
+}
+
+impl Timings {
+    /// Add the time since `since` to `stage`, and restart `since`.
+    fn lap(&mut self, stage: &'static str, since: &mut Instant) {
+        let now = Instant::now();
+        let ms = now.duration_since(*since).as_secs_f64() * 1e3;
+        *since = now;
+        match self.stages.iter_mut().find(|(s, _)| *s == stage) {
+            Some((_, t)) => *t += ms,
+            None => self.stages.push((stage, ms)),
+        }
+    }
+
+    /// All stages together.
+    pub fn total(&self) -> f64 {
+        self.stages.iter().map(|(_, t)| t).sum()
+    }
 }
 
 /// A loaded SMIRK model ready to run on one device.
@@ -254,6 +316,8 @@ impl Smirk {
         hint: &FaceHint,
         mask: MaskOptions,
     ) -> Result<Reconstruction> {
+        let mut timings = Timings::default();
+        let mut clock = Instant::now();
         let pixels = image.to_u8();
         let crop_of =
             |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, CROP_SIZE);
@@ -273,8 +337,11 @@ impl Smirk {
         };
         let mut tform = tform;
         let mut crop_image = crop_of(&tform)?;
+        timings.lap("crop", &mut clock);
         let mut params = self.encode(&crop_image)?;
+        timings.lap("encoder", &mut clock);
         let mut posed = self.pose(&params)?;
+        timings.lap("flame+render", &mut clock);
         let mut warnings = Vec::new();
         if hull_image_points.is_none() {
             // Self-crop: once more, centred on the face FLAME found — unless what it found is
@@ -284,8 +351,11 @@ impl Smirk {
                 Ok(()) => {
                     tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, CROP_SIZE)?;
                     crop_image = crop_of(&tform)?;
+                    timings.lap("crop", &mut clock);
                     params = self.encode(&crop_image)?;
+                    timings.lap("encoder", &mut clock);
                     posed = self.pose(&params)?;
+                    timings.lap("flame+render", &mut clock);
                 }
                 Err(e) => {
                     warnings.push(format!("self-crop skipped ({e}); the first crop was kept"))
@@ -306,7 +376,9 @@ impl Smirk {
                 CROP_SIZE,
             )?;
             let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
+            timings.lap("mask", &mut clock);
             let synth = self.translate(&posed.render, &masked)?;
+            timings.lap("translator", &mut clock);
             (Some(masked), Some(synth))
         } else {
             (None, None)
@@ -321,6 +393,7 @@ impl Smirk {
             masked,
             synth,
             warnings,
+            timings,
         })
     }
 
@@ -336,7 +409,10 @@ impl Smirk {
                 "this bundle has no translator weights: edits need the neural renderer".into(),
             ));
         }
+        let mut timings = Timings::default();
+        let mut clock = Instant::now();
         let posed = self.pose(params)?;
+        timings.lap("flame+render", &mut clock);
         let samples = self.sample(&recon.posed, mask)?;
         let faces = self.flame.faces();
         let from =
@@ -350,11 +426,14 @@ impl Smirk {
             &to,
             mask,
         )?;
+        timings.lap("mask", &mut clock);
         let synth = self.translate(&posed.render, &masked)?;
+        timings.lap("translator", &mut clock);
         Ok(Edit {
             posed,
             masked,
             synth,
+            timings,
         })
     }
 
@@ -472,7 +551,7 @@ fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
     let (w, h) = (image.width as f32, image.height as f32);
     if x1 - x0 < 4.0 || y1 - y0 < 4.0 || x1 < 0.0 || y1 < 0.0 || x0 > w || y0 > h {
         return Err(SmirkError::Invalid(format!(
-            "no face found: landmarks span ({x0:.0}, {y0:.0})–({x1:.0}, {y1:.0}) in a {w}x{h} photo; pass --box or landmarks"
+            "no face found: landmarks span ({x0:.0}, {y0:.0})–({x1:.0}, {y1:.0}) in a {w}x{h} photo; give a face box or landmarks"
         )));
     }
     Ok(())
@@ -572,6 +651,41 @@ impl Smirk {
             masked: None,
             synth: None,
             warnings: Vec::new(),
+            timings: Timings::default(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_landmarks_take_two_or_three_columns() {
+        let two: Vec<f32> = (0..MEDIAPIPE_POINTS * 2).map(|i| i as f32).collect();
+        let three: Vec<f32> = (0..MEDIAPIPE_POINTS * 3).map(|i| i as f32).collect();
+        let a = FaceHint::landmarks_from_flat(&two).unwrap();
+        let b = FaceHint::landmarks_from_flat(&three).unwrap();
+        assert_eq!((a.len(), a[1]), (MEDIAPIPE_POINTS, [2.0, 3.0]));
+        assert_eq!((b.len(), b[1]), (MEDIAPIPE_POINTS, [3.0, 4.0]));
+        let e = FaceHint::landmarks_from_flat(&two[..10]).unwrap_err();
+        assert!(e.to_string().contains("10 values"), "{e}");
+        assert!(FaceHint::bbox_from_slice(&[1.0, 2.0, 3.0]).is_err());
+        assert_eq!(
+            FaceHint::bbox_from_slice(&[1.0, 2.0, 3.0, 4.0]).unwrap(),
+            [1.0, 2.0, 3.0, 4.0]
+        );
+    }
+
+    #[test]
+    fn timings_add_up_per_stage() {
+        let mut t = Timings::default();
+        let mut clock = Instant::now();
+        t.lap("a", &mut clock);
+        t.lap("b", &mut clock);
+        t.lap("a", &mut clock);
+        let names: Vec<&str> = t.stages.iter().map(|(s, _)| *s).collect();
+        assert_eq!(names, ["a", "b"]);
+        assert!(t.total() >= 0.0);
     }
 }
