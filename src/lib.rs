@@ -19,6 +19,8 @@ pub mod params;
 pub mod pipeline;
 pub mod render;
 pub mod translator;
+#[cfg(target_arch = "wasm32")]
+pub mod wasm;
 pub mod weights;
 
 pub use error::{Result, SmirkError};

@@ -1,5 +1,7 @@
 //! The bundle: round trips (f32 exact, f16 close), manifest contents, and bad bytes.
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use std::sync::OnceLock;

@@ -1,6 +1,8 @@
 //! The `smirk` binary end to end: convert the fixtures into a bundle, reconstruct and edit
 //! `test_image2.png`, the `eval` commands against the fixtures, and clean failures.
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,8 @@
 //! FLAME layer against the official implementation (`reference/flame_ref.npz`) and against
 //! independent checks (zero parameters give the template; the npz model gives the same mesh).
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use burn::tensor::{Device, Tensor};

@@ -1,6 +1,8 @@
 //! File loaders against the shared fixtures (`../shared`, or `$SMIRK_SHARED`) and the small
 //! pickles in `tests/data` (written by `tests/data/make.py` with numpy 2).
 
+#![cfg(not(target_arch = "wasm32"))]
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -2,6 +2,8 @@
 //! determinism, the render/landmark conventions shared with FLAME and the renderer, edits, and
 //! bad hints.
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use std::sync::OnceLock;

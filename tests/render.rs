@@ -4,6 +4,8 @@
 //!
 //! Shared files are found under `$SMIRK_SHARED`, else `CARGO_MANIFEST_DIR/../shared`.
 
+#![cfg(not(target_arch = "wasm32"))]
+
 mod common;
 
 use std::collections::BTreeMap;

@@ -1,5 +1,6 @@
 //! Shared test helpers: where `../shared` is, the fixtures as arrays, the synthetic FLAME model
 //! and SMIRK assets through the library's own loaders, and the README's tolerance rule.
+//! Native and wasm (`tests/wasm.rs`, in Node): only [`read`] differs.
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
@@ -8,7 +9,7 @@ use std::sync::OnceLock;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use smirk::flame::{Flame, FlameConfig, FlameParams};
-use smirk::io::{NdArray, fs, load_flame, read_npz};
+use smirk::io::{ASSET_FILE_NAMES, AssetFiles, NdArray, load_assets, load_flame, read_npz};
 use smirk::model_data::{FlameData, SmirkAssets};
 
 /// `$SMIRK_SHARED`, else `../shared` beside the checkout.
@@ -19,8 +20,28 @@ pub fn shared(p: &str) -> PathBuf {
         .join(p)
 }
 
+/// A file's bytes: `std::fs` natively, Node's `fs` under wasm-bindgen-test.
+#[cfg(not(target_arch = "wasm32"))]
+pub fn read(path: &Path) -> Vec<u8> {
+    smirk::io::fs::read(path).unwrap()
+}
+
+/// A file's bytes: `std::fs` natively, Node's `fs` under wasm-bindgen-test.
+#[cfg(target_arch = "wasm32")]
+pub fn read(path: &Path) -> Vec<u8> {
+    use wasm_bindgen::prelude::*;
+
+    #[wasm_bindgen(module = "node:fs")]
+    extern "C" {
+        #[wasm_bindgen(js_name = readFileSync, catch)]
+        fn read_file_sync(path: &str) -> Result<Vec<u8>, JsValue>;
+    }
+    read_file_sync(path.to_str().expect("UTF-8 path"))
+        .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()))
+}
+
 pub fn npz(name: &str) -> BTreeMap<String, NdArray> {
-    read_npz(&fs::read(&shared(&format!("reference/{name}"))).unwrap()).unwrap()
+    read_npz(&read(&shared(&format!("reference/{name}")))).unwrap()
 }
 
 pub fn f32s(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<f32> {
@@ -37,14 +58,23 @@ pub fn shape(a: &BTreeMap<String, NdArray>, k: &str) -> Vec<usize> {
 /// The synthetic FLAME 2020-structured model, read from the Python 2 pickle.
 pub fn flame_data() -> &'static FlameData {
     static F: OnceLock<FlameData> = OnceLock::new();
-    F.get_or_init(|| {
-        load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap()
-    })
+    F.get_or_init(|| load_flame(&read(&shared("reference/flame_synthetic_py2.pkl"))).unwrap())
 }
 
 pub fn assets() -> &'static SmirkAssets {
     static A: OnceLock<SmirkAssets> = OnceLock::new();
-    A.get_or_init(|| fs::assets_from_dir(&shared("assets/smirk"), 5023).unwrap())
+    A.get_or_init(|| {
+        let files: Vec<Vec<u8>> = ASSET_FILE_NAMES
+            .iter()
+            .map(|n| read(&shared(&format!("assets/smirk/{n}"))))
+            .collect();
+        let named = AssetFiles::from_named("assets", |n| {
+            let i = ASSET_FILE_NAMES.iter().position(|m| *m == n)?;
+            Some(files[i].as_slice())
+        })
+        .unwrap();
+        load_assets(&named, 5023).unwrap()
+    })
 }
 
 pub fn flame(device: &Device) -> Flame {
