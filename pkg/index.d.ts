@@ -1,30 +1,41 @@
-// smirk: SMIRK 3D face reconstruction in WebAssembly. (API contract; keep in sync with src/wasm.rs
-// and pkg/index.js.)
+// smirk: SMIRK 3D face reconstruction in WebAssembly. (The API of pkg/index.js, over the wasm
+// core of src/wasm.rs; keep the three in sync.)
 
 export type Backend = "auto" | "webgpu" | "cpu";
 
 export interface LoadOptions {
-  /** "auto" (default): WebGPU when the browser has it, else CPU. */
+  /**
+   * "auto" (default) and "cpu": the CPU backend (burn's flex). "webgpu" is refused with an
+   * Error until the WebGPU path is built; "auto" will then prefer it where the browser has it.
+   */
   backend?: Backend;
-  /** Download/decoding progress in [0, 1], with a stage name. */
-  onProgress?: (fraction: number, stage: string) => void;
+  /** Progress in [0, 1] of each stage: "wasm" (start), "download" (URL bundles), "decode". */
+  onProgress?: (fraction: number, stage: "wasm" | "download" | "decode") => void;
 }
 
-/** Pixels in any form the browser has; in Node, `{ data, width, height }` (RGBA or RGB bytes). */
+/**
+ * Pixels in any form the browser has; `{ data, width, height }` (RGBA or RGB bytes, told
+ * apart by length) anywhere; or the bytes of an encoded PNG / JPEG / WebP / BMP file
+ * (`Uint8Array`, `ArrayBuffer`, `Blob`), decoded by the package — the easy way in Node.
+ */
 export type ImageInput =
   | ImageData
   | ImageBitmap
   | HTMLImageElement
+  | HTMLVideoElement
   | HTMLCanvasElement
   | OffscreenCanvas
-  | { data: Uint8Array | Uint8ClampedArray; width: number; height: number };
+  | { data: Uint8Array | Uint8ClampedArray; width: number; height: number }
+  | Uint8Array
+  | ArrayBuffer
+  | Blob;
 
 export interface ReconstructOptions {
   /** MediaPipe's 478 landmarks in photo pixels, 478x2 or 478x3 flattened. */
-  landmarks?: Float32Array;
+  landmarks?: Float32Array | number[];
   /** Face box [x, y, width, height] in photo pixels, used when there are no landmarks. */
   box?: [number, number, number, number];
-  /** Seed of the masking step's random mesh points (default 0). */
+  /** Seed of the masking step's random mesh points, an integer in [0, 2^32) (default 0). */
   seed?: number;
 }
 
@@ -48,6 +59,10 @@ export interface Picture {
   height: number;
 }
 
+/**
+ * What `reconstruct` returns. `edit` needs this very object (it carries the library's state
+ * for it); a copy (`{...rec}`, structuredClone) can be read but not edited.
+ */
 export interface Reconstruction {
   params: FlameParams;
   /** Model-space vertices, V x 3 flattened (metres). */
@@ -71,11 +86,19 @@ export interface Reconstruction {
   synth?: Picture;
   /** Warnings (e.g. a skipped self-crop). */
   warnings: string[];
-  /** Per-stage timings in milliseconds. */
+  /**
+   * Milliseconds per stage: crop, encoder, "flame+render", mask, translator (the last two with
+   * a translator), and total.
+   */
   timings: Record<string, number>;
 }
 
-/** Parameter changes: whole arrays or single values ("expression.3": 1.5, jaw: 0.3). */
+/**
+ * Parameter changes, applied to `reconstruction.params`: `name: number` sets every element
+ * (except `jaw`, the opening jaw[0]), `"name.index": number` one element, `name: array` the
+ * whole field (same length). Unknown names, out-of-range indices and non-finite values are
+ * Errors, and then nothing is changed.
+ */
 export type Changes = Partial<Record<keyof FlameParams, Float32Array | number[] | number>> & Record<string, number | number[] | Float32Array>;
 
 export interface EditResult {
@@ -114,17 +137,27 @@ export interface ConvertInput {
   f16?: boolean;
 }
 
+/** Every method rejects (or throws) an `Error` with the library's message on bad input; the
+ *  instance keeps working afterwards. */
 export declare class Smirk {
+  /** A bundle's bytes, or its URL (fetched with progress; in Node a path or file: URL is read). */
   static load(bundle: ArrayBuffer | Uint8Array | string | URL, options?: LoadOptions): Promise<Smirk>;
   /** Build a bundle from a user's own FLAME + SMIRK files, entirely in the page. */
   static convert(input: ConvertInput): Promise<Uint8Array>;
+  /** The asset file names `convert` takes (the keys of `ConvertInput.assets`). */
+  static assetFileNames(): Promise<string[]>;
   readonly backend: "webgpu" | "cpu";
+  /** "cpu (burn flex)" on the CPU backend. */
   readonly adapterName: string;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;
-  /** The shaded mesh only, for parameters in the crop of `reconstruction`. */
+  /** The shaded 224 render of the mesh only, for parameters (in their crop's camera). */
   render(params: FlameParams): Promise<Picture>;
+  /** Wavefront OBJ of the reconstruction's mesh. */
   exportObj(reconstruction: Reconstruction): string;
+  /** Release the model's memory; later calls reject with an Error. */
   free(): void;
 }
+
+export default Smirk;

@@ -1,0 +1,303 @@
+// smirk: SMIRK 3D face reconstruction in WebAssembly — the public API (see index.d.ts).
+//
+// This file is the JavaScript half of the package, over the wasm core's low-level classes
+// (src/wasm.rs): it turns browser images into pixels, downloads a bundle with progress,
+// starts the wasm (in browsers from a URL beside this file, in Node from the file system),
+// shapes results as index.d.ts says (typed arrays, ImageData) and makes every failure an
+// `Error`. All numerical work, validation of values and error messages are the core's.
+
+import init, {
+  SmirkCore,
+  assetFileNames,
+  convert as coreConvert,
+  decodeImage,
+} from "./wasm/smirk.js";
+
+const CPU = "cpu";
+
+/** True in Node (no DOM; the wasm file is read from disk, not fetched). */
+const isNode =
+  typeof process !== "undefined" && process.versions != null && process.versions.node != null &&
+  typeof window === "undefined";
+
+let wasmReady = null;
+
+/** Instantiate the wasm once (a failed start is retried on the next call). */
+function startWasm() {
+  if (!wasmReady) {
+    wasmReady = (async () => {
+      const url = new URL("./wasm/smirk_bg.wasm", import.meta.url);
+      if (isNode) {
+        const { readFile } = await import("node:fs/promises");
+        await init({ module_or_path: await readFile(url) });
+      } else {
+        await init({ module_or_path: url });
+      }
+    })().catch((e) => {
+      wasmReady = null;
+      throw asError(e, "starting the wasm module");
+    });
+  }
+  return wasmReady;
+}
+
+/** Anything thrown (a wasm `JsError` is already an `Error`) as an `Error`. */
+function asError(e, context) {
+  if (e instanceof Error) return e;
+  return new Error(context ? `${context}: ${String(e)}` : String(e));
+}
+
+/** Run `f`, rethrowing whatever it throws as an `Error`. */
+function guard(f) {
+  try {
+    return f();
+  } catch (e) {
+    throw asError(e);
+  }
+}
+
+/** Bytes of an ArrayBuffer, typed array or DataView, as a Uint8Array (no copy). */
+function bytesOf(x, what) {
+  if (x instanceof Uint8Array) return x;
+  if (x instanceof ArrayBuffer) return new Uint8Array(x);
+  if (ArrayBuffer.isView(x)) return new Uint8Array(x.buffer, x.byteOffset, x.byteLength);
+  throw new Error(`${what}: expected an ArrayBuffer or Uint8Array, got ${describe(x)}`);
+}
+
+function describe(x) {
+  if (x === null) return "null";
+  if (typeof x !== "object") return typeof x;
+  return x.constructor?.name ?? "object";
+}
+
+/** An RGBA picture as ImageData where the environment has it, else `{data, width, height}`. */
+function picture(rgba, width, height) {
+  const data = new Uint8ClampedArray(rgba.buffer, rgba.byteOffset, rgba.length);
+  if (typeof globalThis.ImageData === "function") return new globalThis.ImageData(data, width, height);
+  return { data, width, height };
+}
+
+/** Pixels `{data: RGBA or RGB bytes, width, height}` of any supported image input. */
+async function pixelsOf(image) {
+  if (image == null) throw new Error("image: none given");
+  // Encoded file bytes (PNG, JPEG, WebP, BMP): decoded by the core.
+  if (image instanceof ArrayBuffer || (ArrayBuffer.isView(image) && !("width" in image))) {
+    return guard(() => {
+      const d = decodeImage(bytesOf(image, "image"));
+      return { data: d.data, width: d.width, height: d.height };
+    });
+  }
+  if (typeof Blob !== "undefined" && image instanceof Blob) {
+    return pixelsOf(new Uint8Array(await image.arrayBuffer()));
+  }
+  // ImageData and plain {data, width, height}.
+  if ("data" in image && "width" in image && "height" in image) {
+    return { data: bytesOf(image.data, "image.data"), width: image.width, height: image.height };
+  }
+  // Anything a 2D canvas can draw: ImageBitmap, <img>, <canvas>, OffscreenCanvas, <video>.
+  const width = image.naturalWidth || image.videoWidth || image.width;
+  const height = image.naturalHeight || image.videoHeight || image.height;
+  if (!(width > 0 && height > 0)) {
+    throw new Error(`image: ${describe(image)} has no size (not loaded yet?)`);
+  }
+  let canvas;
+  if (typeof OffscreenCanvas === "function") {
+    canvas = new OffscreenCanvas(width, height);
+  } else if (typeof document !== "undefined") {
+    canvas = document.createElement("canvas");
+    canvas.width = width;
+    canvas.height = height;
+  } else {
+    throw new Error(`image: cannot read a ${describe(image)} without a canvas; pass {data, width, height} or encoded bytes`);
+  }
+  const ctx = canvas.getContext("2d", { willReadFrequently: true });
+  ctx.drawImage(image, 0, 0, width, height);
+  const d = ctx.getImageData(0, 0, width, height);
+  return { data: bytesOf(d.data, "image"), width, height };
+}
+
+const PARAM_FIELDS = ["shape", "expression", "pose", "jaw", "eyelid", "cam"];
+
+/** The core's parameter JSON as FlameParams (Float32Arrays). */
+function paramsFromJson(json) {
+  const p = JSON.parse(json);
+  return Object.fromEntries(PARAM_FIELDS.map((k) => [k, Float32Array.from(p[k])]));
+}
+
+/** JSON for the core: typed arrays as plain arrays (NaN becomes null, which the core refuses). */
+function toJson(obj) {
+  return JSON.stringify(obj, (_, v) => (ArrayBuffer.isView(v) ? Array.from(v) : v));
+}
+
+function seedOf(options) {
+  const seed = options?.seed ?? 0;
+  if (!Number.isInteger(seed) || seed < 0 || seed > 0xffffffff) {
+    throw new Error(`seed: expected an integer in [0, 2^32), got ${seed}`);
+  }
+  return seed;
+}
+
+/** Download a bundle, reporting progress when the server gives its length. */
+async function download(url, onProgress) {
+  if (isNode && url.protocol === "file:") {
+    const { readFile } = await import("node:fs/promises");
+    const bytes = new Uint8Array(await readFile(url));
+    onProgress?.(1, "download");
+    return bytes;
+  }
+  const res = await fetch(url);
+  if (!res.ok) throw new Error(`bundle ${url}: HTTP ${res.status} ${res.statusText}`);
+  const total = Number(res.headers.get("content-length")) || 0;
+  if (!res.body || !total) {
+    const bytes = new Uint8Array(await res.arrayBuffer());
+    onProgress?.(1, "download");
+    return bytes;
+  }
+  const out = new Uint8Array(total);
+  let got = 0;
+  const reader = res.body.getReader();
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    if (got + value.length > total) throw new Error(`bundle ${url}: longer than its Content-Length`);
+    out.set(value, got);
+    got += value.length;
+    onProgress?.(got / total, "download");
+  }
+  return got === total ? out : out.subarray(0, got);
+}
+
+/** Per-reconstruction core state, for edits (kept out of the plain result object). */
+const coreOf = new WeakMap();
+
+export class Smirk {
+  #core;
+  #faces;
+  #landmarkIndices;
+
+  /** Use `Smirk.load`. */
+  constructor(core, backend) {
+    if (!(core instanceof SmirkCore)) throw new Error("use Smirk.load(bundle) to make a Smirk");
+    this.#core = core;
+    this.backend = backend;
+    this.adapterName = core.adapterName;
+    this.manifest = JSON.parse(core.manifest);
+    this.#faces = core.faces;
+    this.#landmarkIndices = core.landmarkIndices;
+    Object.freeze(this);
+  }
+
+  static async load(bundle, options = {}) {
+    const { backend = "auto", onProgress } = options;
+    if (backend === "webgpu") {
+      throw new Error('backend "webgpu": the WebGPU path is not built yet in this package; use "cpu" or "auto"');
+    }
+    if (backend !== "auto" && backend !== CPU) {
+      throw new Error(`backend ${JSON.stringify(backend)}: expected "auto", "webgpu" or "cpu"`);
+    }
+    onProgress?.(0, "wasm");
+    await startWasm();
+    let bytes;
+    if (typeof bundle === "string" || bundle instanceof URL) {
+      const base = isNode ? `file://${process.cwd()}/` : globalThis.location?.href;
+      bytes = await download(new URL(bundle, base), onProgress);
+    } else {
+      bytes = bytesOf(bundle, "bundle");
+    }
+    onProgress?.(0, "decode");
+    const core = guard(() => new SmirkCore(bytes));
+    onProgress?.(1, "decode");
+    return new Smirk(core, CPU);
+  }
+
+  static async convert(input) {
+    if (input == null || typeof input !== "object") throw new Error("convert: expected {flame, assets, checkpoint?, f16?}");
+    await startWasm();
+    const assets = input.assets ?? {};
+    const names = Object.keys(assets);
+    const files = names.map((n) => bytesOf(assets[n], `assets[${JSON.stringify(n)}]`));
+    const flame = bytesOf(input.flame, "flame");
+    const checkpoint = input.checkpoint == null ? undefined : bytesOf(input.checkpoint, "checkpoint");
+    return guard(() => coreConvert(flame, names, files, checkpoint, !!input.f16));
+  }
+
+  /** The asset file names `convert` takes. */
+  static async assetFileNames() {
+    await startWasm();
+    return assetFileNames();
+  }
+
+  #live() {
+    if (!this.#core) throw new Error("this Smirk instance was freed");
+    return this.#core;
+  }
+
+  async reconstruct(image, options = {}) {
+    const core = this.#live();
+    const px = await pixelsOf(image);
+    const seed = seedOf(options);
+    const landmarks = options.landmarks == null ? undefined : Float32Array.from(options.landmarks);
+    const box = options.box == null ? undefined : Float32Array.from(options.box);
+    return guard(() => {
+      const r = core.reconstruct(px.data, px.width, px.height, landmarks, box, seed);
+      const masked = r.masked;
+      const synth = r.synth;
+      const rec = {
+        params: paramsFromJson(r.params),
+        vertices: r.vertices,
+        faces: this.#faces,
+        landmarks: r.landmarks,
+        landmarkIndices: this.#landmarkIndices,
+        cropTransform: r.cropTransform,
+        crop: picture(r.crop, 224, 224),
+        render: picture(r.render, 224, 224),
+        overlay: picture(r.overlay, r.width, r.height),
+        ...(masked ? { masked: picture(masked, 224, 224) } : {}),
+        ...(synth ? { synth: picture(synth, 224, 224) } : {}),
+        warnings: r.warnings,
+        timings: JSON.parse(r.timings),
+      };
+      coreOf.set(rec, r);
+      return rec;
+    });
+  }
+
+  async edit(reconstruction, changes = {}, options = {}) {
+    const core = this.#live();
+    const r = reconstruction == null ? undefined : coreOf.get(reconstruction);
+    if (!r) {
+      throw new Error("edit: not a reconstruction returned by reconstruct() (a copy loses its state); reconstruct again");
+    }
+    const seed = seedOf(options);
+    return guard(() => {
+      const e = core.edit(r, toJson(reconstruction.params), toJson(changes), seed);
+      return {
+        render: picture(e.render, 224, 224),
+        masked: picture(e.masked, 224, 224),
+        synth: picture(e.synth, 224, 224),
+        params: paramsFromJson(e.params),
+        timings: JSON.parse(e.timings),
+      };
+    });
+  }
+
+  async render(params) {
+    const core = this.#live();
+    return guard(() => picture(core.render(toJson(params)), 224, 224));
+  }
+
+  exportObj(reconstruction) {
+    const core = this.#live();
+    if (!reconstruction?.vertices) throw new Error("exportObj: expected a reconstruction with vertices");
+    return guard(() => core.exportObj(Float32Array.from(reconstruction.vertices)));
+  }
+
+  free() {
+    if (this.#core) {
+      this.#core.free();
+      this.#core = null;
+    }
+  }
+}
+
+export default Smirk;

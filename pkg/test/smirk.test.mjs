@@ -1,0 +1,163 @@
+// The npm package in Node: a bundle converted from the fixtures by Smirk.convert (the
+// browser's path: every file as bytes), reconstruct / edit / render / exportObj on
+// test_image2.png, and bad input as `Error`s with the core's message, the instance working
+// after each. Fixtures from ../shared (or $SMIRK_SHARED); run with `node --test pkg/test/`.
+
+import { test, before } from "node:test";
+import assert from "node:assert/strict";
+import { readFileSync } from "node:fs";
+import { fileURLToPath } from "node:url";
+import { Smirk } from "../index.js";
+
+const shared = process.env.SMIRK_SHARED ?? fileURLToPath(new URL("../../../shared/", import.meta.url));
+const file = (p) => readFileSync(`${shared}/${p}`);
+const photoBytes = () => new Uint8Array(file("assets/smirk/samples/test_image2.png"));
+
+let bundle, smirk, rec;
+
+before(async () => {
+  const names = await Smirk.assetFileNames();
+  const t0 = performance.now();
+  bundle = await Smirk.convert({
+    flame: file("reference/flame_synthetic_py2.pkl"),
+    assets: Object.fromEntries(names.map((n) => [n, file(`assets/smirk/${n}`)])),
+    checkpoint: file("reference/smirk_random.pt"),
+    f16: true,
+  });
+  const t1 = performance.now();
+  const stages = [];
+  smirk = await Smirk.load(bundle, { onProgress: (f, stage) => stages.push([stage, f]) });
+  const t2 = performance.now();
+  rec = await smirk.reconstruct(photoBytes());
+  const t3 = performance.now();
+  console.log(
+    `convert ${(t1 - t0).toFixed(0)} ms (${(bundle.length / 1e6).toFixed(1)} MB), ` +
+      `load ${(t2 - t1).toFixed(0)} ms, reconstruct ${(t3 - t2).toFixed(0)} ms`,
+    rec.timings,
+  );
+  assert.deepEqual(stages.at(-1), ["decode", 1]);
+});
+
+test("load reports the backend, adapter and manifest", () => {
+  assert.equal(smirk.backend, "cpu");
+  assert.equal(smirk.adapterName, "cpu (burn flex)");
+  assert.equal(smirk.manifest.format, "smirk-bundle");
+  assert.equal(smirk.manifest.storage, "f16");
+  assert.ok(smirk.manifest.parameter_counts.encoder > 3_000_000);
+});
+
+test("reconstruct gives typed arrays and pictures of the documented shapes", () => {
+  const p = rec.params;
+  assert.deepEqual(
+    Object.fromEntries(Object.entries(p).map(([k, v]) => [k, [v.constructor.name, v.length]])),
+    {
+      shape: ["Float32Array", 300],
+      expression: ["Float32Array", 50],
+      pose: ["Float32Array", 3],
+      jaw: ["Float32Array", 3],
+      eyelid: ["Float32Array", 2],
+      cam: ["Float32Array", 3],
+    },
+  );
+  assert.ok(rec.vertices instanceof Float32Array && rec.vertices.length === 5023 * 3);
+  assert.ok(rec.faces instanceof Uint32Array && rec.faces.length % 3 === 0 && rec.faces.length > 0);
+  assert.ok(rec.landmarks instanceof Float32Array && rec.landmarks.length === 105 * 2);
+  assert.ok(rec.landmarkIndices instanceof Uint32Array && rec.landmarkIndices.length === 105);
+  assert.ok(rec.cropTransform instanceof Float64Array && rec.cropTransform.length === 9);
+  for (const k of ["crop", "render", "masked", "synth"]) {
+    assert.equal(rec[k].width, 224, k);
+    assert.ok(rec[k].data instanceof Uint8ClampedArray && rec[k].data.length === 224 * 224 * 4, k);
+  }
+  assert.deepEqual([rec.overlay.width, rec.overlay.height, rec.overlay.data.length], [256, 256, 256 * 256 * 4]);
+  assert.ok(rec.timings.encoder > 0 && rec.timings.total >= rec.timings.encoder);
+  assert.ok(Array.isArray(rec.warnings));
+});
+
+test("pixels and encoded bytes of the same photo give the same reconstruction", async () => {
+  const { decodeImage } = await import("../wasm/smirk.js");
+  const d = decodeImage(photoBytes());
+  const again = await smirk.reconstruct({ data: d.data, width: d.width, height: d.height });
+  assert.deepEqual(again.params, rec.params);
+  assert.deepEqual(again.synth.data, rec.synth.data);
+});
+
+test("landmarks and a box are used", async () => {
+  // 478 points on an ellipse around the photo's centre (the fixture model's random weights
+  // find no face of their own to use).
+  const l = new Float32Array(478 * 2);
+  for (let i = 0; i < 478; i++) {
+    const a = (2 * Math.PI * i) / 478;
+    l[2 * i] = 128 + 60 * Math.cos(a);
+    l[2 * i + 1] = 130 + 80 * Math.sin(a);
+  }
+  const withLandmarks = await smirk.reconstruct(photoBytes(), { landmarks: l });
+  assert.deepEqual(withLandmarks.warnings, []);
+  const withBox = await smirk.reconstruct(photoBytes(), { box: [20, 20, 200, 200] });
+  assert.notDeepEqual(withBox.cropTransform, rec.cropTransform);
+});
+
+test("edit applies the changes and re-renders", async () => {
+  const e = await smirk.edit(rec, { jaw: 0.3, "expression.3": 1.5, eyelid: new Float32Array([1, 0]) });
+  assert.ok(Math.abs(e.params.jaw[0] - 0.3) < 1e-7);
+  assert.equal(e.params.jaw[1], rec.params.jaw[1]);
+  assert.equal(e.params.expression[3], 1.5);
+  assert.deepEqual(Array.from(e.params.eyelid), [1, 0]);
+  assert.deepEqual(e.params.shape, rec.params.shape);
+  for (const k of ["render", "masked", "synth"]) assert.equal(e[k].data.length, 224 * 224 * 4, k);
+  assert.notDeepEqual(e.render.data, rec.render.data);
+  assert.ok(e.timings.translator > 0);
+  // No changes: the reconstruction's own render.
+  const same = await smirk.edit(rec, {});
+  assert.deepEqual(same.render.data, rec.render.data);
+});
+
+test("render draws the shaded mesh of parameters", async () => {
+  const pic = await smirk.render(rec.params);
+  assert.deepEqual(pic.data, rec.render.data);
+});
+
+test("exportObj writes every vertex and triangle", () => {
+  const obj = smirk.exportObj(rec);
+  const lines = obj.split("\n");
+  assert.equal(lines.filter((s) => s.startsWith("v ")).length, 5023);
+  assert.equal(lines.filter((s) => s.startsWith("f ")).length, rec.faces.length / 3);
+});
+
+/** `f` rejects with an Error whose message contains `needle`, and the instance still works. */
+async function failsWith(f, needle) {
+  await assert.rejects(f, (e) => {
+    assert.ok(e instanceof Error, `not an Error: ${e}`);
+    assert.ok(e.message.includes(needle), `"${e.message}" lacks "${needle}"`);
+    return true;
+  });
+  const pic = await smirk.render(rec.params);
+  assert.equal(pic.data.length, 224 * 224 * 4);
+}
+
+test("bad input is an Error with the core's message, and the instance still works", async () => {
+  await failsWith(() => Smirk.load(bundle.subarray(0, bundle.length >> 1)), "truncated or corrupt");
+  await failsWith(() => Smirk.load(new Uint8Array(10)), "bundle");
+  await failsWith(() => smirk.reconstruct({ data: new Uint8Array(99), width: 10, height: 10 }), "10x10x3 or x4 bytes, got 99 bytes");
+  const nan = new Float32Array(478 * 2).fill(100);
+  nan[7] = NaN;
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: nan }), "landmark 3 is [100.0, NaN]");
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: new Float32Array(10) }), "landmarks");
+  await failsWith(() => smirk.reconstruct(new Uint8Array([1, 2, 3])), "not an image");
+  await failsWith(() => smirk.edit(rec, { nose: 1 }), 'unknown parameter "nose"');
+  await failsWith(() => smirk.edit(rec, { jaw: NaN }), "not a number");
+  await failsWith(() => smirk.edit(rec, { eyelid: [1, 2, 3] }), "eyelid");
+  await failsWith(() => smirk.edit({ ...rec }, { jaw: 0.1 }), "not a reconstruction returned by reconstruct()");
+  await failsWith(() => smirk.render({ ...rec.params, cam: new Float32Array(2) }), "cam");
+  await failsWith(() => Smirk.load(bundle, { backend: "webgpu" }), "WebGPU path is not built yet");
+  await failsWith(() => Smirk.convert({ flame: new Uint8Array(4), assets: {} }), "missing l_eyelid.npy");
+  // After all that, a full edit still works.
+  const e = await smirk.edit(rec, { jaw: 0.2 });
+  assert.ok(Math.abs(e.params.jaw[0] - 0.2) < 1e-7);
+});
+
+test("a freed instance says so", async () => {
+  const other = await Smirk.load(bundle);
+  other.free();
+  await assert.rejects(() => other.reconstruct(photoBytes()), /freed/);
+  other.free();
+});
