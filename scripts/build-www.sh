@@ -37,11 +37,12 @@ rm -rf www/vendor
 mkdir -p www/vendor/face_mesh
 install -m 0644 www/node_modules/@mediapipe/face_mesh/* www/vendor/face_mesh/
 
-# 3. the default bundle, from the fixtures
-if [[ "$rebuild" == 1 || ! -f www/models/default.bundle ]]; then
-  cargo build --release --bin smirk
+# 3. the default bundle, from the fixtures (remade whenever the smirk binary is newer than it)
+cargo build --release --bin smirk
+smirk="$CARGO_TARGET_DIR/release/smirk"
+if [[ "$rebuild" == 1 || ! -f www/models/default.bundle || "$smirk" -nt www/models/default.bundle ]]; then
   mkdir -p www/models
-  "$CARGO_TARGET_DIR/release/smirk" convert --flame "$shared/reference/flame_synthetic_py2.pkl" \
+  "$smirk" convert --flame "$shared/reference/flame_synthetic_py2.pkl" \
     --assets "$shared/assets/smirk" --checkpoint "$shared/reference/smirk_random.pt" --f16 \
     --model-name "synthetic FLAME-structured model (test fixture)" \
     --weights-name "RANDOM weights (test fixture)" \
