@@ -137,6 +137,16 @@ function seedOf(options) {
   return seed;
 }
 
+/** A bundle's URL: in browsers relative to the page; in Node a URL, or a file path. */
+async function urlOf(bundle) {
+  if (bundle instanceof URL) return bundle;
+  if (!isNode) return new URL(bundle, globalThis.location?.href);
+  if (/^(https?|file|data):/i.test(bundle)) return new URL(bundle);
+  const { pathToFileURL } = await import("node:url");
+  const { resolve } = await import("node:path");
+  return pathToFileURL(resolve(bundle));
+}
+
 /** Download a bundle, reporting progress when the server gives its length. */
 async function download(url, onProgress) {
   if (isNode && url.protocol === "file:") {
@@ -199,8 +209,7 @@ export class Smirk {
     await startWasm();
     let bytes;
     if (typeof bundle === "string" || bundle instanceof URL) {
-      const base = isNode ? `file://${process.cwd()}/` : globalThis.location?.href;
-      bytes = await download(new URL(bundle, base), onProgress);
+      bytes = await download(await urlOf(bundle), onProgress);
     } else {
       bytes = bytesOf(bundle, "bundle");
     }

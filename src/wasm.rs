@@ -64,6 +64,10 @@ fn params_from_json(
 /// The name of the only backend this build runs on.
 pub const CPU_ADAPTER: &str = "cpu (burn flex)";
 
+fn cpu() -> Result<burn::tensor::Device, JsError> {
+    crate::device::parse_device("cpu").map_err(js)
+}
+
 /// A loaded bundle on the CPU backend.
 #[wasm_bindgen]
 pub struct SmirkCore {
@@ -78,7 +82,7 @@ impl SmirkCore {
     #[wasm_bindgen(constructor)]
     pub fn new(bundle: &[u8]) -> Result<SmirkCore, JsError> {
         let b = Bundle::from_bytes(bundle).map_err(js)?;
-        let smirk = Smirk::from_bundle(&b, &burn::tensor::Device::flex()).map_err(js)?;
+        let smirk = Smirk::from_bundle(&b, &cpu()?).map_err(js)?;
         Ok(SmirkCore {
             smirk,
             manifest: json(&b.manifest)?,
@@ -361,7 +365,7 @@ pub fn convert(
             .map(Vec::as_slice)
     })
     .map_err(js)?;
-    let device = burn::tensor::Device::flex();
+    let device = cpu()?;
     let networks = checkpoint
         .map(|c| crate::weights::checkpoint_from_bytes(&c, &device))
         .transpose()

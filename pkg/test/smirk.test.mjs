@@ -155,6 +155,27 @@ test("bad input is an Error with the core's message, and the instance still work
   assert.ok(Math.abs(e.params.jaw[0] - 0.2) < 1e-7);
 });
 
+test("a bundle loads from a file path and a file: URL in Node", async () => {
+  const { writeFileSync, rmSync } = await import("node:fs");
+  const { tmpdir } = await import("node:os");
+  const { join } = await import("node:path");
+  const { pathToFileURL } = await import("node:url");
+  const path = join(tmpdir(), `smirk-test-${process.pid}.bundle`);
+  writeFileSync(path, bundle);
+  try {
+    for (const source of [path, pathToFileURL(path), pathToFileURL(path).href]) {
+      const stages = [];
+      const s = await Smirk.load(source, { onProgress: (f, stage) => stages.push(stage) });
+      assert.deepEqual(s.manifest, smirk.manifest);
+      assert.ok(stages.includes("download"));
+      s.free();
+    }
+    await assert.rejects(() => Smirk.load(path + ".missing"), (e) => e instanceof Error && /ENOENT/.test(e.message));
+  } finally {
+    rmSync(path, { force: true });
+  }
+});
+
 test("a freed instance says so", async () => {
   const other = await Smirk.load(bundle);
   other.free();
