@@ -111,6 +111,7 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Share of face pixels kept as "extra points" in the reconstruction path.
     pub mask_ratio: f64,
+    /// Hull dilation in pixels at 224 (scaled with `data.image_size`).
     pub mask_dilation_radius: usize,
     /// Random 11x11 patch removal probability in the cycle path.
     pub cycle_random_mask: f64,
@@ -258,7 +259,7 @@ impl Config {
             "train.mask_ratio must be in [0, 1]",
         )?;
         check(
-            d.image_size >= 32 && d.image_size % 16 == 0,
+            d.image_size >= 32 && d.image_size.is_multiple_of(16),
             "data.image_size must be a multiple of 16, at least 32",
         )?;
         check(

@@ -186,9 +186,9 @@ pub fn augment(
         .filter(|&i| groups[i] == Group::Permutation)
         .collect();
     let shuffled = permutation(perm_members.len(), rng);
-    for i in 0..b {
+    for (i, group) in groups.iter().enumerate() {
         let row = &mut out.expression[i];
-        match groups[i] {
+        match group {
             Group::Random => {
                 let scale = 1.0 + 2.0 * uniform(rng);
                 for x in row.iter_mut() {
@@ -236,8 +236,8 @@ pub fn augment(
         }
     }
     // The zero group: noise only, closed jaw, eyelids anywhere.
-    for i in 0..b {
-        if groups[i] == Group::Zero {
+    for (i, group) in groups.iter().enumerate() {
+        if *group == Group::Zero {
             let row = &mut out.expression[i];
             row.iter_mut().for_each(|x| *x = 0.0);
             noise(row, rng);
@@ -291,8 +291,7 @@ mod tests {
         };
         let p = params(64, 10);
         let (q, g) = augment(&p, &bank, true, &mut rng);
-        for i in 0..64 {
-            let e = &q.expression[i];
+        for (i, e) in q.expression.iter().enumerate() {
             assert!(e.iter().all(|x| x.is_finite()));
             // Noise is at most 0.2·|N(0,1)|: ≤ 0.2·6 for any draw that matters here.
             match g[i] {

@@ -6,4 +6,5 @@ pub mod config;
 pub mod cycle;
 pub mod data;
 pub mod losses;
+pub mod run;
 pub mod train;

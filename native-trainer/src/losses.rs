@@ -25,14 +25,24 @@ pub fn regularizer(x: Tensor<2>) -> Tensor<1> {
 /// MSE of the 17 FAN contour points over the samples that have FAN landmarks
 /// (`pred`, `gt`: `[N, 68, 2]`); `None` when no sample has them.
 pub fn fan_contour_loss(pred: Tensor<3>, gt: Tensor<3>, valid: &[bool]) -> Option<Tensor<1>> {
-    let rows: Vec<i64> = valid.iter().enumerate().filter(|(_, v)| **v).map(|(i, _)| i as i64).collect();
+    let rows: Vec<i64> = valid
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v)
+        .map(|(i, _)| i as i64)
+        .collect();
     if rows.is_empty() {
         return None;
     }
     let device = pred.device();
-    let idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(rows.clone(), [rows.len()]), &device);
+    let idx = Tensor::<1, burn::tensor::Int>::from_data(
+        TensorData::new(rows.clone(), [rows.len()]),
+        &device,
+    );
     let [_, _, c] = pred.dims();
-    let p = pred.select(0, idx.clone()).slice([0..rows.len(), 0..17, 0..c]);
+    let p = pred
+        .select(0, idx.clone())
+        .slice([0..rows.len(), 0..17, 0..c]);
     let g = gt.select(0, idx).slice([0..rows.len(), 0..17, 0..c]);
     Some(mse(p, g))
 }
@@ -40,7 +50,9 @@ pub fn fan_contour_loss(pred: Tensor<3>, gt: Tensor<3>, valid: &[bool]) -> Optio
 /// A normalised 1-D Gaussian, as the separable SSIM window.
 fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
     let c = (size as f32 - 1.0) / 2.0;
-    let g: Vec<f32> = (0..size).map(|i| (-((i as f32 - c).powi(2)) / (2.0 * sigma * sigma)).exp()).collect();
+    let g: Vec<f32> = (0..size)
+        .map(|i| (-((i as f32 - c).powi(2)) / (2.0 * sigma * sigma)).exp())
+        .collect();
     let s: f32 = g.iter().sum();
     g.into_iter().map(|v| v / s).collect()
 }
@@ -49,7 +61,9 @@ fn gaussian(size: usize, sigma: f32) -> Vec<f32> {
 fn blur(x: Tensor<4>, win: usize) -> Tensor<4> {
     let [_, c, _, _] = x.dims();
     let g = gaussian(win, 1.5);
-    let k: Vec<f32> = (0..c).flat_map(|_| g.iter().flat_map(|a| g.iter().map(move |b| a * b))).collect();
+    let k: Vec<f32> = (0..c)
+        .flat_map(|_| g.iter().flat_map(|a| g.iter().map(move |b| a * b)))
+        .collect();
     let w = Tensor::<4>::from_data(TensorData::new(k, [c, 1, win, win]), &x.device());
     conv2d(x, w, None, ConvOptions::new([1, 1], [0, 0], [1, 1], c))
 }
@@ -59,7 +73,11 @@ fn ssim_terms(a: Tensor<4>, b: Tensor<4>, win: usize) -> (Tensor<1>, Tensor<1>) 
     let (c1, c2) = (0.01f32.powi(2), 0.03f32.powi(2));
     let mu_a = blur(a.clone(), win);
     let mu_b = blur(b.clone(), win);
-    let (aa, bb, ab) = (mu_a.clone().powi_scalar(2), mu_b.clone().powi_scalar(2), mu_a * mu_b);
+    let (aa, bb, ab) = (
+        mu_a.clone().powi_scalar(2),
+        mu_b.clone().powi_scalar(2),
+        mu_a * mu_b,
+    );
     let s_a = blur(a.clone().powi_scalar(2), win) - aa.clone();
     let s_b = blur(b.clone().powi_scalar(2), win) - bb.clone();
     let s_ab = blur(a * b, win) - ab.clone();
@@ -106,7 +124,10 @@ mod tests {
     use burn::tensor::Device;
 
     fn scalar(t: Tensor<1>) -> f32 {
-        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()[0]
     }
 
     #[test]
@@ -130,18 +151,39 @@ mod tests {
             g[68 * 2 + k] = 1e6;
         }
         let gt = Tensor::<3>::from_data(TensorData::new(g, [2, 68, 2]), &d);
-        assert!((scalar(fan_contour_loss(pred.clone(), gt.clone(), &[true, false]).unwrap()) - 1.0).abs() < 1e-6);
+        assert!(
+            (scalar(fan_contour_loss(pred.clone(), gt.clone(), &[true, false]).unwrap()) - 1.0)
+                .abs()
+                < 1e-6
+        );
         assert!(fan_contour_loss(pred, gt, &[false, false]).is_none());
     }
 
     #[test]
     fn ms_ssim_is_zero_for_equal_images_and_grows_with_noise() {
         let d = Device::default();
-        let x = Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Uniform(0.0, 1.0), &d);
+        let x = Tensor::<4>::random(
+            [1, 3, 64, 64],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &d,
+        );
         assert!(scalar(ms_ssim_loss(x.clone(), x.clone())).abs() < 1e-4);
-        let small = x.clone() + Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 0.02), &d);
-        let big = x.clone() + Tensor::<4>::random([1, 3, 64, 64], burn::tensor::Distribution::Normal(0.0, 0.3), &d);
-        let (ls, lb) = (scalar(ms_ssim_loss(small, x.clone())), scalar(ms_ssim_loss(big, x)));
+        let small = x.clone()
+            + Tensor::<4>::random(
+                [1, 3, 64, 64],
+                burn::tensor::Distribution::Normal(0.0, 0.02),
+                &d,
+            );
+        let big = x.clone()
+            + Tensor::<4>::random(
+                [1, 3, 64, 64],
+                burn::tensor::Distribution::Normal(0.0, 0.3),
+                &d,
+            );
+        let (ls, lb) = (
+            scalar(ms_ssim_loss(small, x.clone())),
+            scalar(ms_ssim_loss(big, x)),
+        );
         assert!(0.0 < ls && ls < lb, "{ls} {lb}");
     }
 }

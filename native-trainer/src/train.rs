@@ -91,6 +91,8 @@ impl Trainer {
     pub fn new(cfg: Config, bundle: &Bundle, bank: TemplateBank, device: &Device) -> Result<Self> {
         let plain = device.clone();
         let device = device.clone().autodiff();
+        // Fresh networks start from the run's seed, so two runs of one config are identical.
+        device.seed(cfg.train.seed);
         let a = &cfg.arch;
         let flame_config = FlameConfig {
             n_shape: a.num_shape,
@@ -250,11 +252,39 @@ impl Trainer {
             let extra = masking::transfer_pixels(img, s, &p1, &p2)?;
             let hull = &batch.hull_masks[i * s * s..(i + 1) * s * s];
             let rmask = &rendered_masks[i * s * s..(i + 1) * s * s];
-            let hole =
-                masking::face_hole_mask(hull, rmask, s, self.cfg.train.mask_dilation_radius)?;
+            let hole = masking::face_hole_mask(hull, rmask, s, self.dilation_radius(s))?;
             out.extend(masking::masked_image(img, &hole, &extra, s, noise, rng)?);
         }
         Ok(out)
+    }
+
+    /// The hull dilation radius, given for 224 px, scaled to the crop size.
+    fn dilation_radius(&self, size: usize) -> usize {
+        ((self.cfg.train.mask_dilation_radius * size) as f64 / 224.0).round() as usize
+    }
+
+    /// An Adam step on the branches this stage trains (all three when pretraining).
+    fn step_encoder(
+        &mut self,
+        mut e: SmirkEncoder,
+        grads: &mut burn::tensor::Gradients,
+        lr: f64,
+    ) -> SmirkEncoder {
+        let t = &self.cfg.train;
+        let all = t.stage == Stage::Pretrain;
+        if all || t.optimize_expression {
+            let gp = GradientsParams::from_module(grads, &e.expression_encoder);
+            e.expression_encoder = self.encoder_optim.step(lr, e.expression_encoder, gp);
+        }
+        if all || t.optimize_pose {
+            let gp = GradientsParams::from_module(grads, &e.pose_encoder);
+            e.pose_encoder = self.encoder_optim.step(lr, e.pose_encoder, gp);
+        }
+        if all || t.optimize_shape {
+            let gp = GradientsParams::from_module(grads, &e.shape_encoder);
+            e.shape_encoder = self.encoder_optim.step(lr, e.shape_encoder, gp);
+        }
+        e
     }
 
     /// One iteration on `batch`; returns the losses and, when asked, pictures.
@@ -352,15 +382,7 @@ impl Trainer {
         }
         losses.insert("total_first_path".into(), scalar(&total)?);
         let mut grads = total.backward();
-        if pretrain {
-            let gp = GradientsParams::from_module(&mut grads, &encoder);
-            encoder = self.encoder_optim.step(lr_enc, encoder, gp);
-        } else {
-            let gp = GradientsParams::from_module(&mut grads, &encoder.expression_encoder);
-            encoder.expression_encoder =
-                self.encoder_optim
-                    .step(lr_enc, encoder.expression_encoder, gp);
-        }
+        encoder = self.step_encoder(encoder, &mut grads, lr_enc);
         if let Some(g) = translator.take() {
             let gp = GradientsParams::from_module(&mut grads, &g);
             translator = Some(self.translator_optim.step(lr_gen, g, gp));
@@ -441,7 +463,7 @@ impl Trainer {
                 ],
                 1,
             );
-            let train_translator = self.iteration % 2 == 0;
+            let train_translator = self.iteration.is_multiple_of(2);
             let synth2 = g.forward(input)?;
             let synth_in = if train_translator {
                 synth2.clone()

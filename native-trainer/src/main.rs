@@ -1,0 +1,181 @@
+//! `smirk-trainer`: train SMIRK's encoder and translator (SPEC §6), benchmark iterations, and
+//! export the weights as a bundle the library loads.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use smirk::bundle::{Provenance, Storage};
+use smirk::device::parse_device;
+use smirk::error::{Result, SmirkError};
+use smirk::io::fs;
+use smirk_trainer::config::Config;
+use smirk_trainer::run::Run;
+
+#[derive(Parser)]
+#[command(
+    name = "smirk-trainer",
+    version,
+    about = "Train SMIRK (both paths) on folders of photos with landmarks"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args)]
+struct Common {
+    /// The run's TOML config (see native-trainer/configs/).
+    #[arg(long)]
+    config: PathBuf,
+    /// Overrides, `section.key=value` (TOML values), applied after the file.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train (or resume) a run; Ctrl-C saves a checkpoint.
+    Train {
+        #[command(flatten)]
+        common: Common,
+        /// A checkpoint directory, or a run's output directory (its latest checkpoint).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+    },
+    /// Time iterations of the reconstruction path alone and with the cycle path.
+    Bench {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value_t = 5)]
+        iterations: u64,
+    },
+    /// Write a checkpoint's networks with the run's face model as a bundle.
+    Export {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        f16: bool,
+        #[arg(long, default_value = "smirk-trainer run")]
+        weights_name: String,
+        #[arg(
+            long,
+            default_value = "trained by smirk-trainer; see the training data's licences"
+        )]
+        weights_licence: String,
+    },
+}
+
+fn config(c: &Common) -> Result<Config> {
+    let text = String::from_utf8(fs::read(&c.config)?)
+        .map_err(|e| SmirkError::format(c.config.display().to_string(), e.to_string()))?;
+    let cfg = Config::from_toml(&text)
+        .and_then(|cfg| cfg.with_overrides(&c.overrides))
+        .map_err(SmirkError::Invalid)?;
+    Ok(cfg)
+}
+
+fn run(cmd: Command) -> Result<()> {
+    match cmd {
+        Command::Train { common, resume } => {
+            let device = parse_device(&common.device)?;
+            let cfg = config(&common)?;
+            let mut run = Run::open(cfg, resume.as_deref(), &device)?;
+            eprintln!(
+                "training {:?} from iteration {} to {}: perceptual loss = 1 - MS-SSIM (no VGG16 weights given); logs in {}",
+                run.cfg.train.stage,
+                run.trainer.iteration,
+                run.cfg.train.iterations,
+                run.out.display()
+            );
+            let stop = Arc::new(AtomicBool::new(false));
+            let flag = stop.clone();
+            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).map_err(|e| {
+                SmirkError::Invalid(format!("cannot install the Ctrl-C handler: {e}"))
+            })?;
+            run.train(stop)
+        }
+        Command::Bench { common, iterations } => {
+            let device = parse_device(&common.device)?;
+            let mut cfg = config(&common)?;
+            let n = cfg.train.batch_size;
+            let mut out = serde_json::Map::new();
+            for (name, cycle) in [
+                ("reconstruction", 0.0),
+                (
+                    "reconstruction+cycle",
+                    cfg.train.loss_weights.cycle_loss.max(1.0),
+                ),
+            ] {
+                cfg.train.loss_weights.cycle_loss = cycle;
+                cfg.train.visualize_every = 0;
+                let mut run = Run::open(cfg.clone(), None, &device)?;
+                let batches: Vec<_> = (0..iterations + 1)
+                    .map(|i| run.loader.batch(i, n))
+                    .collect::<Result<_>>()?;
+                run.trainer.step(&batches[0], false)?; // warm-up
+                let t = Instant::now();
+                for b in &batches[1..] {
+                    run.trainer.step(b, false)?;
+                }
+                let per = t.elapsed().as_secs_f64() / iterations as f64;
+                out.insert(
+                    name.into(),
+                    serde_json::json!({ "it_per_s": 1.0 / per, "ms_per_it": per * 1e3 }),
+                );
+            }
+            out.insert("batch".into(), n.into());
+            out.insert("resolution".into(), cfg.data.image_size.into());
+            out.insert("device".into(), common.device.into());
+            println!("{}", serde_json::Value::Object(out));
+            Ok(())
+        }
+        Command::Export {
+            common,
+            checkpoint,
+            out,
+            f16,
+            weights_name,
+            weights_licence,
+        } => {
+            let device = parse_device(&common.device)?;
+            let cfg = config(&common)?;
+            let run = Run::open(cfg, Some(&checkpoint), &device)?;
+            let storage = if f16 { Storage::F16 } else { Storage::F32 };
+            let b = run.export(
+                storage,
+                Provenance {
+                    name: weights_name,
+                    licence: weights_licence,
+                    source: checkpoint.display().to_string(),
+                },
+            )?;
+            fs::write(&out, &b.to_bytes()?)?;
+            eprintln!(
+                "wrote {} (iteration {})",
+                out.display(),
+                run.trainer.iteration
+            );
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse().command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,375 @@
+//! A whole run around [`Trainer::step`]: data, logging (progress bar, JSONL), PNG grids,
+//! validation, checkpoints that resume to the same trajectory, Ctrl-C, and export to the
+//! library's bundle.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use smirk::bundle::{Bundle, Provenance, Storage};
+use smirk::error::{Result, SmirkError};
+use smirk::flame::FlameConfig;
+use smirk::image_io::RgbImage;
+use smirk::io::fs;
+
+use crate::config::{Config, DataSource};
+use crate::cycle::TemplateBank;
+use crate::data::{Dataset, DatasetConfig, Loader, LoaderConfig};
+use crate::train::{Trainer, Visuals};
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
+    move |source| SmirkError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn datasets(sources: &[DataSource]) -> Result<Vec<Dataset>> {
+    sources
+        .iter()
+        .map(|s| {
+            let mut c = match &s.mediapipe_dir {
+                Some(mp) => DatasetConfig::per_image(&s.path, mp),
+                None => DatasetConfig::npz(&s.path),
+            };
+            if let Some(f) = &s.fan_dir {
+                c = c.with_fan(f);
+            }
+            Dataset::open(&c.include(s.include.clone()).percentage(s.percentage))
+        })
+        .collect()
+}
+
+/// Everything a run needs, opened and checked.
+pub struct Run {
+    pub cfg: Config,
+    pub bundle: Bundle,
+    pub trainer: Trainer,
+    pub loader: Loader,
+    pub validation: Vec<Dataset>,
+    pub out: PathBuf,
+}
+
+impl Run {
+    /// Open the model, data and networks (from `resume`, a checkpoint directory, when given).
+    pub fn open(cfg: Config, resume: Option<&Path>, device: &Device) -> Result<Self> {
+        let bundle = Bundle::from_bytes(&fs::read(Path::new(&cfg.model))?)?;
+        let bank = match &cfg.templates {
+            Some(dir) => TemplateBank::from_famos_dir(Path::new(dir), cfg.arch.num_expression)
+                .map_err(SmirkError::Invalid)?,
+            None => TemplateBank::mined(256),
+        };
+        let d = &cfg.data;
+        let mut lc = LoaderConfig::new(bundle.assets.mediapipe_indices.clone());
+        lc.size = d.image_size;
+        lc.scale_min = d.train_scale_min;
+        lc.scale_max = d.train_scale_max;
+        lc.test_scale = d.test_scale;
+        lc.seed = cfg.train.seed;
+        if !d.augment {
+            lc.augment = crate::augment::AugmentConfig::none();
+        }
+        if d.train.is_empty() {
+            return Err(SmirkError::Invalid(
+                "config: data.train lists no datasets".into(),
+            ));
+        }
+        let loader = Loader::new(datasets(&d.train)?, lc)?;
+        let validation = datasets(&d.validation)?;
+        let mut trainer = Trainer::new(cfg.clone(), &bundle, bank, device)?;
+        if let Some(dir) = resume {
+            load_checkpoint(&mut trainer, dir)?;
+        }
+        let out = PathBuf::from(&cfg.output_dir);
+        std::fs::create_dir_all(out.join("checkpoints")).map_err(io_err(&out))?;
+        std::fs::create_dir_all(out.join("grids")).map_err(io_err(&out))?;
+        fs::write(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
+        Ok(Run {
+            cfg,
+            bundle,
+            trainer,
+            loader,
+            validation,
+            out,
+        })
+    }
+
+    /// Train until `train.iterations` (or Ctrl-C, which saves a checkpoint first).
+    pub fn train(&mut self, stop: Arc<AtomicBool>) -> Result<()> {
+        self.train_until(stop, self.cfg.train.iterations)
+    }
+
+    /// Train up to iteration `until` of the schedule (≤ `train.iterations`), then checkpoint.
+    pub fn train_until(&mut self, stop: Arc<AtomicBool>, until: u64) -> Result<()> {
+        let t = self.cfg.train.clone();
+        let until = until.min(t.iterations);
+        let log_path = self.out.join("losses.jsonl");
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(io_err(&log_path))?;
+        let pb = ProgressBar::new(t.iterations);
+        pb.set_style(
+            ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
+                .expect("valid template"),
+        );
+        pb.set_position(self.trainer.iteration);
+        let started = Instant::now();
+        let first = self.trainer.iteration;
+        while self.trainer.iteration < until {
+            if stop.load(Ordering::SeqCst) {
+                pb.println("interrupted: saving a checkpoint");
+                self.save_checkpoint()?;
+                return Ok(());
+            }
+            let it = self.trainer.iteration;
+            let batch = self.loader.batch(it, t.batch_size)?;
+            let want_vis = t.visualize_every > 0 && it.is_multiple_of(t.visualize_every);
+            let (losses, vis) = self.trainer.step(&batch, want_vis)?;
+            let mut line = serde_json::Map::new();
+            line.insert("iteration".into(), it.into());
+            for (k, v) in &losses {
+                line.insert(k.clone(), (*v).into());
+            }
+            writeln!(log, "{}", serde_json::Value::Object(line)).map_err(io_err(&log_path))?;
+            if t.log_losses_every > 0 && it.is_multiple_of(t.log_losses_every) {
+                let show = |k: &str| {
+                    losses
+                        .get(k)
+                        .map(|v| format!("{k} {v:.4} "))
+                        .unwrap_or_default()
+                };
+                pb.set_message(format!(
+                    "{}{}{}{}",
+                    show("landmark_loss_mp"),
+                    show("reconstruction_loss"),
+                    show("cycle_loss"),
+                    show("total_first_path")
+                ));
+            }
+            if let Some(v) = vis {
+                let p = self.out.join("grids").join(format!("iter_{it:06}.png"));
+                fs::write(&p, &grid(&v)?.to_png()?)?;
+            }
+            for w in self.loader.drain_warnings() {
+                pb.println(format!("warning: {w}"));
+            }
+            let done = self.trainer.iteration;
+            if t.validate_every > 0
+                && done.is_multiple_of(t.validate_every)
+                && !self.validation.is_empty()
+            {
+                let v = self.validate()?;
+                writeln!(
+                    log,
+                    "{}",
+                    serde_json::json!({ "iteration": done, "validation": v })
+                )
+                .map_err(io_err(&log_path))?;
+                pb.println(format!("iteration {done}: validation {v}"));
+            }
+            if t.save_every > 0 && done.is_multiple_of(t.save_every) {
+                self.save_checkpoint()?;
+            }
+            pb.inc(1);
+        }
+        pb.finish_with_message(format!(
+            "{:.2} it/s",
+            (self.trainer.iteration - first) as f64 / started.elapsed().as_secs_f64().max(1e-9)
+        ));
+        self.save_checkpoint()?;
+        Ok(())
+    }
+
+    /// Mean validation losses over the held-out datasets.
+    pub fn validate(&self) -> Result<serde_json::Value> {
+        let mut sums = std::collections::BTreeMap::<String, (f64, usize)>::new();
+        for b in self
+            .loader
+            .validation_batches(&self.validation, self.cfg.train.batch_size)
+        {
+            let b = b?;
+            for (k, v) in self.trainer.validate(&b)? {
+                let e = sums.entry(k).or_insert((0.0, 0));
+                e.0 += v * b.len as f64;
+                e.1 += b.len;
+            }
+        }
+        Ok(sums
+            .into_iter()
+            .map(|(k, (s, n))| (k, serde_json::json!(s / n.max(1) as f64)))
+            .collect())
+    }
+
+    /// `checkpoints/iter_NNNNNN/`: networks and optimiser state (burnpack, which keeps parameter
+    /// ids so Adam's moments reattach), the template bank and the iteration.
+    pub fn save_checkpoint(&self) -> Result<PathBuf> {
+        let dir = self
+            .out
+            .join("checkpoints")
+            .join(format!("iter_{:06}", self.trainer.iteration));
+        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        let tr = &self.trainer;
+        let pack = |name: &str| BurnpackStore::from_file(dir.join(name)).overwrite(true);
+        let err = |e: String| SmirkError::format("checkpoint", e);
+        if let Some(e) = &tr.encoder {
+            e.save_into(&mut pack("encoder.bpk"))
+                .map_err(|e| err(e.to_string()))?;
+        }
+        if let Some(g) = &tr.translator {
+            g.save_into(&mut pack("translator.bpk"))
+                .map_err(|e| err(e.to_string()))?;
+        }
+        tr.encoder_optim
+            .save(dir.join("encoder_optim.bpk"))
+            .map_err(|e| err(format!("{e:?}")))?;
+        tr.translator_optim
+            .save(dir.join("translator_optim.bpk"))
+            .map_err(|e| err(format!("{e:?}")))?;
+        let state = serde_json::json!({ "iteration": tr.iteration, "templates": tr.bank.vectors });
+        fs::write(&dir.join("state.json"), state.to_string().as_bytes())?;
+        fs::write(
+            &self.out.join("checkpoints").join("latest"),
+            dir.file_name().unwrap().to_string_lossy().as_bytes(),
+        )?;
+        Ok(dir)
+    }
+
+    /// The trained networks with the run's face model, as one bundle.
+    pub fn export(&self, storage: Storage, weights: Provenance) -> Result<Bundle> {
+        let net = self.trainer.networks();
+        let m = &self.bundle.manifest;
+        let a = &self.cfg.arch;
+        Bundle::new(
+            self.bundle.flame.clone(),
+            self.bundle.assets.clone(),
+            Some(&net),
+            storage,
+            (m.model.clone(), m.assets.clone(), Some(weights)),
+            FlameConfig {
+                n_shape: a.num_shape,
+                n_exp: a.num_expression,
+            },
+        )
+    }
+}
+
+/// Restore networks, optimiser state, template bank and iteration from a checkpoint directory
+/// (or a run's output directory, whose `checkpoints/latest` names the newest).
+pub fn load_checkpoint(trainer: &mut Trainer, dir: &Path) -> Result<()> {
+    let latest = dir.join("checkpoints").join("latest");
+    let dir = if latest.is_file() {
+        dir.join("checkpoints")
+            .join(String::from_utf8_lossy(&fs::read(&latest)?).trim())
+    } else {
+        dir.to_path_buf()
+    };
+    let err = |e: String| SmirkError::format(format!("checkpoint {}", dir.display()), e);
+    let state: serde_json::Value = serde_json::from_slice(&fs::read(&dir.join("state.json"))?)
+        .map_err(|e| err(e.to_string()))?;
+    let load = |m: &mut dyn FnMut(&mut BurnpackStore) -> std::result::Result<(), String>,
+                name: &str| {
+        let p = dir.join(name);
+        if !p.is_file() {
+            return Err(SmirkError::missing(
+                format!("checkpoint {}", dir.display()),
+                vec![name.to_string()],
+            ));
+        }
+        m(&mut BurnpackStore::from_file(p)).map_err(err)
+    };
+    if let Some(e) = trainer.encoder.as_mut() {
+        load(
+            &mut |s| e.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
+            "encoder.bpk",
+        )?;
+    }
+    if let Some(g) = trainer.translator.as_mut() {
+        load(
+            &mut |s| g.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
+            "translator.bpk",
+        )?;
+    }
+    let opt = |name: &str, o: burn::optim::ModuleOptimizer| {
+        o.load(dir.join(name))
+            .map_err(|e| err(format!("{name}: {e:?}")))
+    };
+    trainer.encoder_optim = opt(
+        "encoder_optim.bpk",
+        std::mem::replace(
+            &mut trainer.encoder_optim,
+            burn::optim::AdamConfig::new().init(),
+        ),
+    )?;
+    trainer.translator_optim = opt(
+        "translator_optim.bpk",
+        std::mem::replace(
+            &mut trainer.translator_optim,
+            burn::optim::AdamConfig::new().init(),
+        ),
+    )?;
+    trainer.iteration = state["iteration"]
+        .as_u64()
+        .ok_or_else(|| err("state.json has no iteration".into()))?;
+    if let Some(v) = state["templates"].as_array() {
+        trainer.bank.vectors = v
+            .iter()
+            .filter_map(|r| {
+                r.as_array().map(|r| {
+                    r.iter()
+                        .filter_map(|x| x.as_f64())
+                        .map(|x| x as f32)
+                        .collect()
+                })
+            })
+            .collect();
+    }
+    Ok(())
+}
+
+/// The official visualisation as one PNG: per sample a row of input, render, masked input,
+/// reconstruction, and the cycle path's render, masked input and output.
+pub fn grid(v: &Visuals) -> Result<RgbImage> {
+    let s = v.size;
+    let cols: Vec<&Vec<f32>> = [
+        &v.images,
+        &v.renders,
+        &v.masked,
+        &v.reconstructions,
+        &v.cycle_renders,
+        &v.cycle_masked,
+        &v.cycle_outputs,
+    ]
+    .into_iter()
+    .filter(|c| !c.is_empty())
+    .collect();
+    let rows = v.len.min(8);
+    let (w, h) = (cols.len() * s, rows * s);
+    let mut data = vec![0f32; w * h * 3];
+    let n = s * s;
+    for r in 0..rows {
+        for (c, col) in cols.iter().enumerate() {
+            let img = &col[r * 3 * n..(r + 1) * 3 * n];
+            for y in 0..s {
+                for x in 0..s {
+                    let o = ((r * s + y) * w + c * s + x) * 3;
+                    for ch in 0..3 {
+                        data[o + ch] = img[ch * n + y * s + x];
+                    }
+                }
+            }
+        }
+    }
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
+}
