@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::data::DatasetConfig as DataSource;
+
 /// Which stage of the official recipe runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -15,33 +17,11 @@ pub enum Stage {
     Core,
 }
 
-/// A folder of photos with landmarks and its share of each batch.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DataSource {
-    /// A folder with `landmarks.npz` + `images/`, or an image folder (see `mediapipe_dir`).
-    pub path: String,
-    /// Per-image MediaPipe `.npy` folder (the official layout); absent for `landmarks.npz`.
-    #[serde(default)]
-    pub mediapipe_dir: Option<String>,
-    /// Per-image FAN-68 `.npy` folder, optional.
-    #[serde(default)]
-    pub fan_dir: Option<String>,
-    /// File-name prefixes to keep (all when empty), e.g. `["neutral_front_", "canada_"]`.
-    #[serde(default)]
-    pub include: Vec<String>,
-    /// Share of samples drawn from this source; shares are normalised over the sources.
-    #[serde(default = "one")]
-    pub percentage: f64,
-}
-
-fn one() -> f64 {
-    1.0
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
+    /// Training datasets (`[[data.train]]`: path, mediapipe_dir, fan_dir, include, exclude,
+    /// percentage — see [`DataSource`]).
     pub train: Vec<DataSource>,
     pub validation: Vec<DataSource>,
     /// Crop side in pixels (224 in the paper; smaller for CPU runs).

@@ -20,7 +20,7 @@ use smirk::io::fs;
 
 use crate::config::{Config, DataSource};
 use crate::cycle::TemplateBank;
-use crate::data::{Dataset, DatasetConfig, Loader, LoaderConfig};
+use crate::data::{Dataset, Loader, LoaderConfig};
 use crate::train::{Trainer, Visuals};
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
@@ -31,19 +31,7 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
 }
 
 fn datasets(sources: &[DataSource]) -> Result<Vec<Dataset>> {
-    sources
-        .iter()
-        .map(|s| {
-            let mut c = match &s.mediapipe_dir {
-                Some(mp) => DatasetConfig::per_image(&s.path, mp),
-                None => DatasetConfig::npz(&s.path),
-            };
-            if let Some(f) = &s.fan_dir {
-                c = c.with_fan(f);
-            }
-            Dataset::open(&c.include(s.include.clone()).percentage(s.percentage))
-        })
-        .collect()
+    sources.iter().map(Dataset::open).collect()
 }
 
 /// Everything a run needs, opened and checked.

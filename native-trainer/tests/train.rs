@@ -63,8 +63,8 @@ fn config(model: &Path, out: &Path, iterations: u64) -> Config {
             "train.validate_every=0".into(),
         ])
         .map(|mut c| {
-            c.data.train[0].path = london.clone();
-            c.data.validation[0].path = london;
+            c.data.train[0].path = london.clone().into();
+            c.data.validation[0].path = london.into();
             c
         })
         .unwrap()
