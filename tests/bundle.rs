@@ -6,7 +6,6 @@ mod common;
 
 use std::sync::OnceLock;
 
-use burn::tensor::Device;
 use common::*;
 use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::flame::FlameConfig;
@@ -30,8 +29,7 @@ fn bundle_bytes(storage: Storage) -> &'static [u8] {
     static F16: OnceLock<Vec<u8>> = OnceLock::new();
     let cell = if storage == Storage::F32 { &F32 } else { &F16 };
     cell.get_or_init(|| {
-        let net =
-            checkpoint::load(&shared("reference/smirk_random.pt"), &Device::default()).unwrap();
+        let net = checkpoint::load(&shared("reference/smirk_random.pt"), &device()).unwrap();
         let b = Bundle::new(
             flame_data().clone(),
             assets().clone(),
@@ -60,7 +58,7 @@ fn f32_round_trip_is_exact() {
     assert!(
         m.parameter_counts["encoder"] > 3_599_000 && m.parameter_counts.contains_key("translator")
     );
-    let net = b.networks(&Device::default()).unwrap().unwrap();
+    let net = b.networks(&device()).unwrap().unwrap();
     assert_eq!(net.config().translator.unwrap().init_features, 8);
 }
 
@@ -80,7 +78,7 @@ fn f16_bundle_is_smaller_and_close() {
     let e = rel_err(&b.flame.shapedirs, &flame_data().shapedirs);
     assert!(e > 0.0 && e < 1e-3, "{e}");
     // The f16 model's vertices stay within 1e-4 m of the official layer.
-    let device = Device::default();
+    let device = device();
     let r = npz("flame_ref.npz");
     let f = smirk::flame::Flame::new(&b.flame, &b.assets, FlameConfig::default(), &device).unwrap();
     let v = to_vec(f.forward(&params(&r, &device)).unwrap().vertices);
@@ -123,7 +121,7 @@ fn a_missing_array_is_named() {
     let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
     b.assets.vertex_masks.clear();
     let back = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap();
-    let e = smirk::pipeline::Smirk::from_bundle(&back, &Device::default())
+    let e = smirk::pipeline::Smirk::from_bundle(&back, &device())
         .unwrap_err()
         .to_string();
     assert!(e.contains("face"), "{e}");

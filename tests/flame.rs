@@ -5,7 +5,7 @@
 
 mod common;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use common::*;
 use smirk::camera;
 use smirk::flame::{Flame, FlameConfig, FlameParams};
@@ -13,7 +13,7 @@ use smirk::io::{fs, load_flame};
 
 #[test]
 fn matches_official_flame_layer() {
-    let device = Device::default();
+    let device = device();
     let r = npz("flame_ref.npz");
     let out = flame(&device).forward(&params(&r, &device)).unwrap();
     assert_close(
@@ -65,7 +65,7 @@ fn matches_official_flame_layer() {
 
 #[test]
 fn zero_parameters_give_the_template() {
-    let device = Device::default();
+    let device = device();
     let z = |k| Tensor::<2>::zeros([1, k], &device);
     let p = FlameParams {
         shape: z(300),
@@ -84,7 +84,7 @@ fn zero_parameters_give_the_template() {
 
 #[test]
 fn npz_model_gives_the_same_mesh() {
-    let device = Device::default();
+    let device = device();
     let r = npz("flame_ref.npz");
     let npz_model =
         load_flame(&fs::read(&shared("reference/flame_synthetic.npz")).unwrap()).unwrap();
@@ -100,7 +100,7 @@ fn npz_model_gives_the_same_mesh() {
 
 #[test]
 fn bad_parameters_are_errors() {
-    let device = Device::default();
+    let device = device();
     let f = flame(&device);
     let z = |k| Tensor::<2>::zeros([2, k], &device);
     let good = FlameParams {

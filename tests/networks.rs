@@ -10,7 +10,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use common::*;
 use smirk::weights::{Networks, checkpoint, checkpoint_from_bytes};
 
@@ -20,11 +20,11 @@ fn checkpoint_path() -> PathBuf {
 
 fn networks() -> &'static Networks {
     static N: OnceLock<Networks> = OnceLock::new();
-    N.get_or_init(|| checkpoint::load(&checkpoint_path(), &Device::default()).unwrap())
+    N.get_or_init(|| checkpoint::load(&checkpoint_path(), &device()).unwrap())
 }
 
 fn encoder_outputs(net: &Networks) -> Vec<(&'static str, Vec<f32>)> {
-    let device = Device::default();
+    let device = device();
     let r = npz("encoder_ref.npz");
     let x = Tensor::<4>::from_data(
         TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]),
@@ -48,7 +48,7 @@ fn translator_output(net: &Networks) -> Vec<f32> {
     let r = npz("generator_ref.npz");
     let x = Tensor::<4>::from_data(
         TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]),
-        &Device::default(),
+        &device(),
     );
     to_vec(net.smirk_generator.as_ref().unwrap().forward(x).unwrap())
 }
@@ -89,7 +89,7 @@ fn sizes_are_inferred_from_the_checkpoint() {
 
 #[test]
 fn safetensors_round_trip_f32_exact_f16_close() {
-    let device = Device::default();
+    let device = device();
     let net = networks();
     let bytes = net.to_safetensors(false).unwrap();
     let back = Networks::from_safetensors(bytes, net.config(), &device).unwrap();
@@ -140,9 +140,7 @@ fn missing_and_unexpected_keys_are_named() {
     let key = "smirk_encoder.pose_encoder.pose_cam_layers.0.bias";
     let bad = "smirk_encoder.pose_encoder.pose_cam_layers.0.bxas";
     let path = renamed_key_checkpoint(key, bad);
-    let e = checkpoint::load(&path, &Device::default())
-        .unwrap_err()
-        .to_string();
+    let e = checkpoint::load(&path, &device()).unwrap_err().to_string();
     std::fs::remove_file(&path).ok();
     assert!(
         e.contains("pose_cam_layers.0.bias") || e.contains("pose_cam_layers.0.bxas"),
@@ -168,12 +166,12 @@ fn truncated_and_foreign_checkpoints_are_errors() {
     {
         let p = dir.join(format!("smirk_cut_{}_{i}.pt", std::process::id()));
         std::fs::write(&p, &bytes[..cut]).unwrap();
-        let r = checkpoint::load(&p, &Device::default());
+        let r = checkpoint::load(&p, &device());
         std::fs::remove_file(&p).ok();
         assert!(r.is_err(), "cut at {cut} loaded");
     }
     let not_pt = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
-    assert!(checkpoint::load(&not_pt, &Device::default()).is_err());
+    assert!(checkpoint::load(&not_pt, &device()).is_err());
 }
 
 /// The bytes path (every target: our torch archive reader + safetensors) and the file path
@@ -181,7 +179,7 @@ fn truncated_and_foreign_checkpoints_are_errors() {
 #[test]
 fn checkpoint_bytes_give_the_same_weights_as_the_file() {
     let bytes = std::fs::read(checkpoint_path()).unwrap();
-    let net = checkpoint_from_bytes(&bytes, &Device::default()).unwrap();
+    let net = checkpoint_from_bytes(&bytes, &device()).unwrap();
     assert_eq!(net.config(), networks().config());
     let (a, b) = (
         net.to_safetensors(false).unwrap(),
@@ -215,18 +213,18 @@ fn bad_checkpoint_bytes_are_errors_naming_the_fault() {
     let path = renamed_key_checkpoint(key, bad);
     let renamed = std::fs::read(&path).unwrap();
     std::fs::remove_file(&path).ok();
-    let e = checkpoint_from_bytes(&renamed, &Device::default())
+    let e = checkpoint_from_bytes(&renamed, &device())
         .unwrap_err()
         .to_string();
     assert!(e.contains("pose_cam_layers.0.b"), "{e}");
     let bytes = std::fs::read(checkpoint_path()).unwrap();
     for cut in [10usize, 4096, bytes.len() / 2, bytes.len() - 10] {
         assert!(
-            checkpoint_from_bytes(&bytes[..cut], &Device::default()).is_err(),
+            checkpoint_from_bytes(&bytes[..cut], &device()).is_err(),
             "cut at {cut} loaded"
         );
     }
-    let e = checkpoint_from_bytes(b"not a checkpoint", &Device::default())
+    let e = checkpoint_from_bytes(b"not a checkpoint", &device())
         .unwrap_err()
         .to_string();
     assert!(e.contains("not a zip torch checkpoint"), "{e}");

@@ -8,7 +8,6 @@ mod common;
 
 use std::sync::OnceLock;
 
-use burn::tensor::Device;
 use common::*;
 use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::camera::CROP_SIZE;
@@ -20,7 +19,7 @@ use smirk::weights::checkpoint;
 fn smirk() -> &'static Smirk {
     static S: OnceLock<Smirk> = OnceLock::new();
     S.get_or_init(|| {
-        let device = Device::default();
+        let device = device();
         let net = checkpoint::load(&shared("reference/smirk_random.pt"), &device).unwrap();
         let p = Provenance::default();
         let b = Bundle::new(

@@ -12,6 +12,13 @@ use smirk::flame::{Flame, FlameConfig, FlameParams};
 use smirk::io::{ASSET_FILE_NAMES, AssetFiles, NdArray, load_assets, load_flame, read_npz};
 use smirk::model_data::{FlameData, SmirkAssets};
 
+/// The device the parity tests run on: `$SMIRK_TEST_DEVICE` (`cpu`, the default, or `wgpu` in
+/// a build with the `wgpu` feature — `scripts/test-wgpu.sh` runs them on lavapipe).
+pub fn device() -> Device {
+    let name = std::env::var("SMIRK_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    smirk::device::parse_device(&name).unwrap()
+}
+
 /// `$SMIRK_SHARED`, else `../shared` beside the checkout.
 pub fn shared(p: &str) -> PathBuf {
     std::env::var_os("SMIRK_SHARED")
