@@ -133,9 +133,18 @@ fn reconstruct_and_edit_a_photo() {
         s(&edited),
     ]);
     assert!(e.contains("nose"), "{e}");
-    // The parameters belong to a photo of another size.
-    let other = shared("assets/smirk/samples/test_image1.png");
-    let o = smirk(&[
+    // The parameters belong to a photo of another size: a 200x200 cut of the same photo.
+    let photo = smirk::image_io::RgbImage::decode(&std::fs::read(&image).unwrap()).unwrap();
+    let cut = smirk::image_io::RgbImage {
+        width: 200,
+        height: 200,
+        data: (0..200)
+            .flat_map(|y| photo.data[y * 256 * 3..(y * 256 + 200) * 3].to_vec())
+            .collect(),
+    };
+    let other = tmp("cut200.png");
+    std::fs::write(&other, cut.to_png().unwrap()).unwrap();
+    let e = fails(&[
         "edit",
         "--bundle",
         s(bundle()),
@@ -148,11 +157,7 @@ fn reconstruct_and_edit_a_photo() {
         "--out",
         s(&edited),
     ]);
-    let same_size = smirk::image_io::RgbImage::decode(&std::fs::read(&other).unwrap())
-        .unwrap()
-        .width
-        == 256;
-    assert!(same_size || !o.status.success());
+    assert!(e.contains("256x256") && e.contains("200x200"), "{e}");
 }
 
 #[test]

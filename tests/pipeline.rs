@@ -100,7 +100,7 @@ fn landmarks_drive_the_crop_and_the_hull() {
 }
 
 #[test]
-fn edit_changes_the_render_and_keeps_the_photo_outside_the_face() {
+fn edit_changes_the_render() {
     let img = photo();
     let hint = FaceHint {
         landmarks: None,
