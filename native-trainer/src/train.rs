@@ -7,10 +7,8 @@
 
 use std::collections::BTreeMap;
 
-use burn::module::Module;
-use burn::optim::{
-    AdamConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig,
-};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
@@ -77,6 +75,60 @@ fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
 
 fn scalar(t: &Tensor<1>) -> Result<f64> {
     Ok(host(t.clone())?[0] as f64)
+}
+
+/// Sum of squared gradients of a module's float parameters (for global-norm clipping).
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    sum: Option<Tensor<1>>,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            let s = g.powi_scalar(2).sum();
+            self.sum = Some(match self.sum.take() {
+                Some(t) => t + s,
+                None => s,
+            });
+        }
+    }
+}
+
+/// Multiplies every gradient of a module's float parameters by `factor`.
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f32,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register::<D>(param.id, g * self.factor);
+        }
+    }
+}
+
+/// `torch.nn.utils.clip_grad_norm_`: scale all of `module`'s gradients so their joint L2 norm is
+/// at most `max_norm` (the official translator clip, 0.1). Returns the norm before clipping.
+pub fn clip_global_norm<M: Module>(
+    module: &M,
+    grads: &mut GradientsParams,
+    max_norm: f32,
+) -> Result<f32> {
+    let mut v = SquaredNorm { grads, sum: None };
+    module.visit(&mut v);
+    let norm = match v.sum {
+        Some(t) => host(t)?[0].sqrt(),
+        None => return Ok(0.0),
+    };
+    if norm > max_norm {
+        module.visit(&mut Scale {
+            grads,
+            factor: max_norm / (norm + 1e-6),
+        });
+    }
+    Ok(norm)
 }
 
 /// Cosine annealing from `base` to `base · min_fraction` over `total` iterations.
@@ -146,9 +198,6 @@ impl Trainer {
         let translator_optim = AdamConfig::new()
             .with_beta_1(t.translator_betas[0] as f32)
             .with_beta_2(t.translator_betas[1] as f32)
-            .with_grad_clipping(Some(GradientClippingConfig::Norm(
-                t.translator_grad_clip as f32,
-            )))
             .init();
         Ok(Trainer {
             cfg,
@@ -483,7 +532,10 @@ impl Trainer {
             losses.insert("cycle_loss".into(), scalar(&cyc)?);
             let mut grads = (cyc * w.cycle_loss).backward();
             let g = if train_translator {
-                let gp = GradientsParams::from_module(&mut grads, &g);
+                let mut gp = GradientsParams::from_module(&mut grads, &g);
+                let norm =
+                    clip_global_norm(&g, &mut gp, self.cfg.train.translator_grad_clip as f32)?;
+                losses.insert("translator_grad_norm".into(), norm as f64);
                 self.translator_optim.step(lr_gen, g, gp)
             } else {
                 let gp = GradientsParams::from_module(&mut grads, &encoder.expression_encoder);
@@ -536,5 +588,35 @@ impl Trainer {
             smirk_encoder: self.encoder.as_ref().map(|e| e.valid()),
             smirk_generator: self.translator.as_ref().map(|g| g.valid()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::LinearConfig;
+
+    #[test]
+    fn global_norm_clip_scales_all_gradients_together() {
+        let device = Device::default().autodiff();
+        let lin = LinearConfig::new(2, 1).init(&device);
+        let x = Tensor::<2>::from_data(TensorData::new(vec![3.0f32, 4.0], [1, 2]), &device);
+        // d(sum y)/dW = x = (3, 4), d/db = 1: joint norm sqrt(26).
+        let grads = lin.forward(x).sum().backward();
+        let mut gp = GradientsParams::from_grads(grads, &lin);
+        let norm = clip_global_norm(&lin, &mut gp, 0.1).unwrap();
+        assert!((norm - 26f32.sqrt()).abs() < 1e-5, "{norm}");
+        let after = clip_global_norm(&lin, &mut gp, 1e9).unwrap();
+        assert!((after - 0.1).abs() < 1e-5, "{after}");
+        // Directions are kept: W's gradient is still proportional to (3, 4).
+        let w: Vec<f32> = host(gp.get::<2>(lin.weight.id).unwrap()).unwrap();
+        assert!((w[0] / w[1] - 0.75).abs() < 1e-5, "{w:?}");
+    }
+
+    #[test]
+    fn cosine_schedule_ends_at_one_percent() {
+        assert_eq!(cosine_lr(1.0, 0.01, 0, 100), 1.0);
+        assert!((cosine_lr(1.0, 0.01, 50, 100) - 0.505).abs() < 1e-12);
+        assert!((cosine_lr(1.0, 0.01, 100, 100) - 0.01).abs() < 1e-12);
     }
 }
