@@ -323,3 +323,74 @@ fn bad_files_fail_cleanly() {
     ]);
     assert!(e.contains("tpu"), "{e}");
 }
+
+#[test]
+fn reconstruct_from_mediapipe_landmarks() {
+    // A london photo and its 478 landmarks from the shared data, saved as 478 x 3 .npy.
+    let lm =
+        smirk::io::read_npz(&std::fs::read(shared("data/london/landmarks.npz")).unwrap()).unwrap();
+    let names = lm["names"].to_strings().unwrap();
+    let all = lm["landmarks"].to_f32().unwrap();
+    let k = names
+        .iter()
+        .position(|n| n.starts_with("smiling_front_"))
+        .unwrap();
+    let xy = &all[k * 478 * 2..(k + 1) * 478 * 2];
+    let xyz: Vec<f32> = xy.chunks(2).flat_map(|p| [p[0], p[1], 0.0]).collect();
+    let arr = smirk::io::NdArray::new(vec![478, 3], smirk::io::ArrayData::F32(xyz)).unwrap();
+    let npy = tmp("landmarks.npy");
+    std::fs::write(&npy, smirk::io::write_npy(&arr).unwrap()).unwrap();
+    let image = shared(&format!("data/london/images/{}", names[k]));
+    let out = tmp("rec_lm");
+    let err = ok(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--landmarks",
+        s(&npy),
+        "--out",
+        s(&out),
+    ]);
+    assert!(!err.contains("warning"), "{err}");
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("params.json")).unwrap()).unwrap();
+    // The crop is the landmark box's: its centre lands on the crop centre.
+    let m = &p["crop_transform"];
+    let (xs, ys): (Vec<f32>, Vec<f32>) = xy.chunks(2).map(|q| (q[0], q[1])).unzip();
+    let c = |v: &[f32]| {
+        (v.iter().cloned().fold(f32::MAX, f32::min) + v.iter().cloned().fold(f32::MIN, f32::max))
+            / 2.0
+    };
+    let (cx, cy) = (c(&xs) as f64, c(&ys) as f64);
+    let row = |r: usize| {
+        (0..3)
+            .map(|j| m[r][j].as_f64().unwrap())
+            .collect::<Vec<_>>()
+    };
+    let (r0, r1) = (row(0), row(1));
+    let u = r0[0] * cx + r0[1] * cy + r0[2];
+    let v = r1[0] * cx + r1[1] * cy + r1[2];
+    assert!(
+        (u - 111.5).abs() < 1.0 && (v - 111.5).abs() < 1.0,
+        "{u} {v}"
+    );
+    assert_eq!(p["hull_points"].as_array().unwrap().len(), 478);
+    // Wrong landmark counts are refused.
+    let few =
+        smirk::io::NdArray::new(vec![68, 2], smirk::io::ArrayData::F32(vec![1.0; 136])).unwrap();
+    std::fs::write(&npy, smirk::io::write_npy(&few).unwrap()).unwrap();
+    let e = fails(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--landmarks",
+        s(&npy),
+        "--out",
+        s(&out),
+    ]);
+    assert!(e.contains("478"), "{e}");
+}
