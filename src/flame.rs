@@ -60,7 +60,8 @@ pub struct FlameOutput {
 /// Landmark embedding on the device: flat vertex indices (3 per point) and barycentrics.
 #[derive(Debug, Clone)]
 struct Embedding {
-    vertex_idx: Vec<i64>,
+    /// `[3L]`: the corners of each landmark's triangle, uploaded once.
+    vertex_idx: Tensor<1, Int>,
     bary: Tensor<2>,
 }
 
@@ -122,7 +123,7 @@ fn embedding(
     }
     let bary = e.bary.iter().flatten().copied().collect();
     Ok(Embedding {
-        vertex_idx,
+        vertex_idx: Tensor::from_data(TensorData::new(vertex_idx, [3 * e.faces.len()]), device),
         bary: tensor2(bary, [e.faces.len(), 3], device),
     })
 }
@@ -437,11 +438,8 @@ impl Flame {
     /// Barycentric interpolation of a fixed embedding: `[N, V, 3]` → `[N, L, 3]`.
     fn landmarks(&self, vertices: &Tensor<3>, e: &Embedding) -> Tensor<3> {
         let [n, _, _] = vertices.dims();
-        let l = e.vertex_idx.len() / 3;
-        let idx = Tensor::<1, Int>::from_data(
-            TensorData::new(e.vertex_idx.clone(), [3 * l]),
-            &self.device,
-        );
+        let l = e.vertex_idx.dims()[0] / 3;
+        let idx = e.vertex_idx.clone();
         let corners = vertices.clone().select(1, idx).reshape([n, l, 3, 3]);
         (corners * e.bary.clone().reshape([1, l, 3, 1]))
             .sum_dim(2)

@@ -218,15 +218,7 @@ fn flame_pickle_and_npz_agree() {
 }
 
 fn asset_files() -> [Vec<u8>; 6] {
-    [
-        "l_eyelid.npy",
-        "r_eyelid.npy",
-        "landmark_embedding.npy",
-        "mediapipe_landmark_embedding.npz",
-        "FLAME_masks.pkl",
-        "FLAME_masks_triangles.npy",
-    ]
-    .map(asset)
+    smirk::io::ASSET_FILE_NAMES.map(asset)
 }
 
 fn files(b: &[Vec<u8>; 6]) -> AssetFiles<'_> {
