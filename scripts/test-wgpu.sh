@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The parity tests on burn's wgpu backend (natively): FLAME, encoder, translator, bundle and
-# pipeline against the same fixtures and tolerances as on the CPU. On a machine without a GPU
+# pipeline against the same fixtures and tolerances as on the CPU, and the GPU rasterizer
+# (tests/gpu_render.rs) against the CPU one and the official renders. On a machine without a GPU
 # this is Mesa's lavapipe (a CPU Vulkan driver), installed with apt when missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,4 +17,4 @@ fi
 # wgpu's Wayland probe wants a runtime dir even headless.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
 SMIRK_TEST_DEVICE=wgpu cargo test --release --features wgpu \
-  --test flame --test networks --test bundle --test pipeline
+  --test flame --test networks --test bundle --test pipeline --test gpu_render

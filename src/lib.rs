@@ -10,6 +10,8 @@ pub mod diff_render;
 pub mod encoder;
 pub mod error;
 pub mod flame;
+#[cfg(feature = "wgpu")]
+pub mod gpu_render;
 pub mod image_io;
 pub mod io;
 pub mod masking;

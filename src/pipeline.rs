@@ -161,9 +161,19 @@ impl Timings {
 }
 
 /// A loaded SMIRK model ready to run on one device.
+///
+/// Every step that reads a tensor back is `async` (`*_async`), because a browser's WebGPU
+/// reads back asynchronously; the plain methods run those futures to completion, which
+/// natively always works and in wasm works on the CPU backend (its futures are ready at once).
 #[derive(Debug)]
 pub struct Smirk {
     flame: Flame,
+    /// Where FLAME runs (usually `device`; the CPU in a browser on WebGPU, where FLAME's
+    /// synchronous read of the head rotation is not possible).
+    flame_device: Device,
+    /// The GPU rasterizer, when the pipeline has one; otherwise the CPU's.
+    #[cfg(feature = "wgpu")]
+    gpu_render: Option<crate::gpu_render::GpuRenderer>,
     encoder: Option<SmirkEncoder>,
     translator: Option<SmirkGenerator>,
     /// Triangles of the `face` region (what the render shows).
@@ -173,23 +183,38 @@ pub struct Smirk {
     device: Device,
 }
 
-fn host(t: Tensor<3>) -> Result<Vec<f32>> {
-    t.into_data()
+/// A tensor's values on the host, awaited (a GPU failure is a [`SmirkError::Backend`]).
+async fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data_async()
+        .await
+        .map_err(|e| SmirkError::Backend(format!("reading a result back: {e:?}")))?
         .convert::<f32>()
         .try_into_vec::<f32>()
         .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
-fn host2(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
+/// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
+/// once (the CPU backend), else an error pointing at the async method.
+fn run<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<T> {
+    burn::tensor::try_read_sync(f).unwrap_or_else(|| {
+        Err(SmirkError::Backend(
+            "this backend reads results back asynchronously: use the *_async methods".into(),
+        ))
+    })
 }
 
 impl Smirk {
     /// Build from a bundle (model, assets and whatever networks it holds).
     pub fn from_bundle(bundle: &Bundle, device: &Device) -> Result<Self> {
+        Self::from_bundle_split(bundle, device, device)
+    }
+
+    /// [`Self::from_bundle`] with the networks on `device` and FLAME on `flame_device`.
+    pub fn from_bundle_split(
+        bundle: &Bundle,
+        device: &Device,
+        flame_device: &Device,
+    ) -> Result<Self> {
         let networks = bundle.networks(device)?;
         let (encoder, translator) = match networks {
             Some(n) => (n.smirk_encoder, n.smirk_generator),
@@ -205,14 +230,23 @@ impl Smirk {
             }
             None => bundle.manifest.flame,
         };
-        Self::new(
+        let mut s = Self::new(
             &bundle.flame,
             &bundle.assets,
             config,
             encoder,
             translator,
-            device,
-        )
+            flame_device,
+        )?;
+        s.device = device.clone();
+        Ok(s)
+    }
+
+    /// Rasterize with `renderer` (the GPU) instead of the CPU rasterizer.
+    #[cfg(feature = "wgpu")]
+    pub fn with_gpu_render(mut self, renderer: crate::gpu_render::GpuRenderer) -> Self {
+        self.gpu_render = Some(renderer);
+        self
     }
 
     pub fn new(
@@ -240,6 +274,9 @@ impl Smirk {
         }
         Ok(Smirk {
             flame: Flame::new(flame, assets, config, device)?,
+            flame_device: device.clone(),
+            #[cfg(feature = "wgpu")]
+            gpu_render: None,
             encoder,
             translator,
             render_triangles,
@@ -257,7 +294,7 @@ impl Smirk {
     }
 
     /// Crop, encode: the parameters for one crop.
-    fn encode(&self, crop_chw: &[f32]) -> Result<FaceParams> {
+    async fn encode(&self, crop_chw: &[f32]) -> Result<FaceParams> {
         let encoder = self.encoder.as_ref().ok_or_else(|| {
             SmirkError::Invalid(
                 "this bundle has no encoder weights: convert it with --checkpoint".into(),
@@ -269,22 +306,27 @@ impl Smirk {
         );
         let o = encoder.forward(x)?;
         Ok(FaceParams {
-            shape: host2(o.shape_params)?,
-            expression: host2(o.expression_params)?,
-            pose: host2(o.pose_params)?,
-            jaw: host2(o.jaw_params)?,
-            eyelid: host2(o.eyelid_params)?,
-            cam: host2(o.cam)?,
+            shape: host(o.shape_params).await?,
+            expression: host(o.expression_params).await?,
+            pose: host(o.pose_params).await?,
+            jaw: host(o.jaw_params).await?,
+            eyelid: host(o.eyelid_params).await?,
+            cam: host(o.cam).await?,
         })
     }
 
     /// FLAME, projection and render of one parameter set.
     pub fn pose(&self, params: &FaceParams) -> Result<Posed> {
-        let out = self.flame.forward(&params.to_flame(&self.device)?)?;
-        let vertices = host(out.vertices)?;
+        run(self.pose_async(params))
+    }
+
+    /// [`Self::pose`], awaiting readbacks.
+    pub async fn pose_async(&self, params: &FaceParams) -> Result<Posed> {
+        let out = self.flame.forward(&params.to_flame(&self.flame_device)?)?;
+        let vertices = host(out.vertices).await?;
         let cam = params.cam3();
         let screen_vertices = camera::project_vertices(&vertices, cam)?;
-        let lmk = camera::project_vertices(&host(out.landmarks_mp)?, cam)?;
+        let lmk = camera::project_vertices(&host(out.landmarks_mp).await?, cam)?;
         let landmarks_mp_crop = lmk
             .chunks_exact(3)
             .map(|p| {
@@ -294,13 +336,7 @@ impl Smirk {
                 ]
             })
             .collect();
-        let render = render::render(
-            &screen_vertices,
-            &vertices,
-            self.flame.faces(),
-            &self.render_triangles,
-            CROP_SIZE,
-        )?;
+        let render = self.rasterize(&screen_vertices, &vertices).await?;
         Ok(Posed {
             vertices,
             screen_vertices,
@@ -309,8 +345,41 @@ impl Smirk {
         })
     }
 
+    /// The shaded render of the face region: on the GPU when the pipeline has its rasterizer.
+    async fn rasterize(&self, screen_vertices: &[f32], vertices: &[f32]) -> Result<Render> {
+        #[cfg(feature = "wgpu")]
+        if let Some(r) = &self.gpu_render {
+            return r
+                .render(
+                    screen_vertices,
+                    vertices,
+                    self.flame.faces(),
+                    &self.render_triangles,
+                    CROP_SIZE,
+                )
+                .await;
+        }
+        render::render(
+            screen_vertices,
+            vertices,
+            self.flame.faces(),
+            &self.render_triangles,
+            CROP_SIZE,
+        )
+    }
+
     /// Reconstruct the face in `image`.
     pub fn reconstruct(
+        &self,
+        image: &RgbImage,
+        hint: &FaceHint,
+        mask: MaskOptions,
+    ) -> Result<Reconstruction> {
+        run(self.reconstruct_async(image, hint, mask))
+    }
+
+    /// [`Self::reconstruct`], awaiting readbacks.
+    pub async fn reconstruct_async(
         &self,
         image: &RgbImage,
         hint: &FaceHint,
@@ -338,9 +407,9 @@ impl Smirk {
         let mut tform = tform;
         let mut crop_image = crop_of(&tform)?;
         timings.lap("crop", &mut clock);
-        let mut params = self.encode(&crop_image)?;
+        let mut params = self.encode(&crop_image).await?;
         timings.lap("encoder", &mut clock);
-        let mut posed = self.pose(&params)?;
+        let mut posed = self.pose_async(&params).await?;
         timings.lap("flame+render", &mut clock);
         let mut warnings = Vec::new();
         if hull_image_points.is_none() {
@@ -352,9 +421,9 @@ impl Smirk {
                     tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, CROP_SIZE)?;
                     crop_image = crop_of(&tform)?;
                     timings.lap("crop", &mut clock);
-                    params = self.encode(&crop_image)?;
+                    params = self.encode(&crop_image).await?;
                     timings.lap("encoder", &mut clock);
-                    posed = self.pose(&params)?;
+                    posed = self.pose_async(&params).await?;
                     timings.lap("flame+render", &mut clock);
                 }
                 Err(e) => {
@@ -377,7 +446,7 @@ impl Smirk {
             )?;
             let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
             timings.lap("mask", &mut clock);
-            let synth = self.translate(&posed.render, &masked)?;
+            let synth = self.translate(&posed.render, &masked).await?;
             timings.lap("translator", &mut clock);
             (Some(masked), Some(synth))
         } else {
@@ -404,6 +473,16 @@ impl Smirk {
         params: &FaceParams,
         mask: MaskOptions,
     ) -> Result<Edit> {
+        run(self.edit_async(recon, params, mask))
+    }
+
+    /// [`Self::edit`], awaiting readbacks.
+    pub async fn edit_async(
+        &self,
+        recon: &Reconstruction,
+        params: &FaceParams,
+        mask: MaskOptions,
+    ) -> Result<Edit> {
         if self.translator.is_none() {
             return Err(SmirkError::Invalid(
                 "this bundle has no translator weights: edits need the neural renderer".into(),
@@ -411,7 +490,7 @@ impl Smirk {
         }
         let mut timings = Timings::default();
         let mut clock = Instant::now();
-        let posed = self.pose(params)?;
+        let posed = self.pose_async(params).await?;
         timings.lap("flame+render", &mut clock);
         let samples = self.sample(&recon.posed, mask)?;
         let faces = self.flame.faces();
@@ -427,7 +506,7 @@ impl Smirk {
             mask,
         )?;
         timings.lap("mask", &mut clock);
-        let synth = self.translate(&posed.render, &masked)?;
+        let synth = self.translate(&posed.render, &masked).await?;
         timings.lap("translator", &mut clock);
         Ok(Edit {
             posed,
@@ -473,18 +552,14 @@ impl Smirk {
         masking::masked_image(crop_image, &hole, &extra, CROP_SIZE, mask.noise, &mut rng)
     }
 
-    fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {
+    async fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {
         let t = self.translator.as_ref().expect("checked by callers");
         let input: Vec<f32> = render.image.iter().chain(masked).copied().collect();
         let x = Tensor::<4>::from_data(
             TensorData::new(input, [1, 6, CROP_SIZE, CROP_SIZE]),
             &self.device,
         );
-        let y = t.forward(x)?;
-        y.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|e| SmirkError::Backend(format!("{e:?}")))
+        host(t.forward(x)?).await
     }
 
     /// The render pasted onto the photo where it covers the face.

@@ -1,0 +1,486 @@
+//! The face render on the GPU (feature `wgpu`): a wgpu render pipeline (`gpu_render.wgsl`)
+//! that draws what [`crate::render::render`] draws — the same shaded monochrome image, mask,
+//! `pix_to_face` and barycentrics — into offscreen targets, read back through a buffer with
+//! rows padded to wgpu's 256-byte copy alignment.
+//!
+//! Conventions are the CPU renderer's, taken from where they live: vertex normals from
+//! [`render::vertex_normals`], albedo, light directions and intensity from `render.rs`, the
+//! raster depth offset from [`crate::camera`]. The vertex stage maps screen space `(X, Y)` (y
+//! down) to clip space `(X, −Y)`, so the hardware's pixel centres — `(2j + 1)/size − 1` — are
+//! exactly [`crate::camera::pixel_center_ndc`], and the depth test keeps the smallest raster
+//! depth, the earlier triangle on ties (primitive order), as PyTorch3D does. What differs is the
+//! coverage rule on pixel centres that lie exactly on an edge (the hardware's top-left rule
+//! against PyTorch3D's strict inside test) and float rounding in the barycentrics: the
+//! silhouette tolerances of `render_ref.md`, checked in `tests/gpu_render.rs`.
+//!
+//! The renderer works on any `wgpu::Device` + `Queue`; the pipeline shares burn's (see
+//! [`GpuRenderer::new`]). Everything is async because a browser's WebGPU maps buffers
+//! asynchronously; natively the futures complete at once (the device is polled to completion),
+//! so `burn::tensor::try_read_sync` runs them.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Waker};
+
+use burn::tensor::wgpu::wgpu;
+use wgpu::util::DeviceExt;
+
+use crate::camera::{RASTER_DEPTH_OFFSET, check_points3};
+use crate::error::{Result, SmirkError};
+use crate::render::{self, ALBEDO, LIGHT_DIRECTIONS, LIGHT_INTENSITY, Render};
+
+/// Raster depths (screen z + [`RASTER_DEPTH_OFFSET`]) from 0 to this map to the depth buffer's
+/// [0, 1]; nearer than 0 is clipped, as PyTorch3D ignores negative depths. (The CPU rasterizer
+/// has no far plane; a face in the crop has screen depths of a few units.)
+pub const RASTER_FAR: f32 = 1000.0;
+
+const SHADE_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba32Float;
+const FACE_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Sint;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+/// One corner of a triangle: screen xyz, normal xyz, face index.
+const CORNER_BYTES: u64 = 7 * 4;
+
+/// The uniform block of `gpu_render.wgsl` (`Params`).
+#[repr(C)]
+#[derive(Clone, Copy)]
+struct Params {
+    lights: [[f32; 4]; LIGHT_DIRECTIONS.len()],
+    albedo: f32,
+    light_intensity: f32,
+    depth_offset: f32,
+    depth_scale: f32,
+}
+
+impl Params {
+    fn new() -> Self {
+        Params {
+            lights: render::unit_lights().map(|l| [l[0], l[1], l[2], 0.0]),
+            albedo: ALBEDO,
+            light_intensity: LIGHT_INTENSITY,
+            depth_offset: RASTER_DEPTH_OFFSET,
+            depth_scale: 1.0 / RASTER_FAR,
+        }
+    }
+
+    fn bytes(&self) -> Vec<u8> {
+        self.lights
+            .iter()
+            .flatten()
+            .chain(&[
+                self.albedo,
+                self.light_intensity,
+                self.depth_offset,
+                self.depth_scale,
+            ])
+            .flat_map(|v| v.to_le_bytes())
+            .collect()
+    }
+}
+
+/// The WGSL source with `NUM_LIGHTS` from [`LIGHT_DIRECTIONS`].
+fn shader_source() -> String {
+    format!(
+        "const NUM_LIGHTS: u32 = {}u;\n{}",
+        LIGHT_DIRECTIONS.len(),
+        include_str!("gpu_render.wgsl")
+    )
+}
+
+/// The render pipeline on one wgpu device (cheap to clone: wgpu handles).
+#[derive(Debug, Clone)]
+pub struct GpuRenderer {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pipeline: wgpu::RenderPipeline,
+    bind_group: wgpu::BindGroup,
+}
+
+fn gpu_error(what: &str, e: impl std::fmt::Display) -> SmirkError {
+    SmirkError::Backend(format!("GPU render: {what}: {e}"))
+}
+
+/// Bytes per row of a `width`-texel copy, padded to wgpu's copy alignment.
+pub fn padded_bytes_per_row(width: usize, bytes_per_texel: usize) -> usize {
+    let align = wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize;
+    (width * bytes_per_texel).div_ceil(align) * align
+}
+
+impl GpuRenderer {
+    /// Build the pipeline on `device` (e.g. the one burn's wgpu runtime runs on: its
+    /// `WgpuSetup` from `Device::wgpu_options().init_with_setup_async()`). Shader and pipeline
+    /// errors are returned, not raised on the device.
+    pub async fn new(device: wgpu::Device, queue: wgpu::Queue) -> Result<Self> {
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("smirk gpu_render.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(shader_source().into()),
+        });
+        let uniforms = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("smirk render params"),
+            contents: &Params::new().bytes(),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("smirk render params"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            }],
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("smirk render params"),
+            layout: &layout,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: uniforms.as_entire_binding(),
+            }],
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("smirk render"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Uint32];
+        let target = |format| {
+            Some(wgpu::ColorTargetState {
+                format,
+                blend: None,
+                write_mask: wgpu::ColorWrites::ALL,
+            })
+        };
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("smirk render"),
+            layout: Some(&pipeline_layout),
+            vertex: wgpu::VertexState {
+                module: &module,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &[Some(wgpu::VertexBufferLayout {
+                    array_stride: CORNER_BYTES,
+                    step_mode: wgpu::VertexStepMode::Vertex,
+                    attributes: &attributes,
+                })],
+            },
+            // Both windings: PyTorch3D culls nothing.
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                cull_mode: None,
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &module,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &[target(SHADE_FORMAT), target(FACE_FORMAT)],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        if let Some(e) = scope.pop().await {
+            return Err(gpu_error("building the pipeline", e));
+        }
+        Ok(GpuRenderer {
+            device,
+            queue,
+            pipeline,
+            bind_group,
+        })
+    }
+
+    /// The wgpu device this renders on.
+    pub fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+
+    /// [`render::render`] on the GPU: the same arguments, the same [`Render`].
+    pub async fn render(
+        &self,
+        screen_vertices: &[f32],
+        model_vertices: &[f32],
+        faces: &[[u32; 3]],
+        triangles: &[u32],
+        size: usize,
+    ) -> Result<Render> {
+        if screen_vertices.len() != model_vertices.len() {
+            return Err(SmirkError::shape(
+                "model vertices",
+                format!("{} values, as the screen vertices", screen_vertices.len()),
+                format!("{} values", model_vertices.len()),
+            ));
+        }
+        let nv = check_points3("screen vertices", screen_vertices)?;
+        render::check_mesh(nv, faces, triangles)?;
+        render::check_size(size)?;
+        let normals = render::vertex_normals(model_vertices, faces, triangles)?;
+        let n = size * size;
+        if triangles.is_empty() {
+            return Ok(empty_render(size));
+        }
+
+        // Each drawn triangle's three corners, in the order given (the tie-break order).
+        let mut corners = Vec::with_capacity(triangles.len() * 3 * CORNER_BYTES as usize);
+        for &t in triangles {
+            for &v in &faces[t as usize] {
+                let k = 3 * v as usize;
+                for x in screen_vertices[k..k + 3].iter().chain(&normals[k..k + 3]) {
+                    corners.extend_from_slice(&x.to_le_bytes());
+                }
+                corners.extend_from_slice(&t.to_le_bytes());
+            }
+        }
+
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let vertex_buffer = self
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("smirk render corners"),
+                contents: &corners,
+                usage: wgpu::BufferUsages::VERTEX,
+            });
+        let extent = wgpu::Extent3d {
+            width: size as u32,
+            height: size as u32,
+            depth_or_array_layers: 1,
+        };
+        let texture = |label, format| {
+            self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size: extent,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+                view_formats: &[],
+            })
+        };
+        let shade = texture("smirk render shade", SHADE_FORMAT);
+        let face = texture("smirk render face", FACE_FORMAT);
+        let depth = texture("smirk render depth", DEPTH_FORMAT);
+        let view = |t: &wgpu::Texture| t.create_view(&Default::default());
+        let (shade_view, face_view, depth_view) = (view(&shade), view(&face), view(&depth));
+
+        // Readback: both targets into one buffer, rows padded to the copy alignment.
+        let shade_row = padded_bytes_per_row(size, 16);
+        let face_row = padded_bytes_per_row(size, 4);
+        let face_offset = shade_row * size;
+        let readback = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("smirk render readback"),
+            size: (face_offset + face_row * size) as u64,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("smirk render"),
+            });
+        {
+            let attachment = |view, clear| {
+                Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(clear),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })
+            };
+            // Background: barycentrics −1 and value 0, face −1, as the CPU render's.
+            let background = wgpu::Color {
+                r: -1.0,
+                g: -1.0,
+                b: -1.0,
+                a: 0.0,
+            };
+            let no_face = wgpu::Color {
+                r: -1.0,
+                g: 0.0,
+                b: 0.0,
+                a: 0.0,
+            };
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("smirk render"),
+                color_attachments: &[
+                    attachment(&shade_view, background),
+                    attachment(&face_view, no_face),
+                ],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &depth_view,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &self.bind_group, &[]);
+            pass.set_vertex_buffer(0, vertex_buffer.slice(..));
+            pass.draw(0..(triangles.len() * 3) as u32, 0..1);
+        }
+        for (texture, offset, row) in [(&shade, 0, shade_row), (&face, face_offset, face_row)] {
+            encoder.copy_texture_to_buffer(
+                wgpu::TexelCopyTextureInfo {
+                    texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &readback,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: offset as u64,
+                        bytes_per_row: Some(row as u32),
+                        rows_per_image: Some(size as u32),
+                    },
+                },
+                extent,
+            );
+        }
+        self.queue.submit([encoder.finish()]);
+        if let Some(e) = oom.pop().await {
+            return Err(gpu_error("out of memory", e));
+        }
+        if let Some(e) = scope.pop().await {
+            return Err(gpu_error("drawing", e));
+        }
+
+        let mapped = MapFuture::default();
+        let done = mapped.state.clone();
+        readback
+            .slice(..)
+            .map_async(wgpu::MapMode::Read, move |r| done.finish(r));
+        // Natively this runs the copy and the callback; in a browser it does nothing and the
+        // callback comes from the event loop.
+        #[cfg(not(target_family = "wasm"))]
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| gpu_error("waiting for the device", e))?;
+        mapped
+            .await
+            .map_err(|e| gpu_error("reading the render back", e))?;
+
+        let mut out = empty_render(size);
+        {
+            let bytes = readback
+                .slice(..)
+                .get_mapped_range()
+                .map_err(|e| gpu_error("mapping the readback", e))?;
+            let word = |at: usize| [bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]];
+            for i in 0..size {
+                for j in 0..size {
+                    let k = i * size + j;
+                    let s = i * shade_row + j * 16;
+                    let px: [f32; 4] = std::array::from_fn(|c| f32::from_le_bytes(word(s + 4 * c)));
+                    let f = i32::from_le_bytes(word(face_offset + i * face_row + j * 4));
+                    if f < 0 {
+                        continue;
+                    }
+                    out.pix_to_face[k] = f;
+                    out.bary[k] = [px[0], px[1], px[2]];
+                    for ch in 0..3 {
+                        out.image[ch * n + k] = px[3];
+                    }
+                    out.mask[k] = if px[3] != 0.0 { 1.0 } else { 0.0 };
+                }
+            }
+        }
+        readback.unmap();
+        Ok(out)
+    }
+}
+
+/// Nothing drawn: background everywhere, as [`render::render`] gives for no triangles.
+fn empty_render(size: usize) -> Render {
+    let n = size * size;
+    Render {
+        size,
+        image: vec![0.0; 3 * n],
+        mask: vec![0.0; n],
+        pix_to_face: vec![-1; n],
+        bary: vec![[-1.0; 3]; n],
+    }
+}
+
+type MapResult = std::result::Result<(), wgpu::BufferAsyncError>;
+
+#[derive(Default)]
+struct MapState {
+    result: Mutex<(Option<MapResult>, Option<Waker>)>,
+}
+
+impl MapState {
+    fn finish(&self, r: MapResult) {
+        let mut s = self.result.lock().expect("map state");
+        s.0 = Some(r);
+        if let Some(w) = s.1.take() {
+            w.wake();
+        }
+    }
+}
+
+/// The end of a `map_async`, as a future.
+#[derive(Default)]
+struct MapFuture {
+    state: Arc<MapState>,
+}
+
+impl Future for MapFuture {
+    type Output = MapResult;
+
+    fn poll(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<MapResult> {
+        let mut s = self.state.result.lock().expect("map state");
+        match s.0.take() {
+            Some(r) => Poll::Ready(r),
+            None => {
+                s.1 = Some(cx.waker().clone());
+                Poll::Pending
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_are_padded_to_the_copy_alignment() {
+        assert_eq!(padded_bytes_per_row(224, 16), 3584);
+        assert_eq!(padded_bytes_per_row(224, 4), 1024);
+        assert_eq!(padded_bytes_per_row(64, 4), 256);
+        assert_eq!(padded_bytes_per_row(65, 4), 512);
+    }
+
+    #[test]
+    fn params_match_the_shader_block() {
+        // 5 vec4 lights then four f32: the WGSL uniform layout, no padding.
+        assert_eq!(
+            Params::new().bytes().len(),
+            LIGHT_DIRECTIONS.len() * 16 + 16
+        );
+        assert!(shader_source().starts_with("const NUM_LIGHTS: u32 = 5u;"));
+    }
+}
