@@ -5,10 +5,13 @@ export type Backend = "auto" | "webgpu" | "cpu";
 
 export interface LoadOptions {
   /**
-   * "auto" (default) and "cpu": the CPU backend (burn's flex). "webgpu" is refused with an
-   * Error until the WebGPU path is built; "auto" will then prefer it where the browser has it.
+   * "auto" (default): WebGPU where `navigator.gpu` gives an adapter (and the package has its
+   * WebGPU wasm), else the CPU — `fallbackReason` says why. "webgpu": WebGPU or an Error saying
+   * why not. "cpu": burn's flex backend in WebAssembly, and the WebGPU wasm is never fetched.
    */
   backend?: Backend;
+  /** Called with the reason when a WebGPU model falls back to the CPU mid-run. */
+  onFallback?: (reason: string) => void;
   /** Progress in [0, 1] of each stage: "wasm" (start), "download" (URL bundles), "decode". */
   onProgress?: (fraction: number, stage: "wasm" | "download" | "decode") => void;
 }
@@ -137,18 +140,26 @@ export interface ConvertInput {
   f16?: boolean;
 }
 
-/** Every method rejects (or throws) an `Error` with the library's message on bad input; the
- *  instance keeps working afterwards. */
-export declare class Smirk {
+/**
+ * Every method rejects (or throws) an `Error` with the library's message on bad input; the
+ * instance keeps working afterwards. On WebGPU, a call that fails on the GPU (a lost device, a
+ * failed readback) moves the model to the CPU — `backend` becomes "cpu", `fallbackReason` says
+ * why, a "fallback" event (with `reason`) is dispatched and `onFallback` called — and the call
+ * is run again there, so it still resolves.
+ */
+export declare class Smirk extends EventTarget {
   /** A bundle's bytes, or its URL (fetched with progress; in Node a path or file: URL is read). */
   static load(bundle: ArrayBuffer | Uint8Array | string | URL, options?: LoadOptions): Promise<Smirk>;
   /** Build a bundle from a user's own FLAME + SMIRK files, entirely in the page. */
   static convert(input: ConvertInput): Promise<Uint8Array>;
   /** The asset file names `convert` takes (the keys of `ConvertInput.assets`). */
   static assetFileNames(): Promise<string[]>;
+  /** Where the model runs now. */
   readonly backend: "webgpu" | "cpu";
-  /** "cpu (burn flex)" on the CPU backend. */
+  /** The WebGPU adapter (as the browser describes it), or "cpu (burn flex)". */
   readonly adapterName: string;
+  /** Why the model is not on WebGPU although "auto"/"webgpu" asked for it; null otherwise. */
+  readonly fallbackReason: string | null;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;
@@ -156,6 +167,8 @@ export declare class Smirk {
   render(params: FlameParams): Promise<Picture>;
   /** Wavefront OBJ of the reconstruction's mesh. */
   exportObj(reconstruction: Reconstruction): string;
+  /** For tests: destroy the page's WebGPU device, as a GPU reset would. False if WebGPU never started. */
+  static loseWebGpuDeviceForTesting(): Promise<boolean>;
   /** Release the model's memory; later calls reject with an Error. */
   free(): void;
 }

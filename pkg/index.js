@@ -5,6 +5,12 @@
 // starts the wasm (in browsers from a URL beside this file, in Node from the file system),
 // shapes results as index.d.ts says (typed arrays, ImageData) and makes every failure an
 // `Error`. All numerical work, validation of values and error messages are the core's.
+//
+// Two wasm builds: wasm/ (the CPU backend, small; always loaded: convert and image decoding
+// live there too) and wasm-webgpu/ (burn-wgpu and the GPU rasterizer as well, larger), loaded
+// only for backend "auto" / "webgpu" in a browser with WebGPU. A WebGPU model that fails on
+// the GPU (a lost device, a failed readback) is rebuilt on the CPU from the bundle bytes it
+// keeps for that, in the same wasm module so its reconstructions stay editable.
 
 import init, {
   SmirkCore,
@@ -14,6 +20,7 @@ import init, {
 } from "./wasm/smirk.js";
 
 const CPU = "cpu";
+const WEBGPU = "webgpu";
 
 /** True in Node (no DOM; the wasm file is read from disk, not fetched). */
 const isNode =
@@ -39,6 +46,44 @@ function startWasm() {
     });
   }
   return wasmReady;
+}
+
+let gpuReady = null;
+
+/** The WebGPU wasm build, started, and burn-wgpu up on the browser's adapter (once). */
+function startWebGpu() {
+  if (!gpuReady) {
+    gpuReady = (async () => {
+      if (typeof navigator === "undefined" || !navigator.gpu) {
+        throw new Error("this environment has no WebGPU (navigator.gpu is missing)");
+      }
+      const adapter = await navigator.gpu.requestAdapter();
+      if (!adapter) throw new Error("navigator.gpu.requestAdapter() found no adapter");
+      let m;
+      try {
+        m = await import("./wasm-webgpu/smirk.js");
+      } catch (e) {
+        throw new Error(`this package was built without its WebGPU wasm (wasm-webgpu/): ${e?.message ?? e}`);
+      }
+      await m.default({ module_or_path: new URL("./wasm-webgpu/smirk_bg.wasm", import.meta.url) });
+      // The browser describes its adapter better than wgpu's AdapterInfo does on the web.
+      const info = adapter.info ?? {};
+      const described = [info.vendor, info.architecture, info.device, info.description].filter(Boolean).join(" ");
+      const wgpuName = await m.initWebGpu();
+      const adapterName = described ? `${described} (WebGPU${adapter.isFallbackAdapter || info.isFallbackAdapter ? ", fallback adapter" : ""})` : wgpuName;
+      // A lost device can leave GPU calls pending forever: its `lost` promise is what tells.
+      const gpu = { module: m, adapterName, lostReason: null };
+      const device = m.webGpuDevice();
+      gpu.lost = device?.lost
+        ? device.lost.then((info) => (gpu.lostReason = `the WebGPU device was lost (${info?.reason ?? "unknown"}${info?.message ? `: ${info.message}` : ""})`))
+        : new Promise(() => {});
+      return gpu;
+    })().catch((e) => {
+      gpuReady = null;
+      throw asError(e, "starting WebGPU");
+    });
+  }
+  return gpuReady;
 }
 
 /** Anything thrown (a wasm `JsError` is already an `Error`) as an `Error`. */
@@ -180,33 +225,70 @@ async function download(url, onProgress) {
 /** Per-reconstruction core state, for edits (kept out of the plain result object). */
 const coreOf = new WeakMap();
 
-export class Smirk {
+const made = Symbol("Smirk.load");
+
+export class Smirk extends EventTarget {
   #core;
+  #module;
+  #gpu;
+  #bytes;
+  #backend;
+  #adapterName;
+  #fallbackReason;
+  #onFallback;
   #faces;
   #landmarkIndices;
 
   /** Use `Smirk.load`. */
-  constructor(core, backend) {
-    if (!(core instanceof SmirkCore)) throw new Error("use Smirk.load(bundle) to make a Smirk");
+  constructor(token, core, { module, gpu = null, backend, bytes = null, fallbackReason = null, onFallback } = {}) {
+    if (token !== made) throw new Error("use Smirk.load(bundle) to make a Smirk");
+    super();
     this.#core = core;
-    this.backend = backend;
-    this.adapterName = core.adapterName;
+    this.#module = module;
+    this.#gpu = gpu;
+    this.#backend = backend;
+    this.#bytes = bytes;
+    this.#adapterName = gpu?.adapterName ?? core.adapterName;
+    this.#fallbackReason = fallbackReason;
+    this.#onFallback = onFallback;
     this.manifest = JSON.parse(core.manifest);
     this.#faces = core.faces;
     this.#landmarkIndices = core.landmarkIndices;
-    Object.freeze(this);
+  }
+
+  /** "webgpu" or "cpu": where this model runs now. */
+  get backend() {
+    return this.#backend;
+  }
+
+  /** The adapter's name on WebGPU, "cpu (burn flex)" on the CPU. */
+  get adapterName() {
+    return this.#adapterName;
+  }
+
+  /** Why this model is not on WebGPU although "auto" or "webgpu" asked for it (null otherwise). */
+  get fallbackReason() {
+    return this.#fallbackReason;
   }
 
   static async load(bundle, options = {}) {
-    const { backend = "auto", onProgress } = options;
-    if (backend === "webgpu") {
-      throw new Error('backend "webgpu": the WebGPU path is not built yet in this package; use "cpu" or "auto"');
-    }
-    if (backend !== "auto" && backend !== CPU) {
+    const { backend = "auto", onProgress, onFallback } = options;
+    if (backend !== "auto" && backend !== CPU && backend !== WEBGPU) {
       throw new Error(`backend ${JSON.stringify(backend)}: expected "auto", "webgpu" or "cpu"`);
     }
     onProgress?.(0, "wasm");
     await startWasm();
+    let gpu = null;
+    let why = null;
+    if (backend !== CPU) {
+      try {
+        gpu = await startWebGpu();
+        if (gpu.lostReason) throw new Error(`${gpu.lostReason} earlier in this page; reload the page to use WebGPU again`);
+      } catch (e) {
+        if (backend === WEBGPU) throw new Error(`backend "webgpu": ${e.message}`);
+        why = e.message;
+      }
+    }
     let bytes;
     if (typeof bundle === "string" || bundle instanceof URL) {
       bytes = await download(await urlOf(bundle), onProgress);
@@ -214,9 +296,22 @@ export class Smirk {
       bytes = bytesOf(bundle, "bundle");
     }
     onProgress?.(0, "decode");
-    const core = guard(() => new SmirkCore(bytes));
+    let smirk = null;
+    if (gpu) {
+      try {
+        const core = gpu.module.SmirkCore.newWebGpu(bytes);
+        smirk = new Smirk(made, core, { module: gpu.module, gpu, backend: WEBGPU, bytes, onFallback });
+      } catch (e) {
+        if (backend === WEBGPU) throw asError(e);
+        why = `building the model on WebGPU failed: ${asError(e).message}`;
+      }
+    }
+    if (!smirk) {
+      const core = guard(() => new SmirkCore(bytes));
+      smirk = new Smirk(made, core, { module: null, backend: CPU, fallbackReason: why, onFallback });
+    }
     onProgress?.(1, "decode");
-    return new Smirk(core, CPU);
+    return smirk;
   }
 
   static async convert(input) {
@@ -241,14 +336,67 @@ export class Smirk {
     return this.#core;
   }
 
-  async reconstruct(image, options = {}) {
+  /**
+   * `call(core)` on this model's core; when it fails on the GPU, the model moves to the CPU
+   * (same wasm module, so reconstructions stay editable), says so, and `call` runs again there.
+   */
+  async #run(call) {
+    if (this.#backend === WEBGPU && this.#gpu.lostReason) this.#fallBack(this.#gpu.lostReason);
     const core = this.#live();
+    if (this.#backend !== WEBGPU) {
+      try {
+        return await call(core);
+      } catch (e) {
+        throw asError(e);
+      }
+    }
+    const lost = Symbol("lost");
+    try {
+      const out = await Promise.race([call(core), this.#gpu.lost.then(() => lost)]);
+      if (out !== lost) return out;
+      // The device went away while the call was pending (it may never settle): drop it.
+      this.#fallBack(this.#gpu.lostReason);
+      return await call(this.#live());
+    } catch (e) {
+      if (this.#backend !== WEBGPU) throw asError(e);
+      let failure = e instanceof WebAssembly.RuntimeError ? `the wasm trapped: ${e.message}` : null;
+      try {
+        failure ??= core.gpuFailure ?? null;
+      } catch (e2) {
+        failure ??= `the WebGPU core is unusable: ${asError(e2).message}`;
+      }
+      if (failure == null) throw asError(e); // bad input: an Error on any backend
+      this.#fallBack(failure);
+      return await call(this.#live());
+    }
+  }
+
+  #fallBack(failure) {
+    const old = this.#core;
+    this.#core = guard(() => new this.#module.SmirkCore(this.#bytes));
+    this.#bytes = null;
+    try {
+      old.free();
+    } catch {
+      // a core that trapped mid-call may refuse; it is dropped either way
+    }
+    this.#backend = CPU;
+    this.#adapterName = this.#core.adapterName;
+    this.#fallbackReason = `WebGPU failed mid-run (${failure}); this model now runs on the CPU`;
+    this.#onFallback?.(this.#fallbackReason);
+    const event = new Event("fallback");
+    event.reason = this.#fallbackReason;
+    this.dispatchEvent(event);
+  }
+
+  async reconstruct(image, options = {}) {
+    this.#live();
     const px = await pixelsOf(image);
     const seed = seedOf(options);
     const landmarks = options.landmarks == null ? undefined : Float32Array.from(options.landmarks);
     const box = options.box == null ? undefined : Float32Array.from(options.box);
+    const r = await this.#run((core) => core.reconstructAsync(px.data, px.width, px.height, landmarks, box, seed));
     return guard(() => {
-      const r = core.reconstruct(px.data, px.width, px.height, landmarks, box, seed);
       const masked = r.masked;
       const synth = r.synth;
       const rec = {
@@ -266,33 +414,38 @@ export class Smirk {
         warnings: r.warnings,
         timings: JSON.parse(r.timings),
       };
-      coreOf.set(rec, r);
+      coreOf.set(rec, { r, module: this.#module });
       return rec;
     });
   }
 
   async edit(reconstruction, changes = {}, options = {}) {
-    const core = this.#live();
-    const r = reconstruction == null ? undefined : coreOf.get(reconstruction);
-    if (!r) {
+    this.#live();
+    const state = reconstruction == null ? undefined : coreOf.get(reconstruction);
+    if (!state) {
       throw new Error("edit: not a reconstruction returned by reconstruct() (a copy loses its state); reconstruct again");
     }
+    if (state.module !== this.#module) {
+      throw new Error("edit: this reconstruction was made by a model on another backend's wasm; reconstruct it with this model");
+    }
     const seed = seedOf(options);
-    return guard(() => {
-      const e = core.edit(r, toJson(reconstruction.params), toJson(changes), seed);
-      return {
-        render: picture(e.render, 224, 224),
-        masked: picture(e.masked, 224, 224),
-        synth: picture(e.synth, 224, 224),
-        params: paramsFromJson(e.params),
-        timings: JSON.parse(e.timings),
-      };
-    });
+    const params = toJson(reconstruction.params);
+    const json = toJson(changes);
+    const e = await this.#run((core) => core.editAsync(state.r, params, json, seed));
+    return guard(() => ({
+      render: picture(e.render, 224, 224),
+      masked: picture(e.masked, 224, 224),
+      synth: picture(e.synth, 224, 224),
+      params: paramsFromJson(e.params),
+      timings: JSON.parse(e.timings),
+    }));
   }
 
   async render(params) {
-    const core = this.#live();
-    return guard(() => picture(core.render(toJson(params)), 224, 224));
+    this.#live();
+    const json = toJson(params);
+    const rgba = await this.#run((core) => core.renderAsync(json));
+    return picture(rgba, 224, 224);
   }
 
   exportObj(reconstruction) {
@@ -301,10 +454,21 @@ export class Smirk {
     return guard(() => core.exportObj(Float32Array.from(reconstruction.vertices)));
   }
 
+  /**
+   * For tests: destroy the page's WebGPU device (as a GPU reset would); the next call on a
+   * WebGPU model then falls back to the CPU. False when WebGPU was never started.
+   */
+  static async loseWebGpuDeviceForTesting() {
+    if (!gpuReady) return false;
+    const { module } = await gpuReady;
+    return module.loseWebGpuDeviceForTesting();
+  }
+
   free() {
     if (this.#core) {
       this.#core.free();
       this.#core = null;
+      this.#bytes = null;
     }
   }
 }

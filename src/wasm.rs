@@ -5,8 +5,19 @@
 //! `Error` with the core's message; methods take `&self`, so a failed call leaves the instance
 //! as it was. Structured values cross as JSON (parameters, changes, manifest, timings),
 //! pictures as RGBA bytes, arrays as typed arrays.
+//!
+//! Backends: the CPU (burn's flex) always; WebGPU (burn-wgpu on the browser's `navigator.gpu`,
+//! with the GPU rasterizer of `gpu_render.rs` on the same device) in a build with the `wgpu`
+//! feature: `initWebGpu()` once per page, then `SmirkCore.newWebGpu(bundle)`. WebGPU reads
+//! results back asynchronously, so the `*Async` methods (Promises) are the ones that work on
+//! both; the synchronous ones work on the CPU. When a call fails on the GPU (a lost device, a
+//! failed readback) the core says so in `gpuFailure` and the package falls back to the CPU.
+
+use std::cell::RefCell;
+use std::rc::Rc;
 
 use wasm_bindgen::prelude::*;
+use wasm_bindgen_futures::future_to_promise;
 
 use crate::bundle::{self, Bundle, ConvertInfo, Storage};
 use crate::camera::CROP_SIZE;
@@ -61,32 +72,265 @@ fn params_from_json(
     Ok(p)
 }
 
-/// The name of the only backend this build runs on.
+/// The adapter name of the CPU backend.
 pub const CPU_ADAPTER: &str = "cpu (burn flex)";
 
 fn cpu() -> Result<burn::tensor::Device, JsError> {
     crate::device::parse_device("cpu").map_err(js)
 }
 
-/// A loaded bundle on the CPU backend.
+/// Whether this build has the WebGPU backend (the `wgpu` feature).
+#[wasm_bindgen(js_name = hasWebGpu)]
+pub fn has_webgpu() -> bool {
+    cfg!(feature = "wgpu")
+}
+
+/// burn's wgpu runtime on the browser's WebGPU, once per page, and the GPU rasterizer on the
+/// same device and queue (burn hands out its `WgpuSetup`, so nothing is created twice).
+#[cfg(feature = "wgpu")]
+mod webgpu {
+    use std::cell::RefCell;
+    use std::rc::Rc;
+
+    use burn::tensor::Device;
+    use burn::tensor::wgpu::WgpuSetup;
+
+    use crate::gpu_render::GpuRenderer;
+
+    pub struct WebGpu {
+        pub device: Device,
+        pub setup: WgpuSetup,
+        pub renderer: GpuRenderer,
+        pub adapter: String,
+        /// Why the GPU is no longer used in this page, once a call on it failed.
+        pub failed: RefCell<Option<String>>,
+    }
+
+    thread_local! {
+        static WEBGPU: RefCell<Option<Rc<WebGpu>>> = const { RefCell::new(None) };
+    }
+
+    pub fn get() -> Option<Rc<WebGpu>> {
+        WEBGPU.with(|w| w.borrow().clone())
+    }
+
+    fn adapter_name(setup: &WgpuSetup) -> String {
+        let i = setup.adapter.get_info();
+        let name = [i.name.as_str(), i.driver.as_str(), i.driver_info.as_str()]
+            .into_iter()
+            .filter(|s| !s.is_empty())
+            .collect::<Vec<_>>()
+            .join(", ");
+        let name = if name.is_empty() {
+            format!("vendor {:#x}", i.vendor)
+        } else {
+            name
+        };
+        format!("{name} ({:?}, {:?})", i.backend, i.device_type)
+    }
+
+    /// Start burn's wgpu runtime and the rasterizer (once; later calls return the first).
+    pub async fn init() -> Result<Rc<WebGpu>, String> {
+        if let Some(w) = get() {
+            return Ok(w);
+        }
+        let (device, setup) = Device::wgpu_options()
+            .init_with_setup_async()
+            .await
+            .map_err(|e| format!("burn-wgpu could not start on WebGPU: {e}"))?;
+        let renderer = GpuRenderer::new(setup.device.clone(), setup.queue.clone())
+            .await
+            .map_err(|e| e.to_string())?;
+        let w = Rc::new(WebGpu {
+            adapter: adapter_name(&setup),
+            device,
+            setup,
+            renderer,
+            failed: RefCell::new(None),
+        });
+        WEBGPU.with(|c| *c.borrow_mut() = Some(w.clone()));
+        Ok(w)
+    }
+}
+
+/// Start the WebGPU backend for this page (burn-wgpu on `navigator.gpu`, and the GPU
+/// rasterizer); resolves to the adapter's name. Once per page: later calls resolve at once.
+#[cfg(feature = "wgpu")]
+#[wasm_bindgen(js_name = initWebGpu)]
+pub async fn init_webgpu() -> Result<String, JsError> {
+    let w = webgpu::init().await.map_err(|e| JsError::new(&e))?;
+    Ok(w.adapter.clone())
+}
+
+/// The page's `GPUDevice` (burn's and the rasterizer's), for its `lost` promise: a lost device
+/// can leave GPU calls pending forever, so the package watches it. `undefined` before
+/// `initWebGpu()`.
+#[cfg(feature = "wgpu")]
+#[wasm_bindgen(js_name = webGpuDevice)]
+pub fn webgpu_device() -> JsValue {
+    webgpu::get()
+        .and_then(|w| w.setup.device.as_webgpu().map(|d| JsValue::from(d.clone())))
+        .unwrap_or(JsValue::UNDEFINED)
+}
+
+/// For tests: destroy the page's WebGPU device, as a GPU reset would lose it.
+#[cfg(feature = "wgpu")]
+#[wasm_bindgen(js_name = loseWebGpuDeviceForTesting)]
+pub fn lose_webgpu_device_for_testing() -> bool {
+    match webgpu::get() {
+        Some(w) => {
+            w.setup.device.destroy();
+            true
+        }
+        None => false,
+    }
+}
+
+/// Where a core runs, and how its GPU calls failed (shared with its pending calls).
+#[derive(Clone)]
+struct Engine {
+    smirk: Rc<Smirk>,
+    backend: &'static str,
+    adapter: String,
+    gpu_failure: Rc<RefCell<Option<String>>>,
+}
+
+impl Engine {
+    /// A core error as a JS `Error`; on the GPU, a backend error (a failed readback or draw,
+    /// a lost device) is also recorded, for the package to fall back to the CPU.
+    fn fail(&self, e: SmirkError) -> JsError {
+        if self.backend == "webgpu"
+            && let SmirkError::Backend(m) = &e
+        {
+            *self.gpu_failure.borrow_mut() = Some(m.clone());
+            #[cfg(feature = "wgpu")]
+            if let Some(w) = webgpu::get() {
+                w.failed.borrow_mut().get_or_insert_with(|| m.clone());
+            }
+        }
+        js(e)
+    }
+}
+
+fn mask_options(seed: u32) -> MaskOptions {
+    MaskOptions {
+        seed: seed.into(),
+        ..MaskOptions::default()
+    }
+}
+
+/// The photo and face hint of a reconstruct call.
+fn reconstruct_inputs(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    landmarks: Option<Vec<f32>>,
+    bbox: Option<Vec<f32>>,
+) -> Result<(RgbImage, FaceHint), JsError> {
+    let image = RgbImage::from_pixels(pixels, width, height).map_err(js)?;
+    let hint = FaceHint {
+        landmarks: landmarks
+            .map(|l| FaceHint::landmarks_from_flat(&l))
+            .transpose()
+            .map_err(js)?,
+        bbox: bbox
+            .map(|b| FaceHint::bbox_from_slice(&b))
+            .transpose()
+            .map_err(js)?,
+    };
+    Ok((image, hint))
+}
+
+fn reconstruction_core(
+    smirk: &Smirk,
+    image: &RgbImage,
+    rec: pipeline::Reconstruction,
+) -> Result<ReconstructionCore, JsError> {
+    let overlay = smirk
+        .overlay(image, &rec.crop, &rec.posed.render)
+        .map_err(js)?;
+    Ok(ReconstructionCore {
+        overlay: overlay.to_rgba8(),
+        width: image.width,
+        height: image.height,
+        rec: Rc::new(rec),
+    })
+}
+
+fn edit_core(params: &FaceParams, edit: &pipeline::Edit) -> Result<EditCore, JsError> {
+    Ok(EditCore {
+        params: json(params)?,
+        render: rgba224(&edit.posed.render.image)?,
+        masked: rgba224(&edit.masked)?,
+        synth: rgba224(&edit.synth)?,
+        timings: timings_json(&edit.timings)?,
+    })
+}
+
+/// A loaded bundle on one backend.
 #[wasm_bindgen]
 pub struct SmirkCore {
-    smirk: Smirk,
+    engine: Engine,
     manifest: String,
     mediapipe_indices: Vec<u32>,
 }
 
-#[wasm_bindgen]
 impl SmirkCore {
-    /// Parse a bundle (its bytes) and build the model.
-    #[wasm_bindgen(constructor)]
-    pub fn new(bundle: &[u8]) -> Result<SmirkCore, JsError> {
+    fn build(
+        bundle: &[u8],
+        backend: &'static str,
+        adapter: String,
+        make: impl FnOnce(&Bundle) -> crate::Result<Smirk>,
+    ) -> Result<SmirkCore, JsError> {
         let b = Bundle::from_bytes(bundle).map_err(js)?;
-        let smirk = Smirk::from_bundle(&b, &cpu()?).map_err(js)?;
+        let smirk = make(&b).map_err(js)?;
         Ok(SmirkCore {
-            smirk,
+            engine: Engine {
+                smirk: Rc::new(smirk),
+                backend,
+                adapter,
+                gpu_failure: Rc::new(RefCell::new(None)),
+            },
             manifest: json(&b.manifest)?,
             mediapipe_indices: b.assets.mediapipe_indices,
+        })
+    }
+
+    fn smirk(&self) -> &Smirk {
+        &self.engine.smirk
+    }
+}
+
+#[wasm_bindgen]
+impl SmirkCore {
+    /// Parse a bundle (its bytes) and build the model on the CPU backend.
+    #[wasm_bindgen(constructor)]
+    pub fn new(bundle: &[u8]) -> Result<SmirkCore, JsError> {
+        let device = cpu()?;
+        Self::build(bundle, "cpu", CPU_ADAPTER.into(), |b| {
+            Smirk::from_bundle(b, &device)
+        })
+    }
+
+    /// Parse a bundle and build the model on WebGPU (after `initWebGpu()`): the networks on
+    /// burn-wgpu, the rasterizer on the same GPU, FLAME on the CPU (its head-rotation read is
+    /// synchronous, which WebGPU cannot do).
+    #[cfg(feature = "wgpu")]
+    #[wasm_bindgen(js_name = newWebGpu)]
+    pub fn new_webgpu(bundle: &[u8]) -> Result<SmirkCore, JsError> {
+        let w = webgpu::get()
+            .ok_or_else(|| JsError::new("WebGPU is not started: call initWebGpu() first"))?;
+        if let Some(why) = w.failed.borrow().as_ref() {
+            return Err(JsError::new(&format!(
+                "WebGPU failed earlier in this page ({why}); reload the page to use it again"
+            )));
+        }
+        let device = cpu()?;
+        Self::build(bundle, "webgpu", w.adapter.clone(), |b| {
+            Ok(
+                Smirk::from_bundle_split(b, &w.device, &device)?
+                    .with_gpu_render(w.renderer.clone()),
+            )
         })
     }
 
@@ -96,15 +340,27 @@ impl SmirkCore {
         self.manifest.clone()
     }
 
+    /// "cpu" or "webgpu".
+    #[wasm_bindgen(getter)]
+    pub fn backend(&self) -> String {
+        self.engine.backend.into()
+    }
+
     #[wasm_bindgen(getter, js_name = adapterName)]
     pub fn adapter_name(&self) -> String {
-        CPU_ADAPTER.into()
+        self.engine.adapter.clone()
+    }
+
+    /// Why a call on the GPU failed (then the package moves this model to the CPU).
+    #[wasm_bindgen(getter, js_name = gpuFailure)]
+    pub fn gpu_failure(&self) -> Option<String> {
+        self.engine.gpu_failure.borrow().clone()
     }
 
     /// Triangles, F x 3 flattened.
     #[wasm_bindgen(getter)]
     pub fn faces(&self) -> Vec<u32> {
-        self.smirk
+        self.smirk()
             .flame()
             .faces()
             .iter()
@@ -120,7 +376,8 @@ impl SmirkCore {
     }
 
     /// Reconstruct the face in an RGBA or RGB photo. `landmarks`: MediaPipe's 478 points,
-    /// 478 x 2 or 478 x 3 flattened; `bbox`: [x, y, w, h] when there are none.
+    /// 478 x 2 or 478 x 3 flattened; `bbox`: [x, y, w, h] when there are none. Synchronous:
+    /// the CPU backend only (see `reconstructAsync`).
     pub fn reconstruct(
         &self,
         pixels: &[u8],
@@ -130,36 +387,40 @@ impl SmirkCore {
         bbox: Option<Vec<f32>>,
         seed: u32,
     ) -> Result<ReconstructionCore, JsError> {
-        let image = RgbImage::from_pixels(pixels, width, height).map_err(js)?;
-        let hint = FaceHint {
-            landmarks: landmarks
-                .map(|l| FaceHint::landmarks_from_flat(&l))
-                .transpose()
-                .map_err(js)?,
-            bbox: bbox
-                .map(|b| FaceHint::bbox_from_slice(&b))
-                .transpose()
-                .map_err(js)?,
-        };
-        let mask = MaskOptions {
-            seed: seed.into(),
-            ..MaskOptions::default()
-        };
-        let rec = self.smirk.reconstruct(&image, &hint, mask).map_err(js)?;
-        let overlay = self
-            .smirk
-            .overlay(&image, &rec.crop, &rec.posed.render)
-            .map_err(js)?;
-        Ok(ReconstructionCore {
-            overlay: overlay.to_rgba8(),
-            width,
-            height,
-            rec,
-        })
+        let (image, hint) = reconstruct_inputs(pixels, width, height, landmarks, bbox)?;
+        let rec = self
+            .smirk()
+            .reconstruct(&image, &hint, mask_options(seed))
+            .map_err(|e| self.engine.fail(e))?;
+        reconstruction_core(self.smirk(), &image, rec)
+    }
+
+    /// `reconstruct` on any backend: a Promise of a `ReconstructionCore`.
+    #[wasm_bindgen(js_name = reconstructAsync)]
+    pub fn reconstruct_async(
+        &self,
+        pixels: &[u8],
+        width: usize,
+        height: usize,
+        landmarks: Option<Vec<f32>>,
+        bbox: Option<Vec<f32>>,
+        seed: u32,
+    ) -> Result<js_sys::Promise, JsError> {
+        let (image, hint) = reconstruct_inputs(pixels, width, height, landmarks, bbox)?;
+        let engine = self.engine.clone();
+        Ok(future_to_promise(async move {
+            let rec = engine
+                .smirk
+                .reconstruct_async(&image, &hint, mask_options(seed))
+                .await
+                .map_err(|e| engine.fail(e))?;
+            Ok(reconstruction_core(&engine.smirk, &image, rec)?.into())
+        }))
     }
 
     /// The neural re-render of `rec` with `params_json` (FaceParams JSON, e.g. the
     /// reconstruction's own) changed by `changes_json` (see `FaceParams::apply_changes_json`).
+    /// Synchronous: the CPU backend only (see `editAsync`).
     pub fn edit(
         &self,
         rec: &ReconstructionCore,
@@ -168,31 +429,61 @@ impl SmirkCore {
         seed: u32,
     ) -> Result<EditCore, JsError> {
         let params = params_from_json(params_json, changes_json)?;
-        let mask = MaskOptions {
-            seed: seed.into(),
-            ..MaskOptions::default()
-        };
-        let edit = self.smirk.edit(&rec.rec, &params, mask).map_err(js)?;
-        Ok(EditCore {
-            params: json(&params)?,
-            render: rgba224(&edit.posed.render.image)?,
-            masked: rgba224(&edit.masked)?,
-            synth: rgba224(&edit.synth)?,
-            timings: timings_json(&edit.timings)?,
-        })
+        let edit = self
+            .smirk()
+            .edit(&rec.rec, &params, mask_options(seed))
+            .map_err(|e| self.engine.fail(e))?;
+        edit_core(&params, &edit)
     }
 
-    /// The shaded 224 render (RGBA) of `params_json` (FaceParams JSON).
+    /// `edit` on any backend: a Promise of an `EditCore`.
+    #[wasm_bindgen(js_name = editAsync)]
+    pub fn edit_async(
+        &self,
+        rec: &ReconstructionCore,
+        params_json: &str,
+        changes_json: Option<String>,
+        seed: u32,
+    ) -> Result<js_sys::Promise, JsError> {
+        let params = params_from_json(params_json, changes_json)?;
+        let (engine, rec) = (self.engine.clone(), rec.rec.clone());
+        Ok(future_to_promise(async move {
+            let edit = engine
+                .smirk
+                .edit_async(&rec, &params, mask_options(seed))
+                .await
+                .map_err(|e| engine.fail(e))?;
+            Ok(edit_core(&params, &edit)?.into())
+        }))
+    }
+
+    /// The shaded 224 render (RGBA) of `params_json` (FaceParams JSON). Synchronous: the CPU
+    /// backend only (see `renderAsync`).
     pub fn render(&self, params_json: &str) -> Result<Vec<u8>, JsError> {
         let p = params_from_json(params_json, None)?;
-        let posed = self.smirk.pose(&p).map_err(js)?;
+        let posed = self.smirk().pose(&p).map_err(|e| self.engine.fail(e))?;
         rgba224(&posed.render.image)
+    }
+
+    /// `render` on any backend: a Promise of the RGBA bytes (a `Uint8Array`).
+    #[wasm_bindgen(js_name = renderAsync)]
+    pub fn render_async(&self, params_json: &str) -> Result<js_sys::Promise, JsError> {
+        let p = params_from_json(params_json, None)?;
+        let engine = self.engine.clone();
+        Ok(future_to_promise(async move {
+            let posed = engine
+                .smirk
+                .pose_async(&p)
+                .await
+                .map_err(|e| engine.fail(e))?;
+            Ok(js_sys::Uint8Array::from(rgba224(&posed.render.image)?.as_slice()).into())
+        }))
     }
 
     /// Wavefront OBJ of model-space vertices (V x 3 flattened) on the model's triangles.
     #[wasm_bindgen(js_name = exportObj)]
     pub fn export_obj(&self, vertices: &[f32]) -> Result<String, JsError> {
-        let v = self.smirk.flame().num_vertices() * 3;
+        let v = self.smirk().flame().num_vertices() * 3;
         if vertices.len() != v {
             return Err(js(SmirkError::shape(
                 "vertices",
@@ -200,14 +491,14 @@ impl SmirkCore {
                 vertices.len().to_string(),
             )));
         }
-        Ok(crate::obj::to_obj(vertices, self.smirk.flame().faces()))
+        Ok(crate::obj::to_obj(vertices, self.smirk().flame().faces()))
     }
 }
 
 /// One reconstruction: the core's state (kept for edits) and its results.
 #[wasm_bindgen]
 pub struct ReconstructionCore {
-    rec: pipeline::Reconstruction,
+    rec: Rc<pipeline::Reconstruction>,
     overlay: Vec<u8>,
     width: usize,
     height: usize,

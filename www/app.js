@@ -165,6 +165,16 @@ function isFixture(manifest) {
   return /random|fixture|synthetic/i.test(names);
 }
 
+/** Which backend and adapter the model runs on, and why not WebGPU when it is not. */
+function showBackend(inst) {
+  $("backend").textContent = inst.backend === "webgpu" ? "WebGPU" : "CPU (WebAssembly)";
+  $("adapter").textContent = inst.adapterName || "—";
+  $("backend-note").textContent = inst.fallbackReason || "—";
+  document.body.dataset.backend = inst.backend;
+  if (inst.fallbackReason) document.body.dataset.fallback = inst.fallbackReason;
+  else delete document.body.dataset.fallback;
+}
+
 async function loadModel(source) {
   setState("loading-model");
   const progress = $("progress");
@@ -196,8 +206,9 @@ async function loadModel(source) {
     progress.value = 1;
     label.textContent = "Model loaded";
     const m = inst.manifest;
-    $("backend").textContent = inst.backend === "webgpu" ? "WebGPU" : "CPU (WebAssembly)";
-    $("adapter").textContent = inst.adapterName || "—";
+    showBackend(inst);
+    // A WebGPU model that fails on the GPU moves to the CPU by itself: say so.
+    inst.addEventListener?.("fallback", () => showBackend(inst));
     $("model-name").textContent = m.model?.name || "—";
     $("weights-name").textContent = m.weights ? m.weights.name : "none (no encoder or renderer weights)";
     const fixture = isFixture(m);

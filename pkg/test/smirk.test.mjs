@@ -41,6 +41,9 @@ before(async () => {
 test("load reports the backend, adapter and manifest", () => {
   assert.equal(smirk.backend, "cpu");
   assert.equal(smirk.adapterName, "cpu (burn flex)");
+  // Loaded with the default "auto": why it is not on WebGPU.
+  assert.match(smirk.fallbackReason, /no WebGPU/);
+  assert.ok(smirk instanceof EventTarget);
   assert.equal(smirk.manifest.format, "smirk-bundle");
   assert.equal(smirk.manifest.storage, "f16");
   assert.ok(smirk.manifest.parameter_counts.encoder > 3_000_000);
@@ -148,7 +151,8 @@ test("bad input is an Error with the core's message, and the instance still work
   await failsWith(() => smirk.edit(rec, { eyelid: [1, 2, 3] }), "eyelid");
   await failsWith(() => smirk.edit({ ...rec }, { jaw: 0.1 }), "not a reconstruction returned by reconstruct()");
   await failsWith(() => smirk.render({ ...rec.params, cam: new Float32Array(2) }), "cam");
-  await failsWith(() => Smirk.load(bundle, { backend: "webgpu" }), "WebGPU path is not built yet");
+  // Node has no navigator.gpu: "webgpu" is refused with the reason, "auto" is the CPU.
+  await failsWith(() => Smirk.load(bundle, { backend: "webgpu" }), 'backend "webgpu": this environment has no WebGPU');
   await failsWith(() => Smirk.convert({ flame: new Uint8Array(4), assets: {} }), "missing l_eyelid.npy");
   // After all that, a full edit still works.
   const e = await smirk.edit(rec, { jaw: 0.2 });

@@ -1,7 +1,9 @@
 // End-to-end test of the demo page (www/) in Debian's chromium, driven by playwright-core.
 // Expects the page served at SMIRK_E2E_URL (scripts/test-e2e.sh starts the server). Runs the same
-// scenario twice: with WebGPU (SwiftShader's Vulkan adapter) and forced to the CPU backend.
-// Screenshots go to tests/e2e/artifacts/.
+// scenario twice: with WebGPU (chromium's SwiftShader adapter: --enable-unsafe-webgpu is what
+// it takes here; lavapipe through --use-vulkan/--use-angle=vulkan gives no adapter in headless
+// chromium) and forced to the CPU backend. On WebGPU it then destroys the GPU device and checks
+// that the model falls back to the CPU and keeps working. Screenshots go to tests/e2e/artifacts/.
 
 import { test } from "node:test";
 import assert from "node:assert/strict";
@@ -33,7 +35,7 @@ const MODES = [
   {
     name: "webgpu",
     query: "?backend=auto",
-    flags: ["--enable-unsafe-webgpu", "--use-webgpu-adapter=swiftshader", "--enable-features=Vulkan"],
+    flags: ["--enable-unsafe-webgpu", "--use-webgpu-adapter=swiftshader"],
   },
   { name: "cpu", query: "?backend=cpu", flags: ["--disable-gpu"] },
 ];
@@ -110,12 +112,17 @@ for (const mode of MODES) {
       const backend = await page.evaluate(() => document.body.dataset.backend);
       const gpuAvailable = await page.evaluate(async () => !!(navigator.gpu && (await navigator.gpu.requestAdapter())));
       t.diagnostic(`backend: ${backend} (${await page.locator("#adapter").textContent()}); WebGPU adapter available: ${gpuAvailable}`);
+      const note = await page.locator("#backend-note").textContent();
+      t.diagnostic(`backend note: ${note}`);
       if (mode.name === "cpu") assert.equal(backend, "cpu");
-      else {
-        assert.ok(["webgpu", "cpu"].includes(backend));
-        if (gpuAvailable && backend !== "webgpu") t.diagnostic("note: the browser has a WebGPU adapter but the package chose the CPU backend");
-        if (!gpuAvailable && backend === "webgpu") assert.fail("WebGPU backend without an adapter");
-        if (process.env.SMIRK_E2E_REQUIRE_WEBGPU === "1") assert.equal(backend, "webgpu", "SMIRK_E2E_REQUIRE_WEBGPU=1");
+      else if (gpuAvailable) {
+        // The browser has an adapter: "auto" must use it.
+        assert.equal(backend, "webgpu", `WebGPU adapter available but the page runs on ${backend} (${note})`);
+      } else {
+        t.diagnostic("this chromium gives no WebGPU adapter: the WebGPU run tests the CPU fallback only");
+        assert.equal(backend, "cpu");
+        assert.match(note, /WebGPU|adapter/);
+        if (process.env.SMIRK_E2E_REQUIRE_WEBGPU === "1") assert.fail("SMIRK_E2E_REQUIRE_WEBGPU=1 but no adapter");
       }
       assert.ok(await page.locator("#random-warning").isVisible(), "the page says the default weights are random");
       assert.match(await page.locator("#weights-name").textContent(), /RANDOM/);
@@ -156,7 +163,7 @@ for (const mode of MODES) {
       await waitState(page, ["reconstructed"]);
       const after = await canvasSummary(page, "synth");
       assert.notEqual(after.hash, before.hash, "the re-render changed with the jaw");
-      t.diagnostic(`edit timings: ${await page.evaluate(() => JSON.stringify(window.smirkDemo.timings.edit))}`);
+      t.diagnostic(`timings (${backend}): ${await page.evaluate(() => JSON.stringify(window.smirkDemo.timings))}`);
 
       // 4. turn the 3D view, download the OBJ
       const mb = await page.locator("#mesh3d").boundingBox();
@@ -176,6 +183,25 @@ for (const mode of MODES) {
       // 5. reset brings back the reconstruction's own re-render
       await page.click("#reset");
       assert.equal((await canvasSummary(page, "synth")).hash, before.hash, "reset restores the re-render");
+
+      // 5b. on WebGPU: the device is lost (destroyed, as a GPU reset would); the next edit falls
+      //     back to the CPU, the page says so, and the re-render still comes back
+      if (backend === "webgpu") {
+        const lost = await page.evaluate(() => window.smirkDemo.Smirk.loseWebGpuDeviceForTesting());
+        assert.equal(lost, true);
+        const v = Number(await page.locator("#synth").getAttribute("data-version"));
+        await slider.scrollIntoViewIfNeeded();
+        const sb2 = await slider.boundingBox();
+        await page.mouse.click(sb2.x + sb2.width * 0.7, sb2.y + sb2.height / 2);
+        await page.waitForFunction((v) => Number(document.getElementById("synth").dataset.version) > v && document.body.dataset.state === "reconstructed", v, { timeout: TIMEOUT, polling: 250 });
+        await waitState(page, ["reconstructed"]);
+        const after = await page.evaluate(() => ({ backend: document.body.dataset.backend, fallback: document.body.dataset.fallback }));
+        t.diagnostic(`after losing the device: ${JSON.stringify(after)}`);
+        assert.equal(after.backend, "cpu");
+        assert.match(after.fallback, /WebGPU failed mid-run/);
+        assert.ok((await canvasSummary(page, "synth")).spread > 0);
+        await shot("5-device-lost");
+      }
 
       // 6. the box fallback, when MediaPipe found the face above (once, on the CPU run: it is slow)
       if (face === "landmarks" && mode.name === "cpu") {
