@@ -50,15 +50,26 @@ function startWasm() {
 
 let gpuReady = null;
 
+/** The browser's default WebGPU adapter, or an Error saying why there is none. */
+async function webGpuAdapter() {
+  if (typeof navigator === "undefined" || !navigator.gpu) {
+    throw new Error("this environment has no WebGPU (navigator.gpu is missing)");
+  }
+  const adapter = await navigator.gpu.requestAdapter();
+  if (!adapter) throw new Error("navigator.gpu.requestAdapter() found no adapter");
+  return adapter;
+}
+
+/** A software adapter (e.g. chromium's SwiftShader): slower than the CPU backend. */
+function isFallbackAdapter(adapter) {
+  return !!(adapter.info?.isFallbackAdapter ?? adapter.isFallbackAdapter);
+}
+
 /** The WebGPU wasm build, started, and burn-wgpu up on the browser's adapter (once). */
 function startWebGpu() {
   if (!gpuReady) {
     gpuReady = (async () => {
-      if (typeof navigator === "undefined" || !navigator.gpu) {
-        throw new Error("this environment has no WebGPU (navigator.gpu is missing)");
-      }
-      const adapter = await navigator.gpu.requestAdapter();
-      if (!adapter) throw new Error("navigator.gpu.requestAdapter() found no adapter");
+      const adapter = await webGpuAdapter();
       let m;
       try {
         m = await import("./wasm-webgpu/smirk.js");
@@ -282,6 +293,11 @@ export class Smirk extends EventTarget {
     let why = null;
     if (backend !== CPU) {
       try {
+        // "auto" leaves a software adapter alone: measured in chromium, SwiftShader runs the
+        // networks some 20x slower than the CPU backend (README); "webgpu" takes it anyway.
+        if (backend === "auto" && isFallbackAdapter(await webGpuAdapter())) {
+          throw new Error('the only WebGPU adapter is a software fallback (slower than the CPU backend); ask for backend "webgpu" to use it anyway');
+        }
         gpu = await startWebGpu();
         if (gpu.lostReason) throw new Error(`${gpu.lostReason} earlier in this page; reload the page to use WebGPU again`);
       } catch (e) {

@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # Browser end-to-end test of the demo page: Debian's chromium (never a downloaded browser) driven
-# by playwright-core, against www/ served on localhost. Runs the scenario with WebGPU
-# (SwiftShader) and forced to the CPU backend; screenshots land in tests/e2e/artifacts/.
+# by playwright-core, against www/ served on localhost. Runs the scenario on WebGPU (chromium's
+# SwiftShader adapter, ?backend=webgpu; it also loses the device on purpose and checks the CPU
+# fallback) and forced to the CPU backend; screenshots land in tests/e2e/artifacts/.
+# SMIRK_E2E_REQUIRE_WEBGPU=1 fails when chromium gives no WebGPU adapter (by default that run
+# then checks the CPU fallback only and says so).
 # Installs what it needs: apt chromium when missing, npm ci in tests/e2e, and what www/ loads
 # (scripts/build-www.sh: the wasm package, vendored MediaPipe, the default bundle).
 set -euo pipefail

@@ -34,7 +34,9 @@ const COMMON_FLAGS = [
 const MODES = [
   {
     name: "webgpu",
-    query: "?backend=auto",
+    // "webgpu", not "auto": the only adapter here is SwiftShader, a software fallback adapter,
+    // which "auto" leaves alone (slower than the CPU backend); checked below.
+    query: "?backend=webgpu",
     flags: ["--enable-unsafe-webgpu", "--use-webgpu-adapter=swiftshader"],
   },
   { name: "cpu", query: "?backend=cpu", flags: ["--disable-gpu"] },
@@ -116,8 +118,18 @@ for (const mode of MODES) {
       t.diagnostic(`backend note: ${note}`);
       if (mode.name === "cpu") assert.equal(backend, "cpu");
       else if (gpuAvailable) {
-        // The browser has an adapter: "auto" must use it.
+        // The browser has an adapter: "webgpu" must use it, and "auto" too unless it is a
+        // software fallback adapter.
         assert.equal(backend, "webgpu", `WebGPU adapter available but the page runs on ${backend} (${note})`);
+        const auto = await page.evaluate(async () => {
+          const a = await navigator.gpu.requestAdapter();
+          const s = await window.smirkDemo.Smirk.load("models/default.bundle", { backend: "auto" });
+          const out = { backend: s.backend, reason: s.fallbackReason, fallbackAdapter: !!(a.info?.isFallbackAdapter ?? a.isFallbackAdapter) };
+          s.free();
+          return out;
+        });
+        t.diagnostic(`"auto" with this adapter: ${JSON.stringify(auto)}`);
+        assert.equal(auto.backend, auto.fallbackAdapter ? "cpu" : "webgpu");
       } else {
         t.diagnostic("this chromium gives no WebGPU adapter: the WebGPU run tests the CPU fallback only");
         assert.equal(backend, "cpu");
