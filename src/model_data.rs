@@ -43,9 +43,9 @@ pub struct SmirkAssets {
     /// Left / right eyelid displacement fields, V x 3 each (`l_eyelid.npy`, `r_eyelid.npy`).
     pub l_eyelid: Vec<f32>,
     pub r_eyelid: Vec<f32>,
-    /// The 105 MediaPipe landmarks (`mediapipe_landmark_embedding.npz`).
+    /// The MediaPipe landmarks of the loss (`mediapipe_landmark_embedding.npz`; 105 in SMIRK).
     pub mediapipe: LandmarkEmbedding,
-    /// Which of MediaPipe's 478 points each of the 105 is (`landmark_indices`).
+    /// Which of MediaPipe's 478 points each of them is (`landmark_indices`).
     pub mediapipe_indices: Vec<u32>,
     /// The 51 static FAN landmarks (`landmark_embedding.npy`: static_lmk_*).
     pub fan_static: LandmarkEmbedding,

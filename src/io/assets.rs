@@ -86,10 +86,21 @@ pub fn load_assets(files: &AssetFiles, num_vertices: usize) -> Result<SmirkAsset
         &["lmk_face_idx", "lmk_b_coords", "landmark_indices"],
         what,
     )?;
-    let mediapipe = embedding(&mp, "lmk_face_idx", "lmk_b_coords", &[105], what)?;
+    // SMIRK's FLAME assets have 105 points; other FLAME-structured models may have more.
+    let count = match squeeze(&mp["landmark_indices"].shape, 1) {
+        &[n] if n > 0 => n,
+        other => {
+            return Err(SmirkError::shape(
+                format!("{what} landmark_indices"),
+                "[L] with L ≥ 1 (105 for SMIRK)",
+                format!("{other:?}"),
+            ));
+        }
+    };
+    let mediapipe = embedding(&mp, "lmk_face_idx", "lmk_b_coords", &[count], what)?;
     let mediapipe_indices = indices(
         &mp["landmark_indices"],
-        &[105],
+        &[count],
         MEDIAPIPE_POINTS,
         &format!("{what} landmark_indices"),
     )?;

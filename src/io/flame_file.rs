@@ -13,6 +13,8 @@ use crate::model_data::FlameData;
 /// How many leading `shapedirs` components are identity. FLAME (2017–2023 releases) stores
 /// 300 shape then 100 expression blendshapes (K = 400) and SMIRK indexes expression from 300;
 /// a file with K ≤ 300 is read as shape only (no expression), one with K > 300 as 300 + rest.
+/// Other FLAME-structured models (the project's open model) say their split in an optional
+/// scalar `shape_components` array.
 pub const FLAME_SHAPE_COMPONENTS: usize = 300;
 
 const KEYS: [&str; 7] = [
@@ -146,7 +148,20 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
     }
     let faces = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
 
-    let shape_total = k.min(FLAME_SHAPE_COMPONENTS);
+    let shape_total = match a.get("shape_components") {
+        None => k.min(FLAME_SHAPE_COMPONENTS),
+        Some(n) => {
+            let n = n.to_i64().map_err(in_key("shape_components"))?;
+            match n[..] {
+                [n] if (0..=k as i64).contains(&n) => n as usize,
+                _ => {
+                    return Err(SmirkError::Invalid(format!(
+                        "FLAME shape_components: expected one count in 0..={k}, got {n:?}"
+                    )));
+                }
+            }
+        }
+    };
     Ok(FlameData {
         num_vertices: v,
         num_joints: j,

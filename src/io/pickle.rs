@@ -360,6 +360,10 @@ impl Vm<'_> {
                 }
                 _ => None,
             },
+            // `bytes()`: how protocol 2 writes an empty `bytes` (e.g. an empty array's data).
+            Some((m, "bytes")) if builtin(m) && arg_ids.is_empty() => {
+                Some(Node::Leaf(Value::Bytes(vec![])))
+            }
             Some((m, "bytearray")) if builtin(m) => match (arg_ids.len(), arg(0)) {
                 (0, _) => Some(Node::Leaf(Value::Bytes(vec![]))),
                 (1, Some(Value::Bytes(b))) => Some(Node::Leaf(Value::Bytes(b.clone()))),
