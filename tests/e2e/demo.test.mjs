@@ -196,6 +196,29 @@ for (const mode of MODES) {
       await page.click("#reset");
       assert.equal((await canvasSummary(page, "synth")).hash, before.hash, "reset restores the re-render");
 
+      // 5a. on WebGPU: the GPU rasterizer in the browser against the CPU one, for the same
+      //     parameters, with render_ref.md's tolerances (coverage over the union, interior)
+      if (backend === "webgpu") {
+        const cmp = await page.evaluate(async () => {
+          const demo = window.smirkDemo;
+          const cpu = await demo.Smirk.load("models/default.bundle", { backend: "cpu" });
+          try {
+            const [g, c] = [await demo.smirk.render(demo.rec.params), await cpu.render(demo.rec.params)];
+            let union = 0, agree = 0, both = 0, close = 0;
+            for (let k = 0; k < g.data.length; k += 4) {
+              const a = g.data[k] > 0, b = c.data[k] > 0;
+              if (a || b) { union++; if (a === b) agree++; }
+              if (a && b) { both++; if (Math.abs(g.data[k] - c.data[k]) <= 1) close++; }
+            }
+            return { union, coverage: agree / union, interior: close / both };
+          } finally {
+            cpu.free();
+          }
+        });
+        t.diagnostic(`GPU vs CPU rasterizer in the page: ${JSON.stringify(cmp)}`);
+        assert.ok(cmp.union > 1000 && cmp.coverage >= 0.995 && cmp.interior >= 0.995, JSON.stringify(cmp));
+      }
+
       // 5b. on WebGPU: the device is lost (destroyed, as a GPU reset would); the next edit falls
       //     back to the CPU, the page says so, and the re-render still comes back
       if (backend === "webgpu") {
