@@ -539,3 +539,19 @@ fn garbage_and_corruption_never_panic() {
         let _ = read_npy(&b);
     }
 }
+
+/// Python 3's protocol 2 writes an empty `bytes` as `__builtin__.bytes()`: an empty array
+/// (the open model's empty mask regions) must load, beside a non-empty one.
+#[test]
+fn protocol2_pickle_with_an_empty_array() {
+    // pickle.dumps({'a': np.array([1, 2]), 'e': np.array([], dtype=np.int64)}, protocol=2)
+    let hex = "80027d7100285801000000617101636e756d70792e636f72652e6d756c746961727261790a5f7265636f6e7374727563740a7102636e756d70790a6e6461727261790a71034b00857104635f636f646563730a656e636f64650a7105580100000062710658060000006c6174696e31710786710852710987710a52710b284b014b0285710c636e756d70790a64747970650a710d58020000006938710e898887710f527110284b0358010000003c71114e4e4e4affffffff4affffffff4b007471126289680558100000000100000000000000020000000000000071136807867114527115747116625801000000657117680268034b00857118680987711952711a284b014b0085711b681089635f5f6275696c74696e5f5f0a62797465730a711c2952711d74711e62752e";
+    let bytes: Vec<u8> = (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap())
+        .collect();
+    let a = arrays_in_dict(&loads(&bytes).unwrap()).unwrap();
+    assert_eq!(a["a"].to_i64().unwrap(), vec![1, 2]);
+    assert_eq!(a["e"].shape, vec![0]);
+    assert!(a["e"].to_i64().unwrap().is_empty());
+}
