@@ -21,6 +21,8 @@ use smirk::pipeline::{FaceHint, MaskOptions, Smirk, Summary};
 use smirk::render;
 use smirk::weights::{Networks, checkpoint};
 
+mod bench;
+
 #[derive(Parser)]
 #[command(
     name = "smirk",
@@ -112,6 +114,60 @@ enum Command {
     /// Numerical I/O with the fixtures' array names.
     #[command(subcommand)]
     Eval(Eval),
+    /// Time one component (batch 1, 224x224); ends with one JSON line on stdout.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, value_enum)]
+    component: bench::Component,
+    /// Network weights for encoder / translator: a `.pt` checkpoint or a bundle.
+    #[arg(long, conflicts_with = "random")]
+    checkpoint: Option<PathBuf>,
+    /// Freshly initialised weights instead: translator `in,out,F,R` (released: 6,3,32,5);
+    /// encoder `n_shape,n_exp` (or no value: 300,50).
+    #[arg(long, value_parser = parse_sizes, num_args = 0..=1, default_missing_value = "")]
+    random: Option<Sizes>,
+    /// Bundle for flame, render and pipeline.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    /// Photo for the pipeline (default: a grey 256x256 picture with a face box).
+    #[arg(long)]
+    image: Option<PathBuf>,
+    /// MediaPipe's 478 landmarks for the pipeline's photo (.npy; no self-crop then).
+    #[arg(long)]
+    landmarks: Option<PathBuf>,
+    /// Pipeline: time `edit` with these edits (e.g. `jaw=0.3`) instead of `reconstruct`.
+    #[arg(long)]
+    edit: Option<String>,
+    /// Timed iterations.
+    #[arg(long, default_value_t = 20)]
+    iters: usize,
+    /// Untimed calls after the first one.
+    #[arg(long, default_value_t = 1)]
+    warmup: usize,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+/// Comma-separated sizes (`--random`).
+#[derive(Clone)]
+struct Sizes(Vec<usize>);
+
+/// `6,3,32,5` (or empty) as numbers.
+fn parse_sizes(s: &str) -> std::result::Result<Sizes, String> {
+    if s.trim().is_empty() {
+        return Ok(Sizes(vec![]));
+    }
+    s.split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<usize>()
+                .map_err(|_| format!("{x:?} is not a non-negative integer"))
+        })
+        .collect::<std::result::Result<_, _>>()
+        .map(Sizes)
 }
 
 #[derive(Subcommand)]
@@ -333,6 +389,37 @@ fn run(cmd: Command) -> Result<()> {
             Ok(())
         }
         Command::Eval(e) => eval(e),
+        Command::Bench(a) => {
+            if a.iters == 0 {
+                return Err(SmirkError::Invalid("--iters must be at least 1".into()));
+            }
+            let device = parse_device(&a.device.device)?;
+            let weights = match (a.checkpoint, a.random) {
+                (Some(p), _) => Some(bench::Weights::File(p)),
+                (None, Some(v)) => Some(bench::Weights::Random(v.0)),
+                (None, None) => None,
+            };
+            let landmarks = a.landmarks.map(|p| read_landmarks(&p)).transpose()?;
+            let line = bench::run(
+                bench::Request {
+                    component: a.component,
+                    device_name: a.device.device,
+                    device,
+                    weights,
+                    bundle: a.bundle,
+                    image: a.image,
+                    landmarks,
+                    edit: a.edit,
+                    plan: bench::Plan {
+                        iters: a.iters,
+                        warmup: a.warmup,
+                    },
+                },
+                networks,
+            )?;
+            println!("{line}");
+            Ok(())
+        }
     }
 }
 

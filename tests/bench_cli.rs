@@ -1,0 +1,91 @@
+//! `smirk bench`: one JSON line with the documented fields, clear errors for bad arguments.
+//! No timing assertions: the numbers depend on the machine.
+
+use std::process::{Command, Output};
+
+fn smirk(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_smirk"))
+        .arg("bench")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn random_translator_prints_one_json_line() {
+    let o = smirk(&[
+        "--component",
+        "translator",
+        "--random",
+        "6,3,2,1",
+        "--iters",
+        "2",
+        "--warmup",
+        "0",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8(o.stdout).unwrap();
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
+    for k in [
+        "component",
+        "median_ms",
+        "min_ms",
+        "mean_ms",
+        "batch",
+        "resolution",
+        "backend",
+        "threads",
+        "iters",
+        "first_ms",
+    ] {
+        assert!(v.get(k).is_some(), "no {k} in {v}");
+    }
+    assert_eq!(v["component"], "translator");
+    assert_eq!(
+        (v["batch"].as_u64(), v["resolution"].as_u64()),
+        (Some(1), Some(224))
+    );
+    assert_eq!(v["iters"], 2);
+    assert_eq!(v["config"]["F"], 2);
+    assert!(v["min_ms"].as_f64().unwrap() <= v["median_ms"].as_f64().unwrap());
+}
+
+#[test]
+fn bad_arguments_are_errors_not_panics() {
+    for (args, says) in [
+        (
+            &[
+                "--component",
+                "translator",
+                "--random",
+                "6,3",
+                "--iters",
+                "1",
+            ][..],
+            "in,out,F,R",
+        ),
+        (&["--component", "encoder", "--iters", "1"], "needs weights"),
+        (&["--component", "flame", "--iters", "1"], "--bundle"),
+        (
+            &["--component", "encoder", "--random", "--iters", "0"],
+            "at least 1",
+        ),
+        (&["--component", "nope"], "possible values"),
+        (
+            &["--component", "translator", "--random", "6,x,8,2"],
+            "not a non-negative integer",
+        ),
+        (
+            &["--component", "encoder", "--checkpoint", "/nonexistent.pt"],
+            "/nonexistent.pt",
+        ),
+    ] {
+        let o = smirk(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
