@@ -5,10 +5,10 @@
 
 pub mod mobilenet;
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::error::{Result, SmirkError};
 use mobilenet::{MobileNetV3, Variant};
@@ -75,25 +75,54 @@ pub struct EncoderOutput {
     pub features_expression: Tensor<2>,
 }
 
-fn head(c_in: usize, c_out: usize, device: &Device) -> Vec<Linear> {
-    vec![LinearConfig::new(c_in, c_out).init(device)]
+/// A head's Linear at the official `init_weights`: weight and bias scaled, and optionally one
+/// output pinned to a constant (weight column zero, bias set) — the camera scale starts at 7.
+fn head(
+    c_in: usize,
+    c_out: usize,
+    scale: f32,
+    pin: Option<(usize, f32)>,
+    device: &Device,
+) -> Vec<Linear> {
+    let mut l = LinearConfig::new(c_in, c_out).init(device);
+    let mut keep = vec![1.0f32; c_out];
+    let mut add = vec![0.0f32; c_out];
+    if let Some((k, v)) = pin {
+        keep[k] = 0.0;
+        add[k] = v;
+    }
+    let row = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [c_out]), device);
+    let (keep, add) = (row(keep), row(add));
+    let w = l.weight.val() * scale * keep.clone().reshape([1, c_out]);
+    // detached: on an autodiff device the product is not a leaf, and parameters must be
+    l.weight = Param::from_tensor(w.detach());
+    if let Some(b) = l.bias.take() {
+        l.bias = Some(Param::from_tensor((b.val() * scale * keep + add).detach()));
+    }
+    vec![l]
 }
 
 impl SmirkEncoder {
+    /// Fresh random weights, the heads initialised as the official `init_weights` (camera scale
+    /// 7, pose ~0, shape 0, expression x0.1): from other inits the clamped jaw and eyelid
+    /// outputs saturate and stop learning.
     pub fn new(config: EncoderConfig, device: &Device) -> Self {
         let large = Variant::Large.num_features();
         SmirkEncoder {
             pose_encoder: PoseEncoder {
                 encoder: MobileNetV3::new(Variant::Small, device),
-                pose_cam_layers: head(Variant::Small.num_features(), 6, device),
+                // official init: pose/camera outputs ~0 except the camera scale, 7
+                pose_cam_layers: head(Variant::Small.num_features(), 6, 1e-3, Some((3, 7.0)), device),
             },
             shape_encoder: ShapeEncoder {
                 encoder: MobileNetV3::new(Variant::Large, device),
-                shape_layers: head(large, config.n_shape, device),
+                // official init: shape starts at exactly 0 (the mean face)
+                shape_layers: head(large, config.n_shape, 0.0, None, device),
             },
             expression_encoder: ExpressionEncoder {
                 encoder: MobileNetV3::new(Variant::Large, device),
-                expression_layers: head(large, config.n_exp + 5, device),
+                // official init: expression/eyelid/jaw outputs scaled by 0.1
+                expression_layers: head(large, config.n_exp + 5, 0.1, None, device),
             },
         }
     }
