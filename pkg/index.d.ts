@@ -160,6 +160,8 @@ export declare class Smirk extends EventTarget {
   readonly adapterName: string;
   /** Why the model is not on WebGPU although "auto"/"webgpu" asked for it; null otherwise. */
   readonly fallbackReason: string | null;
+  /** Side of the square crop, renders and re-renders: 224 for SMIRK, the bundle's `image_size`. */
+  readonly imageSize: number;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;

@@ -263,6 +263,8 @@ export class Smirk extends EventTarget {
     this.#fallbackReason = fallbackReason;
     this.#onFallback = onFallback;
     this.manifest = JSON.parse(core.manifest);
+    /** Side of the square crop, renders and re-renders (224 for SMIRK; the bundle says). */
+    this.imageSize = this.manifest.image_size ?? 224;
     this.#faces = core.faces;
     this.#landmarkIndices = core.landmarkIndices;
   }
@@ -422,11 +424,11 @@ export class Smirk extends EventTarget {
         landmarks: r.landmarks,
         landmarkIndices: this.#landmarkIndices,
         cropTransform: r.cropTransform,
-        crop: picture(r.crop, 224, 224),
-        render: picture(r.render, 224, 224),
+        crop: picture(r.crop, this.imageSize, this.imageSize),
+        render: picture(r.render, this.imageSize, this.imageSize),
         overlay: picture(r.overlay, r.width, r.height),
-        ...(masked ? { masked: picture(masked, 224, 224) } : {}),
-        ...(synth ? { synth: picture(synth, 224, 224) } : {}),
+        ...(masked ? { masked: picture(masked, this.imageSize, this.imageSize) } : {}),
+        ...(synth ? { synth: picture(synth, this.imageSize, this.imageSize) } : {}),
         warnings: r.warnings,
         timings: JSON.parse(r.timings),
       };
@@ -449,9 +451,9 @@ export class Smirk extends EventTarget {
     const json = toJson(changes);
     const e = await this.#run((core) => core.editAsync(state.r, params, json, seed));
     return guard(() => ({
-      render: picture(e.render, 224, 224),
-      masked: picture(e.masked, 224, 224),
-      synth: picture(e.synth, 224, 224),
+      render: picture(e.render, this.imageSize, this.imageSize),
+      masked: picture(e.masked, this.imageSize, this.imageSize),
+      synth: picture(e.synth, this.imageSize, this.imageSize),
       params: paramsFromJson(e.params),
       timings: JSON.parse(e.timings),
     }));
@@ -461,7 +463,7 @@ export class Smirk extends EventTarget {
     this.#live();
     const json = toJson(params);
     const rgba = await this.#run((core) => core.renderAsync(json));
-    return picture(rgba, 224, 224);
+    return picture(rgba, this.imageSize, this.imageSize);
   }
 
   exportObj(reconstruction) {

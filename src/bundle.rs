@@ -59,6 +59,17 @@ pub struct Manifest {
     /// Parameter counts by part ("encoder", "translator", "face_model").
     pub parameter_counts: BTreeMap<String, usize>,
     pub created_by: String,
+    /// Side of the square crop the networks were trained on and run at (224 for SMIRK; the
+    /// open default is trained smaller on a 2-core machine). Older manifests lack it: 224.
+    #[serde(default = "default_image_size")]
+    pub image_size: usize,
+    /// Free-form notes on how the bundle was made (training recipe, compromises).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub notes: String,
+}
+
+fn default_image_size() -> usize {
+    crate::camera::CROP_SIZE
 }
 
 /// A loaded bundle: model, assets and the networks' weight blob (decoded on demand).
@@ -151,6 +162,8 @@ impl Bundle {
             networks: net_config,
             parameter_counts: counts,
             created_by: format!("smirk-rs {}", env!("CARGO_PKG_VERSION")),
+            image_size: crate::camera::CROP_SIZE,
+            notes: String::new(),
         };
         Ok(Bundle {
             manifest,
@@ -273,6 +286,15 @@ impl Bundle {
                 format!(
                     "version {} is newer than this library reads ({BUNDLE_VERSION}); upgrade smirk",
                     manifest.version
+                ),
+            ));
+        }
+        if !(32..=1024).contains(&manifest.image_size) || !manifest.image_size.is_multiple_of(16) {
+            return Err(SmirkError::format(
+                "bundle manifest",
+                format!(
+                    "image_size {} is not a multiple of 16 in 32..=1024",
+                    manifest.image_size
                 ),
             ));
         }
@@ -463,6 +485,8 @@ impl Reader<'_, '_> {
 /// Default names and licences recorded in a manifest (`smirk convert`'s defaults too).
 pub const DEFAULT_MODEL_NAME: &str = "FLAME 2020";
 pub const DEFAULT_MODEL_LICENCE: &str = "FLAME licence: non-commercial scientific research only";
+pub const DEFAULT_ASSETS_NAME: &str = "SMIRK assets";
+pub const DEFAULT_ASSETS_LICENCE: &str = "MIT (FLAME-derived data: research use)";
 pub const DEFAULT_WEIGHTS_NAME: &str = "SMIRK";
 pub const DEFAULT_WEIGHTS_LICENCE: &str =
     "SMIRK code MIT; the released weights follow FLAME's licence";
@@ -486,8 +510,8 @@ impl Default for ConvertInfo {
                 source: String::new(),
             },
             assets: Provenance {
-                name: "SMIRK assets".into(),
-                licence: "MIT (FLAME-derived data: research use)".into(),
+                name: DEFAULT_ASSETS_NAME.into(),
+                licence: DEFAULT_ASSETS_LICENCE.into(),
                 source: String::new(),
             },
             weights: Provenance {

@@ -180,6 +180,8 @@ pub struct Smirk {
     render_triangles: Vec<u32>,
     /// Per-triangle region weights for mesh-point sampling.
     region_weights: Vec<f32>,
+    /// Side of the square crop the networks run at (the bundle's `image_size`; 224 for SMIRK).
+    size: usize,
     device: Device,
 }
 
@@ -239,6 +241,7 @@ impl Smirk {
             flame_device,
         )?;
         s.device = device.clone();
+        s.size = bundle.manifest.image_size;
         Ok(s)
     }
 
@@ -281,8 +284,19 @@ impl Smirk {
             translator,
             render_triangles,
             region_weights,
+            size: CROP_SIZE,
             device: device.clone(),
         })
+    }
+
+    /// SMIRK's hole dilation (10 px at 224) scaled to this crop size, as the trainer does.
+    fn dilation_radius(&self) -> usize {
+        (masking::DILATION_RADIUS * self.size + CROP_SIZE / 2) / CROP_SIZE
+    }
+
+    /// Side of the square crop everything runs at (renders, masks and re-renders have it).
+    pub fn image_size(&self) -> usize {
+        self.size
     }
 
     pub fn has_translator(&self) -> bool {
@@ -301,7 +315,7 @@ impl Smirk {
             )
         })?;
         let x = Tensor::<4>::from_data(
-            TensorData::new(crop_chw.to_vec(), [1, 3, CROP_SIZE, CROP_SIZE]),
+            TensorData::new(crop_chw.to_vec(), [1, 3, self.size, self.size]),
             &self.device,
         );
         let o = encoder.forward(x)?;
@@ -331,8 +345,8 @@ impl Smirk {
             .chunks_exact(3)
             .map(|p| {
                 [
-                    camera::ndc_to_pixel(p[0], CROP_SIZE),
-                    camera::ndc_to_pixel(p[1], CROP_SIZE),
+                    camera::ndc_to_pixel(p[0], self.size),
+                    camera::ndc_to_pixel(p[1], self.size),
                 ]
             })
             .collect();
@@ -355,7 +369,7 @@ impl Smirk {
                     vertices,
                     self.flame.faces(),
                     &self.render_triangles,
-                    CROP_SIZE,
+                    self.size,
                 )
                 .await;
         }
@@ -364,7 +378,7 @@ impl Smirk {
             vertices,
             self.flame.faces(),
             &self.render_triangles,
-            CROP_SIZE,
+            self.size,
         )
     }
 
@@ -389,18 +403,18 @@ impl Smirk {
         let mut clock = Instant::now();
         let pixels = image.to_u8();
         let crop_of =
-            |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, CROP_SIZE);
+            |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, self.size);
         let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
             (Some(l), _) => {
                 check_landmarks(l, image)?;
                 (
-                    CropTransform::from_landmarks(l, INFERENCE_SCALE, CROP_SIZE)?,
+                    CropTransform::from_landmarks(l, INFERENCE_SCALE, self.size)?,
                     Some(l.clone()),
                 )
             }
-            (None, Some(b)) => (box_crop(b, image)?, None),
+            (None, Some(b)) => (box_crop(b, image, self.size)?, None),
             (None, None) => (
-                box_crop([0.0, 0.0, image.width as f32, image.height as f32], image)?,
+                box_crop([0.0, 0.0, image.width as f32, image.height as f32], image, self.size)?,
                 None,
             ),
         };
@@ -418,7 +432,7 @@ impl Smirk {
             let found = tform.points_to_image(&posed.landmarks_mp_crop);
             match check_found(&found, image) {
                 Ok(()) => {
-                    tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, CROP_SIZE)?;
+                    tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, self.size)?;
                     crop_image = crop_of(&tform)?;
                     timings.lap("crop", &mut clock);
                     params = self.encode(&crop_image).await?;
@@ -442,7 +456,7 @@ impl Smirk {
                 &posed.screen_vertices,
                 self.flame.faces(),
                 &samples,
-                CROP_SIZE,
+                self.size,
             )?;
             let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
             timings.lap("mask", &mut clock);
@@ -495,8 +509,8 @@ impl Smirk {
         let samples = self.sample(&recon.posed, mask)?;
         let faces = self.flame.faces();
         let from =
-            masking::locate_points(&recon.posed.screen_vertices, faces, &samples, CROP_SIZE)?;
-        let to = masking::locate_points(&posed.screen_vertices, faces, &samples, CROP_SIZE)?;
+            masking::locate_points(&recon.posed.screen_vertices, faces, &samples, self.size)?;
+        let to = masking::locate_points(&posed.screen_vertices, faces, &samples, self.size)?;
         let masked = self.masked(
             &recon.crop_image,
             &recon.hull_points,
@@ -522,7 +536,7 @@ impl Smirk {
             self.flame.faces(),
             &self.region_weights,
         )?;
-        let count = masking::num_sample_points(mask.ratio, CROP_SIZE);
+        let count = masking::num_sample_points(mask.ratio, self.size);
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed);
         match masking::sample_mesh_points(&weights, count, &mut rng) {
             Ok(s) => Ok(s),
@@ -544,19 +558,19 @@ impl Smirk {
         to: &[masking::PixelPoint],
         mask: MaskOptions,
     ) -> Result<Vec<f32>> {
-        let hull = masking::hull_mask(hull_points, CROP_SIZE)?;
+        let hull = masking::hull_mask(hull_points, self.size)?;
         let hole =
-            masking::face_hole_mask(&hull, &render.mask, CROP_SIZE, masking::DILATION_RADIUS)?;
-        let extra = masking::transfer_pixels(crop_image, CROP_SIZE, from, to)?;
+            masking::face_hole_mask(&hull, &render.mask, self.size, self.dilation_radius())?;
+        let extra = masking::transfer_pixels(crop_image, self.size, from, to)?;
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed.wrapping_add(1));
-        masking::masked_image(crop_image, &hole, &extra, CROP_SIZE, mask.noise, &mut rng)
+        masking::masked_image(crop_image, &hole, &extra, self.size, mask.noise, &mut rng)
     }
 
     async fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {
         let t = self.translator.as_ref().expect("checked by callers");
         let input: Vec<f32> = render.image.iter().chain(masked).copied().collect();
         let x = Tensor::<4>::from_data(
-            TensorData::new(input, [1, 6, CROP_SIZE, CROP_SIZE]),
+            TensorData::new(input, [1, 6, self.size, self.size]),
             &self.device,
         );
         host(t.forward(x)?).await
@@ -575,7 +589,7 @@ impl Smirk {
             image.height,
             &render.image,
             &render.mask,
-            CROP_SIZE,
+            self.size,
             crop,
         )?;
         Ok(RgbImage {
@@ -633,7 +647,7 @@ fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
 }
 
 /// The crop of a box (x, y, w, h): its corners as the crop box, at scale 1 (the box is the crop).
-fn box_crop(b: [f32; 4], image: &RgbImage) -> Result<CropTransform> {
+fn box_crop(b: [f32; 4], image: &RgbImage, size: usize) -> Result<CropTransform> {
     if b.iter().any(|v| !v.is_finite()) || b[2] < 4.0 || b[3] < 4.0 {
         return Err(SmirkError::Invalid(format!(
             "box {b:?}: need finite x, y and width, height ≥ 4"
@@ -641,7 +655,7 @@ fn box_crop(b: [f32; 4], image: &RgbImage) -> Result<CropTransform> {
     }
     let corners = [[b[0], b[1]], [b[0] + b[2], b[1] + b[3]]];
     check_found(&corners, image)?;
-    CropTransform::from_landmarks(&corners, 1.0, CROP_SIZE)
+    CropTransform::from_landmarks(&corners, 1.0, size)
 }
 
 /// What `params.json` holds: the parameters and enough of the reconstruction to edit it later
@@ -689,17 +703,17 @@ impl Smirk {
             matrix: s.crop_transform,
         };
         let crop_image =
-            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, CROP_SIZE)?;
+            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, self.size)?;
         self.restore_crop(crop_image, s)
     }
 
     /// Rebuild a reconstruction from its summary and the 224 crop (CHW in [0, 1]) alone —
     /// what a caller that kept the crop but not the photo can do.
     pub fn restore_crop(&self, crop_image: Vec<f32>, s: &Summary) -> Result<Reconstruction> {
-        if crop_image.len() != 3 * CROP_SIZE * CROP_SIZE {
+        if crop_image.len() != 3 * self.size * self.size {
             return Err(SmirkError::shape(
                 "crop image",
-                format!("3x{CROP_SIZE}x{CROP_SIZE}"),
+                format!("3x{0}x{0}", self.size),
                 format!("{} values", crop_image.len()),
             ));
         }

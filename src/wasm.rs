@@ -20,7 +20,6 @@ use wasm_bindgen::prelude::*;
 use wasm_bindgen_futures::future_to_promise;
 
 use crate::bundle::{self, Bundle, ConvertInfo, Storage};
-use crate::camera::CROP_SIZE;
 use crate::error::SmirkError;
 use crate::image_io::RgbImage;
 use crate::io::AssetFiles;
@@ -41,9 +40,10 @@ fn json<T: serde::Serialize>(v: &T) -> Result<String, JsError> {
     serde_json::to_string(v).map_err(|e| JsError::new(&e.to_string()))
 }
 
-/// A 224 CHW picture in [0, 1] as RGBA bytes.
+/// A square CHW picture in [0, 1] (the crop size: 224 for SMIRK) as RGBA bytes.
 fn rgba224(chw: &[f32]) -> Result<Vec<u8>, JsError> {
-    Ok(RgbImage::from_chw(chw, CROP_SIZE, CROP_SIZE)
+    let side = ((chw.len() / 3) as f64).sqrt().round() as usize;
+    Ok(RgbImage::from_chw(chw, side, side)
         .map_err(js)?
         .to_rgba8())
 }

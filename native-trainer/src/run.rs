@@ -235,7 +235,7 @@ impl Run {
         let net = self.trainer.networks();
         let m = &self.bundle.manifest;
         let a = &self.cfg.arch;
-        Bundle::new(
+        let mut b = Bundle::new(
             self.bundle.flame.clone(),
             self.bundle.assets.clone(),
             Some(&net),
@@ -245,7 +245,10 @@ impl Run {
                 n_shape: a.num_shape,
                 n_exp: a.num_expression,
             },
-        )
+        )?;
+        // The library runs the networks at the size they were trained at.
+        b.manifest.image_size = self.cfg.data.image_size;
+        Ok(b)
     }
 }
 
