@@ -9,6 +9,7 @@ pub mod device;
 pub mod diff_render;
 pub mod encoder;
 pub mod error;
+pub mod evaluate;
 pub mod flame;
 #[cfg(feature = "wgpu")]
 pub mod gpu_render;

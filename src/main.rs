@@ -64,6 +64,11 @@ enum Command {
         model_name: String,
         #[arg(long, default_value = bundle::DEFAULT_MODEL_LICENCE)]
         model_licence: String,
+        /// Name and licence recorded for the assets (eyelids, embeddings, masks).
+        #[arg(long, default_value = bundle::DEFAULT_ASSETS_NAME)]
+        assets_name: String,
+        #[arg(long, default_value = bundle::DEFAULT_ASSETS_LICENCE)]
+        assets_licence: String,
         #[arg(long, default_value = bundle::DEFAULT_WEIGHTS_NAME)]
         weights_name: String,
         #[arg(long, default_value = bundle::DEFAULT_WEIGHTS_LICENCE)]
@@ -71,10 +76,39 @@ enum Command {
         #[command(flatten)]
         device: DeviceArg,
     },
+    /// Measure a bundle on a folder of photos with MediaPipe landmarks (`landmarks.npz` +
+    /// `images/`): landmark NME, mouth/eyelid rank correlation with MediaPipe's blendshape
+    /// scores, unedited re-render L1 inside the face.
+    Evaluate {
+        /// The bundle (default: the open model in assets/).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// A folder with `landmarks.npz` (names, N x 478 x 2|3) and `images/`.
+        #[arg(long)]
+        data: PathBuf,
+        /// Keep names with this prefix (or matching this `*`/`?` pattern); repeatable.
+        #[arg(long)]
+        include: Vec<String>,
+        /// Drop names with this prefix or pattern; repeatable.
+        #[arg(long)]
+        exclude: Vec<String>,
+        /// MediaPipe blendshape scores (`open-model/blendshapes.py`): names, categories, scores.
+        #[arg(long)]
+        blendshapes: Option<PathBuf>,
+        /// At most this many photos (in name order).
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Per-photo numbers as CSV.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
     /// Reconstruct the face in a photo: params.json, mesh.obj, render.png, overlay.png, synth.png.
     Reconstruct {
+        /// The bundle (default: $SMIRK_BUNDLE, else the open model in assets/).
         #[arg(long)]
-        bundle: PathBuf,
+        bundle: Option<PathBuf>,
         #[arg(long)]
         image: PathBuf,
         /// MediaPipe's 478 landmarks in photo pixels (.npy, 478x2 or 478x3).
@@ -93,8 +127,9 @@ enum Command {
     },
     /// Neural re-render of a reconstruction with edited parameters.
     Edit {
+        /// The bundle (default: $SMIRK_BUNDLE, else the open model in assets/).
         #[arg(long)]
-        bundle: PathBuf,
+        bundle: Option<PathBuf>,
         #[arg(long)]
         image: PathBuf,
         /// params.json written by `reconstruct`.
@@ -247,6 +282,8 @@ fn run(cmd: Command) -> Result<()> {
             out,
             model_name,
             model_licence,
+            assets_name,
+            assets_licence,
             weights_name,
             weights_licence,
             device,
@@ -269,8 +306,9 @@ fn run(cmd: Command) -> Result<()> {
                     source: source(&flame),
                 },
                 assets: Provenance {
+                    name: assets_name,
+                    licence: assets_licence,
                     source: source(&assets),
-                    ..ConvertInfo::default().assets
                 },
                 weights: Provenance {
                     name: weights_name,
@@ -300,6 +338,31 @@ fn run(cmd: Command) -> Result<()> {
             );
             Ok(())
         }
+        Command::Evaluate {
+            bundle,
+            data,
+            include,
+            exclude,
+            blendshapes,
+            limit,
+            csv,
+            device,
+        } => {
+            let device = parse_device(&device.device)?;
+            let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
+            evaluate_folder(
+                &b,
+                &smirk,
+                &EvalArgs {
+                    data,
+                    include,
+                    exclude,
+                    blendshapes,
+                    limit,
+                    csv,
+                },
+            )
+        }
         Command::Reconstruct {
             bundle,
             image,
@@ -310,7 +373,7 @@ fn run(cmd: Command) -> Result<()> {
             device,
         } => {
             let device = parse_device(&device.device)?;
-            let (b, smirk) = load_bundle(&bundle, &device)?;
+            let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
             let landmarks = landmarks.map(|p| read_landmarks(&p)).transpose()?;
             let t = Instant::now();
@@ -364,7 +427,7 @@ fn run(cmd: Command) -> Result<()> {
             device,
         } => {
             let device = parse_device(&device.device)?;
-            let (_, smirk) = load_bundle(&bundle, &device)?;
+            let (_, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
             let summary: Summary = serde_json::from_slice(&fs::read(&params)?)
                 .map_err(|e| SmirkError::format(params.display().to_string(), e.to_string()))?;
@@ -423,6 +486,214 @@ fn run(cmd: Command) -> Result<()> {
     }
 }
 
+/// The open default bundle committed in the repository (`assets/smirk-open.bundle`).
+const DEFAULT_BUNDLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/smirk-open.bundle");
+
+/// `--bundle`, else `$SMIRK_BUNDLE`, else the open default.
+fn bundle_or_default(bundle: Option<PathBuf>) -> Result<PathBuf> {
+    let path = bundle
+        .or_else(|| std::env::var_os("SMIRK_BUNDLE").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_BUNDLE));
+    if !path.is_file() {
+        return Err(SmirkError::Invalid(format!(
+            "no bundle at {}: pass --bundle FILE (or set SMIRK_BUNDLE)",
+            path.display()
+        )));
+    }
+    Ok(path)
+}
+
+struct EvalArgs {
+    data: PathBuf,
+    include: Vec<String>,
+    exclude: Vec<String>,
+    blendshapes: Option<PathBuf>,
+    limit: Option<usize>,
+    csv: Option<PathBuf>,
+}
+
+/// `*` / `?` patterns match the whole name; anything else is a prefix.
+fn name_matches(pattern: &str, name: &str) -> bool {
+    fn glob(p: &[u8], n: &[u8]) -> bool {
+        match (p.first(), n.first()) {
+            (None, None) => true,
+            (Some(b'*'), _) => glob(&p[1..], n) || (!n.is_empty() && glob(p, &n[1..])),
+            (Some(b'?'), Some(_)) => glob(&p[1..], &n[1..]),
+            (Some(a), Some(b)) if a == b => glob(&p[1..], &n[1..]),
+            _ => false,
+        }
+    }
+    if pattern.contains(['*', '?']) {
+        glob(pattern.as_bytes(), name.as_bytes())
+    } else {
+        name.starts_with(pattern)
+    }
+}
+
+/// A `names` + 2D/3D points table from an .npz (`landmarks.npz`, blendshape scores).
+fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32>)> {
+    let a = io::read_npz(&fs::read(path)?)
+        .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
+    let get = |k: &str| {
+        a.get(k)
+            .ok_or_else(|| SmirkError::missing(path.display().to_string(), vec![k.into()]))
+    };
+    let names = get("names")?.to_strings()?;
+    let t = get(key)?;
+    if t.shape.first() != Some(&names.len()) {
+        return Err(SmirkError::shape(
+            format!("{} {key}", path.display()),
+            format!("{} rows (one per name)", names.len()),
+            format!("{:?}", t.shape),
+        ));
+    }
+    Ok((names, t.shape.clone(), t.to_f32()?))
+}
+
+fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
+    use smirk::evaluate::{masked_l1, mouth_opening, nme, spearman};
+    let (names, shape, lm) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
+    if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
+        return Err(SmirkError::shape(
+            "landmarks.npz landmarks",
+            "[N, 478, 2 or 3]",
+            format!("{shape:?}"),
+        ));
+    }
+    let (p, d) = (shape[1], shape[2]);
+    let blend = match &args.blendshapes {
+        Some(path) => {
+            let (bn, bs, scores) = npz_table(path, "scores")?;
+            let a = io::read_npz(&fs::read(path)?)?;
+            let cats = a
+                .get("categories")
+                .ok_or_else(|| {
+                    SmirkError::missing(path.display().to_string(), vec!["categories".into()])
+                })?
+                .to_strings()?;
+            let col = |c: &str| {
+                cats.iter().position(|x| x == c).ok_or_else(|| {
+                    SmirkError::missing(format!("{} categories", path.display()), vec![c.into()])
+                })
+            };
+            let cols = [col("jawOpen")?, col("eyeBlinkLeft")?, col("eyeBlinkRight")?];
+            let k = bs.get(1).copied().unwrap_or(0);
+            let map: BTreeMap<String, [f32; 3]> = bn
+                .into_iter()
+                .enumerate()
+                .map(|(i, n)| (n, cols.map(|c| scores[i * k + c])))
+                .collect();
+            Some(map)
+        }
+        None => None,
+    };
+    let keep: Vec<usize> = (0..names.len())
+        .filter(|&i| {
+            (args.include.is_empty() || args.include.iter().any(|p| name_matches(p, &names[i])))
+                && !args.exclude.iter().any(|p| name_matches(p, &names[i]))
+        })
+        .take(args.limit.unwrap_or(usize::MAX))
+        .collect();
+    if keep.is_empty() {
+        return Err(SmirkError::Invalid(format!(
+            "{}: no photos left after --include/--exclude",
+            args.data.display()
+        )));
+    }
+    let idx = &b.assets.mediapipe_indices;
+    let mut csv = String::from("name,nme,mouth_opening,eyelid_left,eyelid_right,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n");
+    let (mut nmes, mut l1s) = (vec![], vec![]);
+    let (mut ours, mut theirs): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    let t0 = Instant::now();
+    for (k, &i) in keep.iter().enumerate() {
+        let name = &names[i];
+        let pts: Vec<[f32; 2]> = (0..p)
+            .map(|j| [lm[(i * p + j) * d], lm[(i * p + j) * d + 1]])
+            .collect();
+        let photo = RgbImage::decode(&fs::read(&args.data.join("images").join(name))?)
+            .map_err(|e| SmirkError::format(name.clone(), e.to_string()))?;
+        let hint = FaceHint {
+            landmarks: Some(pts.clone()),
+            bbox: None,
+        };
+        let rec = smirk.reconstruct(&photo, &hint, MaskOptions::default())?;
+        let e = nme(&rec.landmarks_mp_image, &pts, idx)?;
+        let mouth = mouth_opening(&rec, idx)?;
+        let l1 = rec
+            .synth
+            .as_ref()
+            .and_then(|s| masked_l1(s, &rec.crop_image, &rec.posed.render.mask));
+        let lids = [rec.params.eyelid[0], rec.params.eyelid[1]];
+        nmes.push(e as f64);
+        if let Some(l) = l1 {
+            l1s.push(l as f64);
+        }
+        let bs = blend.as_ref().and_then(|m| m.get(name));
+        if let Some(s) = bs {
+            ours.push([mouth as f64, lids[0] as f64, lids[1] as f64]);
+            theirs.push(s.map(|x| x as f64));
+        }
+        let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
+        csv.push_str(&format!(
+            "{name},{e:.5},{mouth:.5},{:.5},{:.5},{},{},{},{}\n",
+            lids[0],
+            lids[1],
+            f(l1),
+            f(bs.map(|s| s[0])),
+            f(bs.map(|s| s[1])),
+            f(bs.map(|s| s[2])),
+        ));
+        if (k + 1) % 25 == 0 || k + 1 == keep.len() {
+            eprintln!(
+                "  {}/{} photos, {:.0} ms each",
+                k + 1,
+                keep.len(),
+                t0.elapsed().as_secs_f64() * 1e3 / (k + 1) as f64
+            );
+        }
+    }
+    if let Some(path) = &args.csv {
+        fs::write(path, csv.as_bytes())?;
+    }
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let col = |v: &[[f64; 3]], c: usize| v.iter().map(|x| x[c]).collect::<Vec<_>>();
+    let rho = |a: usize, b: usize| spearman(&col(&ours, a), &col(&theirs, b));
+    let mut sorted = nmes.clone();
+    sorted.sort_by(f64::total_cmp);
+    let report = serde_json::json!({
+        "data": args.data.display().to_string(),
+        "photos": keep.len(),
+        "landmarks": idx.len(),
+        "nme_mean": mean(&nmes),
+        "nme_median": sorted[sorted.len() / 2],
+        "mouth_vs_jawOpen_spearman": rho(0, 0),
+        "eyelid_left_vs_eyeBlinkLeft_spearman": rho(1, 1),
+        "eyelid_right_vs_eyeBlinkRight_spearman": rho(2, 2),
+        "eyelid_left_vs_eyeBlinkRight_spearman": rho(1, 2),
+        "eyelid_right_vs_eyeBlinkLeft_spearman": rho(2, 1),
+        "blendshape_photos": ours.len(),
+        "rerender_l1_face": mean(&l1s),
+    });
+    let show = |v: &serde_json::Value| match v.as_f64() {
+        Some(x) => format!("{x:.3}"),
+        None => "n/a".into(),
+    };
+    eprintln!(
+        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening vs jawOpen (Spearman): {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  unedited re-render L1 inside the face: {}",
+        keep.len(),
+        args.data.display(),
+        show(&report["nme_mean"]),
+        show(&report["nme_median"]),
+        show(&report["mouth_vs_jawOpen_spearman"]),
+        show(&report["eyelid_left_vs_eyeBlinkLeft_spearman"]),
+        show(&report["eyelid_right_vs_eyeBlinkRight_spearman"]),
+        ours.len(),
+        show(&report["rerender_l1_face"]),
+    );
+    println!("{report}");
+    Ok(())
+}
+
 fn load_bundle(path: &Path, device: &Device) -> Result<(Bundle, Smirk)> {
     let b = Bundle::from_bytes(&fs::read(path)?)
         .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
@@ -430,11 +701,10 @@ fn load_bundle(path: &Path, device: &Device) -> Result<(Bundle, Smirk)> {
     Ok((b, smirk))
 }
 
+/// A square CHW picture (the bundle's crop size) as PNG.
 fn write_chw(path: &Path, chw: &[f32]) -> Result<()> {
-    fs::write(
-        path,
-        &RgbImage::from_chw(chw, CROP_SIZE, CROP_SIZE)?.to_png()?,
-    )
+    let side = ((chw.len() / 3) as f64).sqrt().round() as usize;
+    fs::write(path, &RgbImage::from_chw(chw, side, side)?.to_png()?)
 }
 
 /// MediaPipe landmarks from .npy: 478 x 2 or 478 x 3 (a leading 1 is allowed), photo pixels.

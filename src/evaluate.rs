@@ -1,0 +1,172 @@
+//! How good a bundle is on photos with MediaPipe landmarks (`smirk evaluate`): landmark NME,
+//! rank correlation of mouth opening and eyelid closure with MediaPipe's blendshape scores,
+//! and the unedited re-render's L1 error inside the face.
+
+use crate::error::{Result, SmirkError};
+use crate::pipeline::Reconstruction;
+
+/// MediaPipe's outer eye corners (subject's right, left): the inter-ocular normaliser.
+pub const OUTER_EYE_CORNERS: [usize; 2] = [33, 263];
+/// MediaPipe's inner-lip midpoints (upper, lower): the mouth opening.
+pub const INNER_LIP_MIDPOINTS: [usize; 2] = [13, 14];
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// Mean distance between predicted and detected landmarks over the inter-ocular distance of
+/// the detection (`detected_478`: MediaPipe's 478 points; `indices`: which of them `pred` are).
+pub fn nme(pred: &[[f32; 2]], detected_478: &[[f32; 2]], indices: &[u32]) -> Result<f32> {
+    if pred.len() != indices.len() || pred.is_empty() {
+        return Err(SmirkError::shape(
+            "predicted landmarks",
+            format!("{} points", indices.len()),
+            pred.len().to_string(),
+        ));
+    }
+    let at = |i: usize| {
+        detected_478.get(i).copied().ok_or_else(|| {
+            SmirkError::Invalid(format!(
+                "detected landmarks: point {i} missing ({} given)",
+                detected_478.len()
+            ))
+        })
+    };
+    let iod = dist(at(OUTER_EYE_CORNERS[0])?, at(OUTER_EYE_CORNERS[1])?);
+    if iod.is_nan() || iod <= 0.0 {
+        return Err(SmirkError::Invalid(
+            "detected landmarks: the outer eye corners coincide".into(),
+        ));
+    }
+    let mut sum = 0.0;
+    for (p, &i) in pred.iter().zip(indices) {
+        sum += dist(*p, at(i as usize)?);
+    }
+    Ok(sum / pred.len() as f32 / iod)
+}
+
+/// The reconstruction's mouth opening: the projected inner-lip gap over the projected
+/// outer-eye-corner distance (both in the crop, so scale-free). Needs MediaPipe points 13, 14,
+/// 33 and 263 among the model's landmarks (SMIRK's 105 and the open model's have them).
+pub fn mouth_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
+    let find = |mp: usize| {
+        indices
+            .iter()
+            .position(|&i| i as usize == mp)
+            .map(|k| rec.posed.landmarks_mp_crop[k])
+            .ok_or_else(|| {
+                SmirkError::missing(
+                    "the model's MediaPipe landmarks",
+                    vec![format!("point {mp}")],
+                )
+            })
+    };
+    let gap = dist(find(INNER_LIP_MIDPOINTS[0])?, find(INNER_LIP_MIDPOINTS[1])?);
+    let iod = dist(find(OUTER_EYE_CORNERS[0])?, find(OUTER_EYE_CORNERS[1])?);
+    Ok(gap / iod.max(1e-6))
+}
+
+/// Mean absolute difference of two CHW images over the pixels where `mask` (H x W) is > 0.5;
+/// `None` when the mask is empty.
+pub fn masked_l1(a: &[f32], b: &[f32], mask: &[f32]) -> Option<f32> {
+    let hw = mask.len();
+    if a.len() != 3 * hw || b.len() != 3 * hw {
+        return None;
+    }
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (p, &m) in mask.iter().enumerate() {
+        if m > 0.5 {
+            for c in 0..3 {
+                sum += (a[c * hw + p] - b[c * hw + p]).abs() as f64;
+            }
+            n += 3;
+        }
+    }
+    (n > 0).then(|| (sum / n as f64) as f32)
+}
+
+/// Ranks (1-based, ties get their average rank).
+fn ranks(x: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..x.len()).collect();
+    order.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+    let mut r = vec![0.0; x.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && x[order[j + 1]] == x[order[i]] {
+            j += 1;
+        }
+        let avg = (i + j) as f64 / 2.0 + 1.0;
+        for &k in &order[i..=j] {
+            r[k] = avg;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+/// Pearson correlation; `None` with fewer than 3 pairs or a constant side.
+pub fn pearson(a: &[f64], b: &[f64]) -> Option<f64> {
+    if a.len() != b.len() || a.len() < 3 {
+        return None;
+    }
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    (saa > 0.0 && sbb > 0.0).then(|| sab / (saa * sbb).sqrt())
+}
+
+/// Spearman's rank correlation (Pearson on average ranks).
+pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
+    if a.len() != b.len() {
+        return None;
+    }
+    pearson(&ranks(a), &ranks(b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spearman_on_hand_worked_cases() {
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0];
+        // any increasing map ranks the same
+        assert!((spearman(&a, &[1.0, 4.0, 9.0, 16.0, 100.0]).unwrap() - 1.0).abs() < 1e-12);
+        assert!((spearman(&a, &[5.0, 4.0, 3.0, 2.0, 1.0]).unwrap() + 1.0).abs() < 1e-12);
+        // one swap of neighbours in 5: rho = 1 - 6·2 / (5·24) = 0.9
+        assert!((spearman(&a, &[1.0, 2.0, 4.0, 3.0, 5.0]).unwrap() - 0.9).abs() < 1e-12);
+        // ties take their average rank: [1, 2.5, 2.5, 4]
+        assert_eq!(ranks(&[0.0, 7.0, 7.0, 9.0]), vec![1.0, 2.5, 2.5, 4.0]);
+        assert!(spearman(&a, &[2.0; 5]).is_none());
+        assert!(spearman(&a[..2], &a[..2]).is_none());
+    }
+
+    #[test]
+    fn nme_is_mean_distance_over_the_eye_corners() {
+        let mut det = vec![[0.0f32, 0.0]; 478];
+        det[33] = [0.0, 0.0];
+        det[263] = [10.0, 0.0];
+        det[1] = [5.0, 5.0];
+        det[2] = [5.0, 8.0];
+        // errors 3 and 4 px, iod 10 px → 0.35
+        let v = nme(&[[5.0, 8.0], [5.0, 4.0]], &det, &[1, 2]).unwrap();
+        assert!((v - 0.35).abs() < 1e-6, "{v}");
+        assert!(nme(&[[0.0, 0.0]], &det, &[1, 2]).is_err());
+        assert!(nme(&[[0.0, 0.0]], &det[..10], &[1]).is_err());
+    }
+
+    #[test]
+    fn masked_l1_ignores_pixels_outside() {
+        let mask = [1.0, 0.0];
+        let a = [0.5, 9.0, 0.5, 9.0, 0.5, 9.0];
+        let b = [0.25, 0.0, 0.75, 0.0, 0.5, 0.0];
+        assert!((masked_l1(&a, &b, &mask).unwrap() - 0.5 / 3.0).abs() < 1e-6);
+        assert!(masked_l1(&a, &b, &[0.0, 0.0]).is_none());
+    }
+}
