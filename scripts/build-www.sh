@@ -2,8 +2,8 @@
 # Puts everything the demo page (www/) loads into place, offline-ready:
 #   www/pkg/      the smirk npm package (built by scripts/build-pkg.sh when pkg/wasm/ is missing)
 #   www/vendor/   MediaPipe face mesh from npm (www/package.json + package-lock.json, npm ci)
-#   www/models/default.bundle  made from the test fixtures: a synthetic FLAME-structured model
-#                 and RANDOM weights (the page says so) until the project has an open default model
+#   www/models/default.bundle  the open default (assets/smirk-open.bundle), or with
+#                 SMIRK_DEMO_BUNDLE=fixtures the test fixtures' random weights (the page says so)
 # All three are generated and gitignored. SMIRK_REBUILD=1 redoes them all.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,11 +37,15 @@ rm -rf www/vendor
 mkdir -p www/vendor/face_mesh
 install -m 0644 www/node_modules/@mediapipe/face_mesh/* www/vendor/face_mesh/
 
-# 3. the default bundle, from the fixtures (remade whenever the smirk binary is newer than it)
-cargo build --release --bin smirk
-smirk="$CARGO_TARGET_DIR/release/smirk"
-if [[ "$rebuild" == 1 || ! -f www/models/default.bundle || "$smirk" -nt www/models/default.bundle ]]; then
-  mkdir -p www/models
+# 3. the default bundle: the project's open default (assets/smirk-open.bundle: an open face
+#    model built from MediaPipe geometry and weights trained by smirk-trainer, no FLAME);
+#    SMIRK_DEMO_BUNDLE=fixtures makes it from the test fixtures instead (random weights)
+mkdir -p www/models
+if [[ "${SMIRK_DEMO_BUNDLE:-open}" != fixtures && -f assets/smirk-open.bundle ]]; then
+  install -m 0644 assets/smirk-open.bundle www/models/default.bundle
+else
+  cargo build --release --bin smirk
+  smirk="$CARGO_TARGET_DIR/release/smirk"
   "$smirk" convert --flame "$shared/reference/flame_synthetic_py2.pkl" \
     --assets "$shared/assets/smirk" --checkpoint "$shared/reference/smirk_random.pt" --f16 \
     --model-name "synthetic FLAME-structured model (test fixture)" \

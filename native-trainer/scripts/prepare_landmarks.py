@@ -10,6 +10,11 @@ ships inside the wheel and runs offline. Photos where no face is found are left 
     .venv/bin/python native-trainer/scripts/prepare_landmarks.py path/to/folder [--images-subdir images]
 
 Then point a `[[data.train]]` entry at the folder.
+
+`--3d` keeps MediaPipe's depth too (N x 478 x 3: x, y in photo pixels, z in the same pixel
+scale, MediaPipe's relative depth times the image width); `--out` writes elsewhere than
+FOLDER/landmarks.npz (the open face model's builder reads 3D landmarks of ../shared/data this way
+without writing into it).
 """
 import argparse
 import os
@@ -23,6 +28,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("folder")
     ap.add_argument("--images-subdir", default="images", help="where the photos are, under FOLDER")
+    ap.add_argument("--3d", dest="three_d", action="store_true", help="keep depth: N x 478 x 3")
+    ap.add_argument("--out", help="output .npz (default FOLDER/landmarks.npz)")
     args = ap.parse_args()
     import mediapipe as mp  # imported late so --help works without it
 
@@ -40,12 +47,16 @@ def main():
                 continue
             h, w = rgb.shape[:2]
             lm = res.multi_face_landmarks[0].landmark
-            points.append(np.array([[p.x * w, p.y * h] for p in lm], dtype=np.float32))
+            if args.three_d:
+                points.append(np.array([[p.x * w, p.y * h, p.z * w] for p in lm], dtype=np.float32))
+            else:
+                points.append(np.array([[p.x * w, p.y * h] for p in lm], dtype=np.float32))
             kept.append(name)
             if (i + 1) % 100 == 0:
                 print(f"{i + 1}/{len(names)}", file=sys.stderr)
-    out = os.path.join(args.folder, "landmarks.npz")
-    np.savez(out, names=np.array(kept), landmarks=np.stack(points) if points else np.zeros((0, 478, 2), np.float32))
+    out = args.out or os.path.join(args.folder, "landmarks.npz")
+    dims = 3 if args.three_d else 2
+    np.savez(out, names=np.array(kept), landmarks=np.stack(points) if points else np.zeros((0, 478, dims), np.float32))
     print(f"wrote {out}: {len(kept)} faces, {len(missed)} photos without a face" + (f" ({', '.join(missed[:10])}...)" if missed else ""))
 
 

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Trains the open default's networks on ../shared/data with smirk-trainer and writes the
+# committed bundle assets/smirk-open.bundle (f16), its training log and a results grid:
+#   0. the weightless open face model bundle (scripts/build-open-model.sh, if missing);
+#   1. pretraining: all three encoders on the landmark loss (open-model/configs/pretrain.toml);
+#   2. core: expression encoder + translator, both SMIRK paths (open-model/configs/core.toml),
+#      from stage 1's encoder;
+#   3. export as f16 into assets/, with the loss logs and the last grid in open-model/results/.
+# About 1.5 hours on this 2-core CPU (96 px). For a GPU build: --device wgpu after building
+# smirk-trainer with `--features wgpu`, and raise data.image_size / translator width with --set.
+#   DEVICE=cpu open-model/train.sh [extra --set overrides for both stages]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK="${OPEN_MODEL_WORK:-$HOME/.cache/smirk-rs/open-model}"
+DEVICE="${DEVICE:-cpu}"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/smirk-rs/target}"
+FEATURES=()
+[ "$DEVICE" = wgpu ] && FEATURES=(--features wgpu)
+[ -n "${SKIP_BUILD:-}" ] || cargo build --release -p smirk-trainer "${FEATURES[@]}"
+T="$CARGO_TARGET_DIR/release/smirk-trainer"
+[ -f "$WORK/open-face-model.bundle" ] || bash scripts/build-open-model.sh
+SETS=()
+for s in "$@"; do SETS+=(--set "$s"); done
+
+echo "== stage 1: pretraining the encoders" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/pretrain.toml \
+  --set "model=\"$WORK/open-face-model.bundle\"" --set "output_dir=\"$WORK/runs/open-pretrain\"" "${SETS[@]}"
+"$T" export --device "$DEVICE" --config open-model/configs/pretrain.toml \
+  --set "model=\"$WORK/open-face-model.bundle\"" --set "output_dir=\"$WORK/runs/open-pretrain\"" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-pretrain" --out "$WORK/open-pretrained.bundle" \
+  --weights-name "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"
+
+echo "== stage 2: core (reconstruction + cycle paths)" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}"
+mkdir -p assets open-model/results
+"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-core" --out assets/smirk-open.bundle --f16 \
+  --weights-name "smirk-rs open default v1: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2" \
+  --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0): non-commercial research use"
+for stage in pretrain core; do
+  cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
+  grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
+  [ -n "$grid" ] && cp "$grid" "open-model/results/$stage-grid.png"
+done
+echo "wrote assets/smirk-open.bundle" >&2
