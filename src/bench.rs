@@ -203,6 +203,9 @@ pub fn run(
                 "config".into(),
                 json!({"n_shape": c.n_shape, "n_exp": c.n_exp}),
             );
+            // What the pipeline runs: BatchNorm folded into the convolutions.
+            let enc = enc.for_inference();
+            extra.insert("batchnorm".into(), json!("folded"));
             let input = uniform(3 * CROP_SIZE * CROP_SIZE, 1);
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(

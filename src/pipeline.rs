@@ -14,7 +14,7 @@ use web_time::Instant;
 use crate::bundle::Bundle;
 use crate::camera::{self, CROP_SIZE};
 use crate::crop::{self, CropTransform, INFERENCE_SCALE};
-use crate::encoder::SmirkEncoder;
+use crate::encoder::{InferenceEncoder, SmirkEncoder};
 use crate::error::{Result, SmirkError};
 use crate::flame::{Flame, FlameConfig};
 use crate::image_io::RgbImage;
@@ -174,7 +174,8 @@ pub struct Smirk {
     /// The GPU rasterizer, when the pipeline has one; otherwise the CPU's.
     #[cfg(feature = "wgpu")]
     gpu_render: Option<crate::gpu_render::GpuRenderer>,
-    encoder: Option<SmirkEncoder>,
+    /// The encoder in inference form (BatchNorm folded into the convolutions).
+    encoder: Option<InferenceEncoder>,
     translator: Option<SmirkGenerator>,
     /// Triangles of the `face` region (what the render shows).
     render_triangles: Vec<u32>,
@@ -280,7 +281,7 @@ impl Smirk {
             flame_device: device.clone(),
             #[cfg(feature = "wgpu")]
             gpu_render: None,
-            encoder,
+            encoder: encoder.map(|e| e.for_inference()),
             translator,
             render_triangles,
             region_weights,

@@ -23,14 +23,21 @@ fn networks() -> &'static Networks {
     N.get_or_init(|| checkpoint::load(&checkpoint_path(), &device()).unwrap())
 }
 
-fn encoder_outputs(net: &Networks) -> Vec<(&'static str, Vec<f32>)> {
+/// The encoder's outputs on the reference images; `folded`: its inference form (BatchNorm
+/// folded into the convolutions, what the pipeline runs).
+fn encoder_outputs(net: &Networks, folded: bool) -> Vec<(&'static str, Vec<f32>)> {
     let device = device();
     let r = npz("encoder_ref.npz");
     let x = Tensor::<4>::from_data(
         TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]),
         &device,
     );
-    let o = net.smirk_encoder.as_ref().unwrap().forward(x).unwrap();
+    let enc = net.smirk_encoder.as_ref().unwrap();
+    let o = if folded {
+        enc.for_inference().forward(x).unwrap()
+    } else {
+        enc.forward(x).unwrap()
+    };
     vec![
         ("pose_params", to_vec(o.pose_params)),
         ("cam", to_vec(o.cam)),
@@ -56,7 +63,15 @@ fn translator_output(net: &Networks) -> Vec<f32> {
 #[test]
 fn encoder_matches_official() {
     let r = npz("encoder_ref.npz");
-    for (name, ours) in encoder_outputs(networks()) {
+    for (name, ours) in encoder_outputs(networks(), false) {
+        assert_close(name, &ours, &f32s(&r, name), 2e-4);
+    }
+}
+
+#[test]
+fn folded_encoder_matches_official() {
+    let r = npz("encoder_ref.npz");
+    for (name, ours) in encoder_outputs(networks(), true) {
         assert_close(name, &ours, &f32s(&r, name), 2e-4);
     }
 }

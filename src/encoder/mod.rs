@@ -3,6 +3,7 @@
 //! `SmirkEncoder` of the official code (georgeretsi/smirk, `src/smirk_encoder.py`); field names
 //! are its state-dict keys.
 
+pub mod inference;
 pub mod mobilenet;
 
 use burn::module::{Module, Param};
@@ -11,6 +12,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::error::{Result, SmirkError};
+pub use inference::InferenceEncoder;
 use mobilenet::{MobileNetV3, Variant};
 
 /// Encoder sizes (the released model: 300 shape, 50 expression coefficients).
@@ -138,40 +140,62 @@ impl SmirkEncoder {
 
     /// # Shapes
     /// `images`: `[N, 3, H, W]` RGB in [0, 1] (224x224 for the released weights; no mean/std).
+    ///
+    /// For inference, [`SmirkEncoder::for_inference`] gives the same outputs faster
+    /// (BatchNorm folded into the convolutions).
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
-        let dims = images.dims();
-        if dims[1] != 3 || dims[2] < 32 || dims[3] < 32 {
-            return Err(SmirkError::shape(
-                "encoder input",
-                "[N, 3, H>=32, W>=32]",
-                format!("{dims:?}"),
-            ));
-        }
-        let n_exp = self.config().n_exp;
+        check_input(&images)?;
         let features_pose = self.pose_encoder.encoder.pooled_features(images.clone());
         let features_shape = self.shape_encoder.encoder.pooled_features(images.clone());
         let features_expression = self.expression_encoder.encoder.pooled_features(images);
+        Ok(outputs(
+            self.config().n_exp,
+            self.pose_encoder.pose_cam_layers[0].forward(features_pose.clone()),
+            self.shape_encoder.shape_layers[0].forward(features_shape.clone()),
+            self.expression_encoder.expression_layers[0].forward(features_expression.clone()),
+            [features_pose, features_shape, features_expression],
+        ))
+    }
+}
 
-        let pose_cam = self.pose_encoder.pose_cam_layers[0].forward(features_pose.clone());
-        let shape_params = self.shape_encoder.shape_layers[0].forward(features_shape.clone());
-        let e = self.expression_encoder.expression_layers[0].forward(features_expression.clone());
+/// `[N, 3, H>=32, W>=32]`, or an error.
+fn check_input(images: &Tensor<4>) -> Result<()> {
+    let dims = images.dims();
+    if dims[1] != 3 || dims[2] < 32 || dims[3] < 32 {
+        return Err(SmirkError::shape(
+            "encoder input",
+            "[N, 3, H>=32, W>=32]",
+            format!("{dims:?}"),
+        ));
+    }
+    Ok(())
+}
 
-        let n = dims[0];
-        let jaw_open = relu(e.clone().slice([0..n, n_exp + 2..n_exp + 3]));
-        let jaw_side = e
-            .clone()
-            .slice([0..n, n_exp + 3..n_exp + 5])
-            .clamp(-0.2, 0.2);
-        Ok(EncoderOutput {
-            pose_params: pose_cam.clone().slice([0..n, 0..3]),
-            cam: pose_cam.slice([0..n, 3..6]),
-            shape_params,
-            expression_params: e.clone().slice([0..n, 0..n_exp]),
-            eyelid_params: e.slice([0..n, n_exp..n_exp + 2]).clamp(0.0, 1.0),
-            jaw_params: Tensor::cat(vec![jaw_open, jaw_side], 1),
-            features_pose,
-            features_shape,
-            features_expression,
-        })
+/// The heads' outputs split into parameters (jaw and eyelids clamped); `features`: pose,
+/// shape, expression.
+fn outputs(
+    n_exp: usize,
+    pose_cam: Tensor<2>,
+    shape_params: Tensor<2>,
+    e: Tensor<2>,
+    features: [Tensor<2>; 3],
+) -> EncoderOutput {
+    let n = e.dims()[0];
+    let [features_pose, features_shape, features_expression] = features;
+    let jaw_open = relu(e.clone().slice([0..n, n_exp + 2..n_exp + 3]));
+    let jaw_side = e
+        .clone()
+        .slice([0..n, n_exp + 3..n_exp + 5])
+        .clamp(-0.2, 0.2);
+    EncoderOutput {
+        pose_params: pose_cam.clone().slice([0..n, 0..3]),
+        cam: pose_cam.slice([0..n, 3..6]),
+        shape_params,
+        expression_params: e.clone().slice([0..n, 0..n_exp]),
+        eyelid_params: e.slice([0..n, n_exp..n_exp + 2]).clamp(0.0, 1.0),
+        jaw_params: Tensor::cat(vec![jaw_open, jaw_side], 1),
+        features_pose,
+        features_shape,
+        features_expression,
     }
 }
