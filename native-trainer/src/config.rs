@@ -169,6 +169,10 @@ pub struct Config {
     pub output_dir: String,
     /// Folder of expression templates in the FaMoS-fit format (optional).
     pub templates: Option<String>,
+    /// torchvision's ImageNet VGG16 weights (`vgg16-397923af.pth`, or the same tensors as
+    /// .safetensors). When given, the perceptual term is the official VGG16 feature loss;
+    /// otherwise the weight-free 1 − MS-SSIM substitute.
+    pub vgg16_weights: Option<String>,
     pub data: DataConfig,
     pub train: TrainConfig,
     pub arch: ArchConfig,
@@ -273,6 +277,16 @@ impl Config {
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
             "loss weights must be finite and ≥ 0",
         )?;
+        check(
+            w.emotion_loss == 0.0,
+            "train.loss_weights.emotion_loss > 0 needs a frozen emotion-recognition network \
+             (the official code uses EMOCA's ResNet-50 emotion checkpoint), which this trainer \
+             cannot load; set emotion_loss = 0",
+        )?;
+        check(
+            self.vgg16_weights.as_ref().is_none_or(|p| !p.is_empty()),
+            "vgg16_weights is an empty path",
+        )?;
         Ok(())
     }
 }
@@ -336,5 +350,12 @@ mod tests {
             .unwrap_err();
         assert!(e.contains("key=value"), "{e}");
         assert!(Config::from_toml("[train]\nstage = \"finetune\"\n").is_err());
+        let e = Config::from_toml("[train.loss_weights]\nemotion_loss = 1.0\n").unwrap_err();
+        assert!(
+            e.contains("emotion_loss") && e.contains("emotion-recognition network"),
+            "{e}"
+        );
+        let c = Config::from_toml("vgg16_weights = \"vgg16-397923af.pth\"\n").unwrap();
+        assert_eq!(c.vgg16_weights.as_deref(), Some("vgg16-397923af.pth"));
     }
 }

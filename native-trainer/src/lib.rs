@@ -8,3 +8,4 @@ pub mod data;
 pub mod losses;
 pub mod run;
 pub mod train;
+pub mod vgg;

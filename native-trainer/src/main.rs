@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use burn::tensor::Device;
 use clap::{Parser, Subcommand};
 use smirk::bundle::{Provenance, Storage};
 use smirk::device::parse_device;
@@ -36,6 +37,36 @@ struct Common {
     overrides: Vec<String>,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Data-parallel training over several devices of this machine, comma-separated
+    /// (`wgpu:0,wgpu:1`, or `cpu,cpu`): each batch is split across them, gradients are
+    /// averaged on the first, one optimiser step. Overrides --device.
+    #[arg(long, value_delimiter = ',')]
+    devices: Vec<String>,
+}
+
+/// `cpu`, `wgpu` (the default adapter) or `wgpu:N` (the N-th discrete GPU).
+fn parse_one(name: &str) -> Result<Device> {
+    match name.split_once(':') {
+        #[cfg(feature = "wgpu")]
+        Some(("wgpu", i)) => {
+            let i: usize = i
+                .parse()
+                .map_err(|_| SmirkError::Invalid(format!("device {name:?}: bad index")))?;
+            Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)))
+        }
+        Some(_) => Err(SmirkError::Invalid(format!(
+            "unknown device {name:?}: use cpu, wgpu or wgpu:N (with the wgpu feature)"
+        ))),
+        None => parse_device(name),
+    }
+}
+
+fn devices(c: &Common) -> Result<Vec<Device>> {
+    if c.devices.is_empty() {
+        Ok(vec![parse_one(&c.device)?])
+    } else {
+        c.devices.iter().map(|d| parse_one(d.trim())).collect()
+    }
 }
 
 #[derive(Subcommand)]
@@ -87,14 +118,16 @@ fn config(c: &Common) -> Result<Config> {
 fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Train { common, resume } => {
-            let device = parse_device(&common.device)?;
+            let devs = devices(&common)?;
             let cfg = config(&common)?;
-            let mut run = Run::open(cfg, resume.as_deref(), &device)?;
+            let mut run = Run::open_multi(cfg, resume.as_deref(), &devs)?;
             eprintln!(
-                "training {:?} from iteration {} to {}: perceptual loss = 1 - MS-SSIM (no VGG16 weights given); logs in {}",
+                "training {:?} from iteration {} to {} on {} device(s): perceptual loss = {}; logs in {}",
                 run.cfg.train.stage,
                 run.trainer.iteration,
                 run.cfg.train.iterations,
+                run.trainer.num_devices(),
+                run.trainer.perceptual_description(),
                 run.out.display()
             );
             let stop = Arc::new(AtomicBool::new(false));
@@ -105,7 +138,7 @@ fn run(cmd: Command) -> Result<()> {
             run.train(stop)
         }
         Command::Bench { common, iterations } => {
-            let device = parse_device(&common.device)?;
+            let devs = devices(&common)?;
             let mut cfg = config(&common)?;
             let n = cfg.train.batch_size;
             let mut out = serde_json::Map::new();
@@ -118,7 +151,7 @@ fn run(cmd: Command) -> Result<()> {
             ] {
                 cfg.train.loss_weights.cycle_loss = cycle;
                 cfg.train.visualize_every = 0;
-                let mut run = Run::open(cfg.clone(), None, &device)?;
+                let mut run = Run::open_multi(cfg.clone(), None, &devs)?;
                 let batches: Vec<_> = (0..iterations + 1)
                     .map(|i| run.loader.batch(i, n))
                     .collect::<Result<_>>()?;
@@ -135,7 +168,12 @@ fn run(cmd: Command) -> Result<()> {
             }
             out.insert("batch".into(), n.into());
             out.insert("resolution".into(), cfg.data.image_size.into());
-            out.insert("device".into(), common.device.into());
+            let names = if common.devices.is_empty() {
+                common.device.clone()
+            } else {
+                common.devices.join(",")
+            };
+            out.insert("device".into(), names.into());
             println!("{}", serde_json::Value::Object(out));
             Ok(())
         }

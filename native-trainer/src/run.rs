@@ -47,6 +47,11 @@ pub struct Run {
 impl Run {
     /// Open the model, data and networks (from `resume`, a checkpoint directory, when given).
     pub fn open(cfg: Config, resume: Option<&Path>, device: &Device) -> Result<Self> {
+        Self::open_multi(cfg, resume, std::slice::from_ref(device))
+    }
+
+    /// As [`Run::open`], data-parallel over `devices` (the first is the main one).
+    pub fn open_multi(cfg: Config, resume: Option<&Path>, devices: &[Device]) -> Result<Self> {
         let bundle = Bundle::from_bytes(&fs::read(Path::new(&cfg.model))?)?;
         let bank = match &cfg.templates {
             Some(dir) => TemplateBank::from_famos_dir(Path::new(dir), cfg.arch.num_expression)
@@ -70,7 +75,7 @@ impl Run {
         }
         let loader = Loader::new(datasets(&d.train)?, lc)?;
         let validation = datasets(&d.validation)?;
-        let mut trainer = Trainer::new(cfg.clone(), &bundle, bank, device)?;
+        let mut trainer = Trainer::new_multi(cfg.clone(), &bundle, bank, devices)?;
         if let Some(dir) = resume {
             load_checkpoint(&mut trainer, dir)?;
         }

@@ -6,16 +6,17 @@
 //! translator's output).
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 
 use smirk::bundle::Bundle;
 use smirk::camera;
-use smirk::diff_render::DiffRenderer;
+use smirk::diff_render::{DiffRender, DiffRenderer};
 use smirk::encoder::{EncoderConfig, EncoderOutput, SmirkEncoder};
 use smirk::error::{Result, SmirkError};
 use smirk::flame::{Flame, FlameConfig, FlameParams};
@@ -28,6 +29,7 @@ use crate::config::{Config, Stage};
 use crate::cycle::{self, CycleParams, TemplateBank};
 use crate::data::Batch;
 use crate::losses;
+use crate::vgg::VggPerceptual;
 
 /// Host copies of what an iteration produced, for the PNG grid (all `len x 3 x S x S`).
 #[derive(Debug, Clone, Default)]
@@ -46,14 +48,24 @@ pub struct Visuals {
 /// The losses of one iteration, by official name (unweighted), plus `total_*` per path.
 pub type Losses = BTreeMap<String, f64>;
 
+/// What one device of a data-parallel run holds besides the networks: the FLAME layer, the
+/// differentiable renderer and the frozen VGG16, on that device.
+pub struct Replica {
+    pub device: Device,
+    flame: Flame,
+    renderer: DiffRenderer,
+    vgg: Option<VggPerceptual>,
+}
+
 /// Networks, optimisers and the fixed parts (FLAME, render topology) of a run.
 pub struct Trainer {
     pub cfg: Config,
+    /// The main device (autodiff): the networks and optimiser state live here.
     device: Device,
-    flame: Flame,
+    /// One per device, the main one first.
+    replicas: Vec<Replica>,
     /// The same layer on the plain device, for validation.
     flame_eval: Flame,
-    renderer: DiffRenderer,
     faces: Vec<[u32; 3]>,
     render_triangles: Vec<u32>,
     region_weights: Vec<f32>,
@@ -95,6 +107,15 @@ impl ModuleVisitor for SquaredNorm<'_> {
     }
 }
 
+/// Touches every float parameter, which runs burn's deferred initialisation.
+struct Materialise;
+
+impl ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
 /// Multiplies every gradient of a module's float parameters by `factor`.
 struct Scale<'a> {
     grads: &'a mut GradientsParams,
@@ -131,6 +152,85 @@ pub fn clip_global_norm<M: Module>(
     Ok(norm)
 }
 
+/// Split `n` samples over at most `k` devices: contiguous shards whose sizes differ by at most
+/// one, none empty.
+pub fn shard_ranges(n: usize, k: usize) -> Vec<Range<usize>> {
+    let k = k.clamp(1, n.max(1));
+    let (q, r) = (n / k, n % k);
+    let mut start = 0;
+    (0..k)
+        .map(|i| {
+            let len = q + usize::from(i < r);
+            start += len;
+            start - len..start
+        })
+        .collect()
+}
+
+/// The module for each of the first `count` replicas: the main one itself, then copies forked
+/// onto the other devices (same parameter ids, so their gradients map back).
+fn replicate<M: Module + Clone>(m: &M, replicas: &[Replica], count: usize) -> Vec<M> {
+    replicas[..count]
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            if i == 0 {
+                m.clone()
+            } else {
+                m.clone().fork(&r.device)
+            }
+        })
+        .collect()
+}
+
+/// A network forward of replica `i`: on the calling thread for the main replica, on a thread
+/// of its own for the others. Batch norm's running statistics (burn's `RunningState`) keep one
+/// update per thread and average them when next read, so this gives one update per step with
+/// the shards' statistics averaged — burn's multi-device semantics — instead of one
+/// sequential update per shard.
+fn replica_call<T: Send>(i: usize, f: impl FnOnce() -> T + Send) -> T {
+    if i == 0 {
+        f()
+    } else {
+        std::thread::scope(|s| s.spawn(f).join().expect("replica forward panicked"))
+    }
+}
+
+/// One shard's gradients of `module`, moved to the main device and scaled by the shard's share
+/// of the batch (`None`: a single shard, taken as is).
+fn shard_grads<M: Module>(
+    grads: &mut Gradients,
+    module: &M,
+    main: &Device,
+    weight: Option<f32>,
+) -> GradientsParams {
+    let mut gp = GradientsParams::from_module(grads, module);
+    if let Some(factor) = weight {
+        gp = gp.to_device(main, module);
+        module.visit(&mut Scale {
+            grads: &mut gp,
+            factor,
+        });
+    }
+    gp
+}
+
+/// The sum of the shards' gradients (all on the main device).
+fn merge<M: Module>(module: &M, parts: Vec<GradientsParams>) -> GradientsParams {
+    if parts.len() == 1 {
+        return parts.into_iter().next().expect("one part");
+    }
+    let mut acc = GradientsAccumulator::<M>::new();
+    for p in parts {
+        acc.accumulate(module, p);
+    }
+    acc.grads()
+}
+
+fn tensor(v: &[f32], shape: [usize; 4], device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
+}
+
 /// Cosine annealing from `base` to `base · min_fraction` over `total` iterations.
 pub fn cosine_lr(base: f64, min_fraction: f64, t: u64, total: u64) -> f64 {
     let min = base * min_fraction;
@@ -141,16 +241,27 @@ pub fn cosine_lr(base: f64, min_fraction: f64, t: u64, total: u64) -> f64 {
 impl Trainer {
     /// Networks from the bundle's weights when it has them (and the sizes match), else fresh.
     pub fn new(cfg: Config, bundle: &Bundle, bank: TemplateBank, device: &Device) -> Result<Self> {
-        let plain = device.clone();
-        let device = device.clone().autodiff();
-        // Fresh networks start from the run's seed, so two runs of one config are identical.
-        device.seed(cfg.train.seed);
+        Self::new_multi(cfg, bundle, bank, std::slice::from_ref(device))
+    }
+
+    /// As [`Trainer::new`], data-parallel over `devices` (the first is the main one, where the
+    /// networks and optimiser state live; each batch is split across all of them).
+    pub fn new_multi(
+        cfg: Config,
+        bundle: &Bundle,
+        bank: TemplateBank,
+        devices: &[Device],
+    ) -> Result<Self> {
+        let first = devices
+            .first()
+            .ok_or_else(|| SmirkError::Invalid("no training device given".into()))?;
+        let plain = first.clone();
+        let device = first.clone().autodiff();
         let a = &cfg.arch;
         let flame_config = FlameConfig {
             n_shape: a.num_shape,
             n_exp: a.num_expression,
         };
-        let flame = Flame::new(&bundle.flame, &bundle.assets, flame_config, &device)?;
         let flame_eval = Flame::new(&bundle.flame, &bundle.assets, flame_config, &plain)?;
         let faces = bundle.flame.faces.clone();
         let face = bundle
@@ -159,12 +270,31 @@ impl Trainer {
             .get("face")
             .ok_or_else(|| SmirkError::missing("bundle assets", vec!["face".into()]))?;
         let render_triangles = render::face_region_triangles(&faces, face);
-        let renderer = DiffRenderer::new(
-            &faces,
-            &render_triangles,
-            bundle.flame.num_vertices,
-            &device,
-        )?;
+        let vgg = match &cfg.vgg16_weights {
+            Some(p) => Some(VggPerceptual::load(std::path::Path::new(p), &device)?),
+            None => None,
+        };
+        let mut replicas = Vec::with_capacity(devices.len());
+        for (i, d) in devices.iter().enumerate() {
+            let dev = if i == 0 {
+                device.clone()
+            } else {
+                d.clone().autodiff()
+            };
+            replicas.push(Replica {
+                flame: Flame::new(&bundle.flame, &bundle.assets, flame_config, &dev)?,
+                renderer: DiffRenderer::new(
+                    &faces,
+                    &render_triangles,
+                    bundle.flame.num_vertices,
+                    &dev,
+                )?,
+                vgg: vgg
+                    .as_ref()
+                    .map(|v| if i == 0 { v.clone() } else { v.fork(&dev) }),
+                device: dev,
+            });
+        }
         let region_weights = masking::region_weights(&bundle.assets.triangle_masks, faces.len())?;
         let enc_cfg = EncoderConfig {
             n_shape: a.num_shape,
@@ -187,9 +317,18 @@ impl Trainer {
         if translator.as_ref().is_some_and(|t| t.config() != gen_cfg) {
             translator = None;
         }
-        let encoder = Some(encoder.unwrap_or_else(|| SmirkEncoder::new(enc_cfg, &device)));
+        // Fresh networks start from the run's seed, so two runs of one config are identical.
+        // burn initialises parameters lazily, on first use, from the device's (global) RNG:
+        // force it here, right after seeding, so the values never depend on what runs between
+        // construction and the first step (nor on the order replicas first touch them).
+        device.seed(cfg.train.seed);
+        let encoder = encoder.unwrap_or_else(|| SmirkEncoder::new(enc_cfg, &device));
+        encoder.visit(&mut Materialise);
+        let encoder = Some(encoder);
         let translator = if a.enable_fuse_generator && cfg.train.stage == Stage::Core {
-            Some(translator.unwrap_or_else(|| SmirkGenerator::new(gen_cfg, &device)))
+            let g = translator.unwrap_or_else(|| SmirkGenerator::new(gen_cfg, &device));
+            g.visit(&mut Materialise);
+            Some(g)
         } else {
             None
         };
@@ -202,9 +341,8 @@ impl Trainer {
         Ok(Trainer {
             cfg,
             device,
-            flame,
+            replicas,
             flame_eval,
-            renderer,
             faces,
             render_triangles,
             region_weights,
@@ -219,6 +357,19 @@ impl Trainer {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// How many devices each batch is split across.
+    pub fn num_devices(&self) -> usize {
+        self.replicas.len()
+    }
+
+    /// What the perceptual term is, for the startup log.
+    pub fn perceptual_description(&self) -> String {
+        match &self.cfg.vgg16_weights {
+            Some(p) => format!("VGG16 features (official VGGPerceptualLoss) from {p}"),
+            None => "1 - MS-SSIM (no VGG16 weights given: set vgg16_weights)".into(),
+        }
     }
 
     fn lrs(&self) -> (f64, f64) {
@@ -237,10 +388,6 @@ impl Trainer {
             ^ self.iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
             ^ purpose.wrapping_mul(0xD1B5_4A32_D192_ED03);
         ChaCha8Rng::seed_from_u64(s)
-    }
-
-    fn tensor4(&self, v: Vec<f32>, shape: [usize; 4]) -> Tensor<4> {
-        Tensor::from_data(TensorData::new(v, shape), &self.device)
     }
 
     /// Which encoder outputs carry gradient in this stage (frozen branches are detached).
@@ -312,31 +459,71 @@ impl Trainer {
         ((self.cfg.train.mask_dilation_radius * size) as f64 / 224.0).round() as usize
     }
 
-    /// An Adam step on the branches this stage trains (all three when pretraining).
+    /// Which encoder branches this stage trains: (expression, pose, shape).
+    fn trained_branches(&self) -> [bool; 3] {
+        let t = &self.cfg.train;
+        let all = t.stage == Stage::Pretrain;
+        [
+            all || t.optimize_expression,
+            all || t.optimize_pose,
+            all || t.optimize_shape,
+        ]
+    }
+
+    /// One shard's gradients of the trained encoder branches, on the main device, weighted.
+    fn encoder_grads(
+        &self,
+        grads: &mut Gradients,
+        e: &SmirkEncoder,
+        weight: Option<f32>,
+    ) -> [Option<GradientsParams>; 3] {
+        let [x, p, s] = self.trained_branches();
+        [
+            x.then(|| shard_grads(grads, &e.expression_encoder, &self.device, weight)),
+            p.then(|| shard_grads(grads, &e.pose_encoder, &self.device, weight)),
+            s.then(|| shard_grads(grads, &e.shape_encoder, &self.device, weight)),
+        ]
+    }
+
+    /// An Adam step on the branches this stage trains (all three when pretraining), with the
+    /// gradients of every shard summed (each already weighted by its share of the batch).
     fn step_encoder(
         &mut self,
         mut e: SmirkEncoder,
-        grads: &mut burn::tensor::Gradients,
+        parts: Vec<[Option<GradientsParams>; 3]>,
         lr: f64,
     ) -> SmirkEncoder {
-        let t = &self.cfg.train;
-        let all = t.stage == Stage::Pretrain;
-        if all || t.optimize_expression {
-            let gp = GradientsParams::from_module(grads, &e.expression_encoder);
+        let mut by_branch: [Vec<GradientsParams>; 3] = [vec![], vec![], vec![]];
+        for p in parts {
+            for (k, g) in p.into_iter().enumerate() {
+                by_branch[k].extend(g);
+            }
+        }
+        let [x, p, s] = by_branch;
+        if !x.is_empty() {
+            let gp = merge(&e.expression_encoder, x);
             e.expression_encoder = self.encoder_optim.step(lr, e.expression_encoder, gp);
         }
-        if all || t.optimize_pose {
-            let gp = GradientsParams::from_module(grads, &e.pose_encoder);
+        if !p.is_empty() {
+            let gp = merge(&e.pose_encoder, p);
             e.pose_encoder = self.encoder_optim.step(lr, e.pose_encoder, gp);
         }
-        if all || t.optimize_shape {
-            let gp = GradientsParams::from_module(grads, &e.shape_encoder);
+        if !s.is_empty() {
+            let gp = merge(&e.shape_encoder, s);
             e.shape_encoder = self.encoder_optim.step(lr, e.shape_encoder, gp);
         }
         e
     }
 
     /// One iteration on `batch`; returns the losses and, when asked, pictures.
+    ///
+    /// With several devices the batch is cut into contiguous shards, one per device; each
+    /// device runs the forward and backward of its shard on its own copy of the networks
+    /// (`Module::fork`), the gradients are brought to the main device
+    /// (`GradientsParams::to_device`), weighted by the shard's share of the batch and summed
+    /// (`GradientsAccumulator`), and one optimiser step is taken. The host-side steps that
+    /// draw random numbers (masking, the cycle path's augmentation) run once over the whole
+    /// batch, so they draw what a one-device run draws.
     pub fn step(&mut self, batch: &Batch, want_visuals: bool) -> Result<(Losses, Option<Visuals>)> {
         let (n, s) = (batch.len, batch.size);
         let w = self.cfg.train.loss_weights.clone();
@@ -348,92 +535,171 @@ impl Trainer {
             images: batch.images.clone(),
             ..Visuals::default()
         });
-        let imgs = self.tensor4(batch.images.clone(), [n, 3, s, s]);
+        let shards = shard_ranges(n, self.replicas.len());
+        let multi = shards.len() > 1;
+        let share = |r: &Range<usize>| r.len() as f64 / n as f64;
+        let gw = |r: &Range<usize>| multi.then(|| share(r) as f32);
+        let add = |losses: &mut Losses, key: &str, v: f64, r: &Range<usize>| {
+            *losses.entry(key.to_string()).or_insert(0.0) += v * share(r);
+        };
         let k = batch.landmarks_mp.len() / (2 * n);
-        let gt_mp = Tensor::<3>::from_data(
-            TensorData::new(batch.landmarks_mp.clone(), [n, k, 2]),
-            &self.device,
-        );
-        let gt_fan = Tensor::<3>::from_data(
-            TensorData::new(batch.landmarks_fan.clone(), [n, 68, 2]),
-            &self.device,
-        );
+        let img_len = 3 * s * s;
+        let t = self.cfg.train.clone();
+        let pretrain = t.stage == Stage::Pretrain;
 
         // ---------------- reconstruction path ----------------
         let mut encoder = self.encoder.take().expect("encoder present");
-        let out = self.gate(encoder.forward(imgs.clone())?);
-        let f = self.flame.forward(&Self::flame_params(&out))?;
-        let screen = camera::project_tensor(f.vertices.clone(), out.cam.clone());
-        let lmk = camera::project_tensor(f.landmarks_mp.clone(), out.cam.clone()).slice([
-            0..n,
-            0..k,
-            0..2,
-        ]);
-        let lmk_mp = losses::mse(lmk, gt_mp);
-        losses.insert("landmark_loss_mp".into(), scalar(&lmk_mp)?);
-        let mut total = lmk_mp * w.landmark_loss;
-        let fan = camera::project_tensor(f.landmarks_fan.clone(), out.cam.clone()).slice([
-            0..n,
-            0..68,
-            0..2,
-        ]);
-        if let Some(l) = losses::fan_contour_loss(fan, gt_fan, &batch.fan_valid) {
-            losses.insert("landmark_loss_fan".into(), scalar(&l)?);
-            total = total + l * w.landmark_loss;
-        }
-        let t = &self.cfg.train;
-        let pretrain = t.stage == Stage::Pretrain;
-        if t.optimize_expression || pretrain {
-            let e = losses::regularizer(out.expression_params.clone());
-            let j = losses::regularizer(out.jaw_params.clone());
-            losses.insert("expression_regularization".into(), scalar(&e)?);
-            losses.insert("jaw_regularization".into(), scalar(&j)?);
-            total = total + e * w.expression_regularization + j * w.jaw_regularization;
-        }
-        if t.optimize_shape || pretrain {
-            let sh = losses::regularizer(out.shape_params.clone());
-            losses.insert("shape_regularization".into(), scalar(&sh)?);
-            total = total + sh * w.shape_regularization;
-        }
-        let screen_host = host(screen.clone().detach())?;
         let mut translator = self.translator.take();
-        if let Some(g) = translator.as_ref() {
-            let r = self
-                .renderer
-                .render(screen.clone(), f.vertices.clone(), s)?;
-            let rmask = host(r.mask.clone())?;
-            let mut rng = self.rng(1);
-            let masked = self.masked_images(
-                batch,
-                &screen_host,
-                &screen_host,
-                &rmask,
-                MaskingNoise::TRAINING,
-                &mut rng,
-            )?;
-            let masked_t = self.tensor4(masked.clone(), [n, 3, s, s]);
-            let synth = g.forward(Tensor::cat(vec![r.image.clone(), masked_t], 1))?;
-            let rec = losses::l1(synth.clone(), imgs.clone());
-            let perc = losses::ms_ssim_loss(synth.clone(), imgs.clone());
-            losses.insert("reconstruction_loss".into(), scalar(&rec)?);
-            losses.insert("perceptual_msssim_loss".into(), scalar(&perc)?);
-            total = total + rec * w.reconstruction_loss + perc * w.perceptual_vgg_loss;
-            if let Some(v) = vis.as_mut() {
-                v.renders = host(r.image.detach())?;
-                v.masked = masked;
-                v.reconstructions = host(synth.detach())?;
-            }
-        } else if let Some(v) = vis.as_mut() {
-            let r =
-                self.renderer
-                    .render(screen.clone().detach(), f.vertices.clone().detach(), s)?;
-            v.renders = host(r.image)?;
+        let encs = replicate(&encoder, &self.replicas, shards.len());
+        let gens: Option<Vec<SmirkGenerator>> = translator
+            .as_ref()
+            .map(|g| replicate(g, &self.replicas, shards.len()));
+        struct Rec {
+            out: EncoderOutput,
+            imgs: Tensor<4>,
+            total: Tensor<1>,
+            render: Option<DiffRender>,
         }
-        losses.insert("total_first_path".into(), scalar(&total)?);
-        let mut grads = total.backward();
-        encoder = self.step_encoder(encoder, &mut grads, lr_enc);
+        let mut recs = Vec::with_capacity(shards.len());
+        let (mut screen_host, mut rmask_host) = (Vec::new(), Vec::new());
+        for (i, r) in shards.iter().enumerate() {
+            let rep = &self.replicas[i];
+            let dev = &rep.device;
+            let m = r.len();
+            let imgs = tensor(
+                &batch.images[r.start * img_len..r.end * img_len],
+                [m, 3, s, s],
+                dev,
+            );
+            let gt_mp = Tensor::<3>::from_data(
+                TensorData::new(
+                    batch.landmarks_mp[r.start * k * 2..r.end * k * 2].to_vec(),
+                    [m, k, 2],
+                ),
+                dev,
+            );
+            let gt_fan = Tensor::<3>::from_data(
+                TensorData::new(
+                    batch.landmarks_fan[r.start * 136..r.end * 136].to_vec(),
+                    [m, 68, 2],
+                ),
+                dev,
+            );
+            let out = self.gate(replica_call(i, || encs[i].forward(imgs.clone()))?);
+            let f = rep.flame.forward(&Self::flame_params(&out))?;
+            let screen = camera::project_tensor(f.vertices.clone(), out.cam.clone());
+            let lmk = camera::project_tensor(f.landmarks_mp.clone(), out.cam.clone()).slice([
+                0..m,
+                0..k,
+                0..2,
+            ]);
+            let lmk_mp = losses::mse(lmk, gt_mp);
+            add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
+            let mut total = lmk_mp * w.landmark_loss;
+            let fan = camera::project_tensor(f.landmarks_fan.clone(), out.cam.clone()).slice([
+                0..m,
+                0..68,
+                0..2,
+            ]);
+            if let Some(l) = losses::fan_contour_loss(fan, gt_fan, &batch.fan_valid[r.clone()]) {
+                add(&mut losses, "landmark_loss_fan", scalar(&l)?, r);
+                total = total + l * w.landmark_loss;
+            }
+            if t.optimize_expression || pretrain {
+                let e = losses::regularizer(out.expression_params.clone());
+                let j = losses::regularizer(out.jaw_params.clone());
+                add(&mut losses, "expression_regularization", scalar(&e)?, r);
+                add(&mut losses, "jaw_regularization", scalar(&j)?, r);
+                total = total + e * w.expression_regularization + j * w.jaw_regularization;
+            }
+            if t.optimize_shape || pretrain {
+                let sh = losses::regularizer(out.shape_params.clone());
+                add(&mut losses, "shape_regularization", scalar(&sh)?, r);
+                total = total + sh * w.shape_regularization;
+            }
+            screen_host.extend(host(screen.clone().detach())?);
+            let render = if translator.is_some() {
+                let rr = rep.renderer.render(screen.clone(), f.vertices.clone(), s)?;
+                rmask_host.extend(host(rr.mask.clone())?);
+                Some(rr)
+            } else {
+                if let Some(v) = vis.as_mut() {
+                    let rr = rep
+                        .renderer
+                        .render(screen.detach(), f.vertices.detach(), s)?;
+                    v.renders.extend(host(rr.image)?);
+                }
+                None
+            };
+            recs.push(Rec {
+                out,
+                imgs,
+                total,
+                render,
+            });
+        }
+        let masked = match translator.is_some() {
+            true => {
+                let mut rng = self.rng(1);
+                Some(self.masked_images(
+                    batch,
+                    &screen_host,
+                    &screen_host,
+                    &rmask_host,
+                    MaskingNoise::TRAINING,
+                    &mut rng,
+                )?)
+            }
+            false => None,
+        };
+        let mut enc_parts = Vec::with_capacity(shards.len());
+        let mut gen_parts = Vec::with_capacity(shards.len());
+        let perceptual_key = if self.replicas[0].vgg.is_some() {
+            "perceptual_vgg_loss"
+        } else {
+            "perceptual_msssim_loss"
+        };
+        for (i, r) in shards.iter().enumerate() {
+            let rep = &self.replicas[i];
+            let rec_i = &mut recs[i];
+            let mut total = rec_i.total.clone();
+            if let (Some(gens), Some(masked), Some(rr)) =
+                (gens.as_ref(), masked.as_ref(), rec_i.render.as_ref())
+            {
+                let m = r.len();
+                let masked_t = tensor(
+                    &masked[r.start * img_len..r.end * img_len],
+                    [m, 3, s, s],
+                    &rep.device,
+                );
+                let input = Tensor::cat(vec![rr.image.clone(), masked_t], 1);
+                let synth = replica_call(i, || gens[i].forward(input))?;
+                let rec = losses::l1(synth.clone(), rec_i.imgs.clone());
+                let perc = match &rep.vgg {
+                    Some(vgg) => vgg.loss(synth.clone(), rec_i.imgs.clone()),
+                    None => losses::ms_ssim_loss(synth.clone(), rec_i.imgs.clone()),
+                };
+                add(&mut losses, "reconstruction_loss", scalar(&rec)?, r);
+                add(&mut losses, perceptual_key, scalar(&perc)?, r);
+                total = total + rec * w.reconstruction_loss + perc * w.perceptual_vgg_loss;
+                if let Some(v) = vis.as_mut() {
+                    v.renders.extend(host(rr.image.clone().detach())?);
+                    v.reconstructions.extend(host(synth.detach())?);
+                }
+            }
+            add(&mut losses, "total_first_path", scalar(&total)?, r);
+            let mut grads = total.backward();
+            enc_parts.push(self.encoder_grads(&mut grads, &encs[i], gw(r)));
+            if let Some(gens) = gens.as_ref() {
+                gen_parts.push(shard_grads(&mut grads, &gens[i], &self.device, gw(r)));
+            }
+        }
+        if let (Some(v), Some(m)) = (vis.as_mut(), masked) {
+            v.masked = m;
+        }
+        encoder = self.step_encoder(encoder, enc_parts, lr_enc);
         if let Some(g) = translator.take() {
-            let gp = GradientsParams::from_module(&mut grads, &g);
+            let gp = merge(&g, gen_parts);
             translator = Some(self.translator_optim.step(lr_gen, g, gp));
         }
 
@@ -447,13 +713,20 @@ impl Trainer {
                     .map(|r| r.to_vec())
                     .collect())
             };
-            let expr = rows(&out.expression_params)?;
+            let all_rows = |f: &dyn Fn(&EncoderOutput) -> &Tensor<2>| -> Result<Vec<Vec<f32>>> {
+                let mut v = Vec::with_capacity(n);
+                for rec in &recs {
+                    v.extend(rows(f(&rec.out))?);
+                }
+                Ok(v)
+            };
+            let expr = all_rows(&|o| &o.expression_params)?;
             let base = CycleParams {
-                jaw: rows(&out.jaw_params)?
+                jaw: all_rows(&|o| &o.jaw_params)?
                     .iter()
                     .map(|r| [r[0], r[1], r[2]])
                     .collect(),
-                eyelid: rows(&out.eyelid_params)?
+                eyelid: all_rows(&|o| &o.eyelid_params)?
                     .iter()
                     .map(|r| [r[0], r[1]])
                     .collect(),
@@ -466,23 +739,52 @@ impl Trainer {
             let (target, _) =
                 cycle::augment(&base, &self.bank, self.cfg.arch.use_eyelids, &mut rng);
             let ne = self.cfg.arch.num_expression;
-            let flat = |v: Vec<f32>, c: usize| {
-                Tensor::<2>::from_data(TensorData::new(v, [n, c]), &self.device)
+            let flat = |data: Vec<f32>, r: &Range<usize>, c: usize, dev: &Device| {
+                Tensor::<2>::from_data(TensorData::new(data, [r.len(), c]), dev)
             };
-            let t_expr = flat(target.expression.iter().flatten().copied().collect(), ne);
-            let t_jaw = flat(target.jaw.iter().flatten().copied().collect(), 3);
-            let t_eye = flat(target.eyelid.iter().flatten().copied().collect(), 2);
-            let f2 = self.flame.forward(&FlameParams {
-                shape: d(&out.shape_params),
-                expression: t_expr.clone(),
-                pose: d(&out.pose_params),
-                jaw: t_jaw.clone(),
-                eyelid: t_eye.clone(),
-                neck: None,
-                eyes: None,
-            })?;
-            let screen2 = host(camera::project_tensor(f2.vertices.clone(), d(&out.cam)))?;
-            let verts2 = host(f2.vertices)?;
+            let mut targets = Vec::with_capacity(shards.len());
+            let (mut screen2, mut verts2) = (Vec::new(), Vec::new());
+            for (i, r) in shards.iter().enumerate() {
+                let rep = &self.replicas[i];
+                let o = &recs[i].out;
+                let t_expr = flat(
+                    target.expression[r.clone()]
+                        .iter()
+                        .flatten()
+                        .copied()
+                        .collect(),
+                    r,
+                    ne,
+                    &rep.device,
+                );
+                let t_jaw = flat(
+                    target.jaw[r.clone()].iter().flatten().copied().collect(),
+                    r,
+                    3,
+                    &rep.device,
+                );
+                let t_eye = flat(
+                    target.eyelid[r.clone()].iter().flatten().copied().collect(),
+                    r,
+                    2,
+                    &rep.device,
+                );
+                let f2 = rep.flame.forward(&FlameParams {
+                    shape: d(&o.shape_params),
+                    expression: t_expr.clone(),
+                    pose: d(&o.pose_params),
+                    jaw: t_jaw.clone(),
+                    eyelid: t_eye.clone(),
+                    neck: None,
+                    eyes: None,
+                })?;
+                screen2.extend(host(camera::project_tensor(
+                    f2.vertices.clone(),
+                    d(&o.cam),
+                ))?);
+                verts2.extend(host(f2.vertices)?);
+                targets.push((t_expr, t_jaw, t_eye));
+            }
             let v3 = verts2.len() / n;
             let (mut renders2, mut masks2) = (
                 Vec::with_capacity(n * 3 * s * s),
@@ -505,40 +807,58 @@ impl Trainer {
             };
             let masked2 =
                 self.masked_images(batch, &screen_host, &screen2, &masks2, noise, &mut rng)?;
-            let input = Tensor::cat(
-                vec![
-                    self.tensor4(renders2.clone(), [n, 3, s, s]),
-                    self.tensor4(masked2.clone(), [n, 3, s, s]),
-                ],
-                1,
-            );
             let train_translator = self.iteration.is_multiple_of(2);
-            let synth2 = g.forward(input)?;
-            let synth_in = if train_translator {
-                synth2.clone()
-            } else {
-                synth2.clone().detach()
-            };
-            // Not gated: the gradient reaches the translator through every (frozen) branch.
-            let rec = encoder.forward(synth_in)?;
-            let mut cyc = losses::mse(rec.expression_params, t_expr)
-                + losses::mse(rec.jaw_params, t_jaw) * 10.0;
-            if self.cfg.arch.use_eyelids {
-                cyc = cyc + losses::mse(rec.eyelid_params, t_eye) * 10.0;
+            let encs = replicate(&encoder, &self.replicas, shards.len());
+            let gens = replicate(&g, &self.replicas, shards.len());
+            let mut parts = Vec::with_capacity(shards.len());
+            let mut outputs = Vec::new();
+            for (i, r) in shards.iter().enumerate() {
+                let dev = &self.replicas[i].device;
+                let m = r.len();
+                let span = r.start * img_len..r.end * img_len;
+                let input = Tensor::cat(
+                    vec![
+                        tensor(&renders2[span.clone()], [m, 3, s, s], dev),
+                        tensor(&masked2[span], [m, 3, s, s], dev),
+                    ],
+                    1,
+                );
+                let synth2 = replica_call(i, || gens[i].forward(input))?;
+                let synth_in = if train_translator {
+                    synth2.clone()
+                } else {
+                    synth2.clone().detach()
+                };
+                // Not gated: the gradient reaches the translator through every (frozen) branch.
+                let rec = replica_call(i, || encs[i].forward(synth_in))?;
+                let (t_expr, t_jaw, t_eye) = targets[i].clone();
+                let mut cyc = losses::mse(rec.expression_params, t_expr)
+                    + losses::mse(rec.jaw_params, t_jaw) * 10.0;
+                if self.cfg.arch.use_eyelids {
+                    cyc = cyc + losses::mse(rec.eyelid_params, t_eye) * 10.0;
+                }
+                if train_translator {
+                    cyc = cyc + losses::mse(rec.shape_params, d(&recs[i].out.shape_params));
+                }
+                add(&mut losses, "cycle_loss", scalar(&cyc)?, r);
+                let mut grads = (cyc * w.cycle_loss).backward();
+                parts.push(if train_translator {
+                    shard_grads(&mut grads, &gens[i], &self.device, gw(r))
+                } else {
+                    shard_grads(&mut grads, &encs[i].expression_encoder, &self.device, gw(r))
+                });
+                if vis.is_some() {
+                    outputs.extend(host(synth2.detach())?);
+                }
             }
-            if train_translator {
-                cyc = cyc + losses::mse(rec.shape_params, d(&out.shape_params));
-            }
-            losses.insert("cycle_loss".into(), scalar(&cyc)?);
-            let mut grads = (cyc * w.cycle_loss).backward();
             let g = if train_translator {
-                let mut gp = GradientsParams::from_module(&mut grads, &g);
+                let mut gp = merge(&g, parts);
                 let norm =
                     clip_global_norm(&g, &mut gp, self.cfg.train.translator_grad_clip as f32)?;
                 losses.insert("translator_grad_norm".into(), norm as f64);
                 self.translator_optim.step(lr_gen, g, gp)
             } else {
-                let gp = GradientsParams::from_module(&mut grads, &encoder.expression_encoder);
+                let gp = merge(&encoder.expression_encoder, parts);
                 encoder.expression_encoder =
                     self.encoder_optim
                         .step(lr_enc, encoder.expression_encoder, gp);
@@ -547,7 +867,7 @@ impl Trainer {
             if let Some(v) = vis.as_mut() {
                 v.cycle_renders = renders2;
                 v.cycle_masked = masked2;
-                v.cycle_outputs = host(synth2.detach())?;
+                v.cycle_outputs = outputs;
             }
             translator = Some(g);
         }
