@@ -341,6 +341,14 @@ mod tests {
         let at = |t: f64| host(vgg.loss(x.clone() + v.clone() * t, y.clone()))[0] as f64;
         let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
         assert!(analytic.abs() > 1e-4, "{analytic}");
+        // Crops of another size are resized (bilinear) on the way in, and the gradient passes.
+        let up = VggPerceptual {
+            net: vgg.net.clone(),
+            resize: Some(24),
+        };
+        let grads = up.loss(xg.clone(), y.clone()).backward();
+        let g_up = host(xg.grad(&grads).expect("through the resize").abs().sum())[0];
+        assert!(g_up > 0.0 && g_up.is_finite(), "{g_up}");
         assert!(
             (analytic - numeric).abs() <= 0.02 * numeric.abs(),
             "analytic {analytic} numeric {numeric}"
