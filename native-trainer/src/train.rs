@@ -238,6 +238,10 @@ pub fn cosine_lr(base: f64, min_fraction: f64, t: u64, total: u64) -> f64 {
     min + (base - min) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
 }
 
+/// Weight of the penalty on eyelid/jaw outputs outside their clamps (no gradient reaches them
+/// through the clamp, so without it they can stay saturated for good).
+const CLAMP_EXCESS_WEIGHT: f64 = 1.0;
+
 impl Trainer {
     /// Networks from the bundle's weights when it has them (and the sizes match), else fresh.
     pub fn new(cfg: Config, bundle: &Bundle, bank: TemplateBank, device: &Device) -> Result<Self> {
@@ -611,6 +615,9 @@ impl Trainer {
                 add(&mut losses, "expression_regularization", scalar(&e)?, r);
                 add(&mut losses, "jaw_regularization", scalar(&j)?, r);
                 total = total + e * w.expression_regularization + j * w.jaw_regularization;
+                let c = out.clamp_excess.clone().powi_scalar(2).mean();
+                add(&mut losses, "clamp_excess", scalar(&c)?, r);
+                total = total + c * CLAMP_EXCESS_WEIGHT;
             }
             if t.optimize_shape || pretrain {
                 let sh = losses::regularizer(out.shape_params.clone());

@@ -71,60 +71,80 @@ pub struct EncoderOutput {
     pub eyelid_params: Tensor<2>,
     /// [relu(open), clamp(±0.2), clamp(±0.2)].
     pub jaw_params: Tensor<2>,
+    /// How far the expression head's eyelid and jaw outputs lie outside their clamps, `[N, 5]`
+    /// (0 inside): the clamps pass no gradient there, so the trainer penalises this to bring
+    /// them back.
+    pub clamp_excess: Tensor<2>,
     /// Pooled backbone features (debugging and the fixtures): 576, 960, 960.
     pub features_pose: Tensor<2>,
     pub features_shape: Tensor<2>,
     pub features_expression: Tensor<2>,
 }
 
-/// A head's Linear at the official `init_weights`: weight and bias scaled, and optionally one
-/// output pinned to a constant (weight column zero, bias set) — the camera scale starts at 7.
+/// A head's Linear for fresh training: weight and bias scaled (the official `init_weights`),
+/// then some biases set — with their weights zeroed too when `pin` (the camera scale, 7).
 fn head(
     c_in: usize,
     c_out: usize,
     scale: f32,
-    pin: Option<(usize, f32)>,
+    biases: &[(usize, f32)],
+    pin: bool,
     device: &Device,
 ) -> Vec<Linear> {
     let mut l = LinearConfig::new(c_in, c_out).init(device);
-    let mut keep = vec![1.0f32; c_out];
+    let mut keep_w = vec![1.0f32; c_out];
+    let mut keep_b = vec![1.0f32; c_out];
     let mut add = vec![0.0f32; c_out];
-    if let Some((k, v)) = pin {
-        keep[k] = 0.0;
+    for &(k, v) in biases {
+        keep_b[k] = 0.0;
         add[k] = v;
+        if pin {
+            keep_w[k] = 0.0;
+        }
     }
     let row = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [c_out]), device);
-    let (keep, add) = (row(keep), row(add));
-    let w = l.weight.val() * scale * keep.clone().reshape([1, c_out]);
+    let w = l.weight.val() * scale * row(keep_w).reshape([1, c_out]);
     // detached: on an autodiff device the product is not a leaf, and parameters must be
     l.weight = Param::from_tensor(w.detach());
     if let Some(b) = l.bias.take() {
-        l.bias = Some(Param::from_tensor((b.val() * scale * keep + add).detach()));
+        let b = b.val() * scale * row(keep_b) + row(add);
+        l.bias = Some(Param::from_tensor(b.detach()));
     }
     vec![l]
 }
 
 impl SmirkEncoder {
     /// Fresh random weights, the heads initialised as the official `init_weights` (camera scale
-    /// 7, pose ~0, shape 0, expression x0.1): from other inits the clamped jaw and eyelid
-    /// outputs saturate and stop learning.
+    /// 7, pose ~0, shape 0) and the expression head near 0 with eyelids and jaw opening inside
+    /// their clamps: otherwise those outputs saturate and stop learning.
     pub fn new(config: EncoderConfig, device: &Device) -> Self {
-        let large = Variant::Large.num_features();
+        let (small, large) = (Variant::Small.num_features(), Variant::Large.num_features());
+        let n_exp = config.n_exp;
         SmirkEncoder {
             pose_encoder: PoseEncoder {
                 encoder: MobileNetV3::new(Variant::Small, device),
                 // official init: pose/camera outputs ~0 except the camera scale, 7
-                pose_cam_layers: head(Variant::Small.num_features(), 6, 1e-3, Some((3, 7.0)), device),
+                pose_cam_layers: head(small, 6, 1e-3, &[(3, 7.0)], true, device),
             },
             shape_encoder: ShapeEncoder {
                 encoder: MobileNetV3::new(Variant::Large, device),
                 // official init: shape starts at exactly 0 (the mean face)
-                shape_layers: head(large, config.n_shape, 0.0, None, device),
+                shape_layers: head(large, config.n_shape, 0.0, &[], false, device),
             },
             expression_encoder: ExpressionEncoder {
                 encoder: MobileNetV3::new(Variant::Large, device),
-                // official init: expression/eyelid/jaw outputs scaled by 0.1
-                expression_layers: head(large, config.n_exp + 5, 0.1, None, device),
+                // The official scales these by 0.1 on an ImageNet-pretrained backbone; from a
+                // random one that still saturates the clamped jaw sides (±0.2) and eyelids,
+                // where the gradient is zero for good. So: ~0 outputs, and the eyelids and
+                // jaw opening start inside their ranges.
+                expression_layers: head(
+                    large,
+                    n_exp + 5,
+                    1e-3,
+                    &[(n_exp, 0.1), (n_exp + 1, 0.1), (n_exp + 2, 0.05)],
+                    false,
+                    device,
+                ),
             },
         }
     }
@@ -187,7 +207,17 @@ fn outputs(
         .clone()
         .slice([0..n, n_exp + 3..n_exp + 5])
         .clamp(-0.2, 0.2);
+    let raw = e.clone().slice([0..n, n_exp..n_exp + 5]);
+    let (lo, hi) = (
+        [0.0f32, 0.0, 0.0, -0.2, -0.2],
+        [1.0f32, 1.0, f32::INFINITY, 0.2, 0.2],
+    );
+    let bound = |v: [f32; 5]| {
+        Tensor::<1>::from_data(TensorData::new(v.to_vec(), [5]), &e.device()).reshape([1, 5])
+    };
+    let clamp_excess = relu(raw.clone() - bound(hi)) + relu(bound(lo) - raw);
     EncoderOutput {
+        clamp_excess,
         pose_params: pose_cam.clone().slice([0..n, 0..3]),
         cam: pose_cam.slice([0..n, 3..6]),
         shape_params,
