@@ -22,10 +22,19 @@ use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk::render;
 use smirk::translator::{SmirkGenerator, TranslatorConfig};
 
-/// Threads burn's CPU backend (flex) computes on: the crate enables neither its `rayon`
-/// feature nor burn's (Cargo.toml: `burn` with `default-features = false`), so every op runs
-/// on the calling thread.
-pub const CPU_THREADS: usize = 1;
+/// Threads burn's CPU backend (flex) computes on: with the `threads` feature (burn's `rayon`),
+/// the size of rayon's global pool; without it every op runs on the calling thread.
+pub fn cpu_threads() -> usize {
+    #[cfg(feature = "threads")]
+    return rayon::current_num_threads();
+    #[cfg(not(feature = "threads"))]
+    1
+}
+
+/// The `batchnorm` field of the JSON line.
+fn batchnorm(unfused: bool) -> &'static str {
+    if unfused { "separate" } else { "folded" }
+}
 
 /// What to time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -161,6 +170,8 @@ pub struct Request {
     pub image: Option<std::path::PathBuf>,
     pub landmarks: Option<Vec<[f32; 2]>>,
     pub edit: Option<String>,
+    /// Encoder / translator as trained (separate BatchNorm passes) rather than folded.
+    pub unfused: bool,
     pub plan: Plan,
 }
 
@@ -203,16 +214,19 @@ pub fn run(
                 "config".into(),
                 json!({"n_shape": c.n_shape, "n_exp": c.n_exp}),
             );
-            // What the pipeline runs: BatchNorm folded into the convolutions.
-            let enc = enc.for_inference();
-            extra.insert("batchnorm".into(), json!("folded"));
+            // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused).
+            let folded = (!req.unfused).then(|| enc.for_inference());
+            extra.insert("batchnorm".into(), json!(batchnorm(req.unfused)));
             let input = uniform(3 * CROP_SIZE * CROP_SIZE, 1);
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(
                     TensorData::new(input.clone(), [1, 3, CROP_SIZE, CROP_SIZE]),
                     device,
                 );
-                let o = enc.forward(x)?;
+                let o = match &folded {
+                    Some(f) => f.forward(x)?,
+                    None => enc.forward(x)?,
+                };
                 // What the pipeline reads back: the six parameter groups.
                 for t in [
                     o.shape_params,
@@ -266,13 +280,19 @@ pub fn run(
                 "config".into(),
                 json!({"in": c.in_channels, "out": c.out_channels, "F": c.init_features, "R": c.res_blocks}),
             );
+            // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused).
+            let folded = (!req.unfused).then(|| g.for_inference());
+            extra.insert("batchnorm".into(), json!(batchnorm(req.unfused)));
             let input = uniform(c.in_channels * CROP_SIZE * CROP_SIZE, 2);
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(
                     TensorData::new(input.clone(), [1, c.in_channels, CROP_SIZE, CROP_SIZE]),
                     device,
                 );
-                host(g.forward(x)?)?;
+                host(match &folded {
+                    Some(f) => f.forward(x)?,
+                    None => g.forward(x)?,
+                })?;
                 Ok(vec![])
             })?
         }
@@ -418,7 +438,7 @@ pub fn report(
     m.insert("batch".into(), json!(1));
     m.insert("resolution".into(), json!(CROP_SIZE));
     let (backend, threads) = match device_name {
-        "cpu" => ("cpu (burn flex)".to_string(), json!(CPU_THREADS)),
+        "cpu" => ("cpu (burn flex)".to_string(), json!(cpu_threads())),
         other => (other.to_string(), Value::Null),
     };
     m.insert("backend".into(), json!(backend));

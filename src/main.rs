@@ -182,6 +182,10 @@ struct BenchArgs {
     /// Untimed calls after the first one.
     #[arg(long, default_value_t = 1)]
     warmup: usize,
+    /// Encoder / translator: time the network as trained (separate BatchNorm passes) instead
+    /// of its inference form (BatchNorm folded into the convolutions, what the pipeline runs).
+    #[arg(long)]
+    unfused: bool,
     #[command(flatten)]
     device: DeviceArg,
 }
@@ -473,6 +477,7 @@ fn run(cmd: Command) -> Result<()> {
                     image: a.image,
                     landmarks,
                     edit: a.edit,
+                    unfused: a.unfused,
                     plan: bench::Plan {
                         iters: a.iters,
                         warmup: a.warmup,

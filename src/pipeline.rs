@@ -21,7 +21,7 @@ use crate::image_io::RgbImage;
 use crate::masking::{self, MaskingNoise, MeshSamples};
 use crate::params::FaceParams;
 use crate::render::{self, Render};
-use crate::translator::SmirkGenerator;
+use crate::translator::{InferenceGenerator, SmirkGenerator};
 
 /// MediaPipe face mesh with irises.
 pub const MEDIAPIPE_POINTS: usize = 478;
@@ -176,7 +176,8 @@ pub struct Smirk {
     gpu_render: Option<crate::gpu_render::GpuRenderer>,
     /// The encoder in inference form (BatchNorm folded into the convolutions).
     encoder: Option<InferenceEncoder>,
-    translator: Option<SmirkGenerator>,
+    /// The translator in inference form (BatchNorm folded into the convolutions).
+    translator: Option<InferenceGenerator>,
     /// Triangles of the `face` region (what the render shows).
     render_triangles: Vec<u32>,
     /// Per-triangle region weights for mesh-point sampling.
@@ -282,7 +283,7 @@ impl Smirk {
             #[cfg(feature = "wgpu")]
             gpu_render: None,
             encoder: encoder.map(|e| e.for_inference()),
-            translator,
+            translator: translator.map(|t| t.for_inference()),
             render_triangles,
             region_weights,
             size: CROP_SIZE,

@@ -13,6 +13,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Device, Tensor};
 
+use crate::encoder::inference::fold_batchnorm;
 use crate::error::{Result, SmirkError};
 
 /// (in_channels, out_channels, init_features, res_blocks); released weights: (6, 3, 32, 5).
@@ -118,6 +119,17 @@ impl UNetBlock {
     }
 }
 
+/// A block of the U-Net, as trained or folded for inference.
+trait Stage {
+    fn run(&self, x: Tensor<4>) -> Tensor<4>;
+}
+
+impl Stage for UNetBlock {
+    fn run(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward(x)
+    }
+}
+
 /// x + [reflect-pad → conv3x3 → BN → ReLU → reflect-pad → conv3x3 → BN](x).
 #[derive(Module, Debug)]
 pub struct ResBlock {
@@ -143,6 +155,106 @@ impl ResBlock {
         let h = h.pad((1, 1, 1, 1), PadMode::Reflect);
         x + self.norm2.forward(self.conv2.forward(h))
     }
+}
+
+impl Stage for ResBlock {
+    fn run(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward(x)
+    }
+}
+
+/// [`UNetBlock`] with its BatchNorms folded into the convolutions.
+#[derive(Debug, Clone)]
+struct FoldedUNetBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl FoldedUNetBlock {
+    fn new(b: &UNetBlock) -> Self {
+        FoldedUNetBlock {
+            conv1: fold_batchnorm(&b.conv1, &b.norm1),
+            conv2: fold_batchnorm(&b.conv2, &b.norm2),
+        }
+    }
+}
+
+impl Stage for FoldedUNetBlock {
+    fn run(&self, x: Tensor<4>) -> Tensor<4> {
+        relu(self.conv2.forward(relu(self.conv1.forward(x))))
+    }
+}
+
+/// [`ResBlock`] with its BatchNorms folded into the convolutions.
+#[derive(Debug, Clone)]
+struct FoldedResBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl Stage for FoldedResBlock {
+    fn run(&self, x: Tensor<4>) -> Tensor<4> {
+        let h = x.clone().pad((1, 1, 1, 1), PadMode::Reflect);
+        let h = relu(self.conv1.forward(h));
+        let h = h.pad((1, 1, 1, 1), PadMode::Reflect);
+        x + self.conv2.forward(h)
+    }
+}
+
+/// The U-Net's wiring over either kind of block.
+struct UNet<'a, U, R> {
+    encoders: [&'a U; 4],
+    bottleneck: &'a U,
+    resnet_blocks: &'a [R],
+    upconvs: [&'a ConvTranspose2d; 4],
+    decoders: [&'a U; 4],
+    conv: &'a Conv2d,
+    pool: &'a MaxPool2d,
+}
+
+impl<U: Stage, R: Stage> UNet<'_, U, R> {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [enc1, enc2, enc3, enc4] = self.encoders;
+        let e1 = enc1.run(x);
+        let e2 = enc2.run(self.pool.forward(e1.clone()));
+        let e3 = enc3.run(self.pool.forward(e2.clone()));
+        let e4 = enc4.run(self.pool.forward(e3.clone()));
+        let mut b = self.bottleneck.run(self.pool.forward(e4.clone()));
+        for r in self.resnet_blocks {
+            b = r.run(b);
+        }
+        let level = |up: &ConvTranspose2d, dec: &U, x: Tensor<4>, skip: Tensor<4>| {
+            dec.run(Tensor::cat(vec![up.forward(x), skip], 1))
+        };
+        let [up4, up3, up2, up1] = self.upconvs;
+        let [dec4, dec3, dec2, dec1] = self.decoders;
+        let d4 = level(up4, dec4, b, e4);
+        let d3 = level(up3, dec3, d4, e3);
+        let d2 = level(up2, dec2, d3, e2);
+        let d1 = level(up1, dec1, d2, e1);
+        sigmoid(self.conv.forward(d1))
+    }
+}
+
+/// `[N, in, H, W]` with H, W positive multiples of 16, or an error.
+fn check_input(x: &Tensor<4>, c: TranslatorConfig) -> Result<()> {
+    let d = x.dims();
+    if d[1] != c.in_channels
+        || !d[2].is_multiple_of(16)
+        || !d[3].is_multiple_of(16)
+        || d[2] == 0
+        || d[3] == 0
+    {
+        return Err(SmirkError::shape(
+            "translator input",
+            format!(
+                "[N, {}, H, W] with H, W positive multiples of 16",
+                c.in_channels
+            ),
+            format!("{d:?}"),
+        ));
+    }
+    Ok(())
 }
 
 /// The U-Net. Levels 1..4 halve the resolution; input sides must be multiples of 16.
@@ -210,40 +322,105 @@ impl SmirkGenerator {
 
     /// # Shapes
     /// `[N, in, H, W]` (H, W multiples of 16) → `[N, out, H, W]` in (0, 1).
+    ///
+    /// For inference, [`SmirkGenerator::for_inference`] gives the same outputs faster
+    /// (BatchNorm folded into the convolutions).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        let d = x.dims();
-        let c = self.config();
-        if d[1] != c.in_channels
-            || !d[2].is_multiple_of(16)
-            || !d[3].is_multiple_of(16)
-            || d[2] == 0
-            || d[3] == 0
-        {
-            return Err(SmirkError::shape(
-                "translator input",
-                format!(
-                    "[N, {}, H, W] with H, W positive multiples of 16",
-                    c.in_channels
-                ),
-                format!("{d:?}"),
-            ));
+        check_input(&x, self.config())?;
+        Ok(UNet {
+            encoders: [
+                &self.encoder1,
+                &self.encoder2,
+                &self.encoder3,
+                &self.encoder4,
+            ],
+            bottleneck: &self.bottleneck,
+            resnet_blocks: &self.resnet_blocks,
+            upconvs: [&self.upconv4, &self.upconv3, &self.upconv2, &self.upconv1],
+            decoders: [
+                &self.decoder4,
+                &self.decoder3,
+                &self.decoder2,
+                &self.decoder1,
+            ],
+            conv: &self.conv,
+            pool: &self.pool,
         }
-        let e1 = self.encoder1.forward(x);
-        let e2 = self.encoder2.forward(self.pool.forward(e1.clone()));
-        let e3 = self.encoder3.forward(self.pool.forward(e2.clone()));
-        let e4 = self.encoder4.forward(self.pool.forward(e3.clone()));
-        let mut b = self.bottleneck.forward(self.pool.forward(e4.clone()));
-        for r in &self.resnet_blocks {
-            b = r.forward(b);
+        .forward(x))
+    }
+
+    /// The inference form of these weights: every BatchNorm folded into the convolution before
+    /// it (running statistics, as in eval mode). Same outputs as [`Self::forward`] up to float
+    /// rounding; the trainer keeps this unfused form.
+    pub fn for_inference(&self) -> InferenceGenerator {
+        let f = FoldedUNetBlock::new;
+        InferenceGenerator {
+            encoders: [
+                &self.encoder1,
+                &self.encoder2,
+                &self.encoder3,
+                &self.encoder4,
+            ]
+            .map(f),
+            bottleneck: f(&self.bottleneck),
+            resnet_blocks: self
+                .resnet_blocks
+                .iter()
+                .map(|r| FoldedResBlock {
+                    conv1: fold_batchnorm(&r.conv1, &r.norm1),
+                    conv2: fold_batchnorm(&r.conv2, &r.norm2),
+                })
+                .collect(),
+            upconvs: [&self.upconv4, &self.upconv3, &self.upconv2, &self.upconv1]
+                .map(|u| u.clone()),
+            decoders: [
+                &self.decoder4,
+                &self.decoder3,
+                &self.decoder2,
+                &self.decoder1,
+            ]
+            .map(f),
+            conv: self.conv.clone(),
+            pool: self.pool.clone(),
+            config: self.config(),
         }
-        let level = |up: &ConvTranspose2d, dec: &UNetBlock, x: Tensor<4>, skip: Tensor<4>| {
-            dec.forward(Tensor::cat(vec![up.forward(x), skip], 1))
-        };
-        let d4 = level(&self.upconv4, &self.decoder4, b, e4);
-        let d3 = level(&self.upconv3, &self.decoder3, d4, e3);
-        let d2 = level(&self.upconv2, &self.decoder2, d3, e2);
-        let d1 = level(&self.upconv1, &self.decoder1, d2, e1);
-        Ok(sigmoid(self.conv.forward(d1)))
+    }
+}
+
+/// [`SmirkGenerator`] for inference ([`SmirkGenerator::for_inference`]): BatchNorm folded.
+#[derive(Debug, Clone)]
+pub struct InferenceGenerator {
+    encoders: [FoldedUNetBlock; 4],
+    bottleneck: FoldedUNetBlock,
+    resnet_blocks: Vec<FoldedResBlock>,
+    upconvs: [ConvTranspose2d; 4],
+    decoders: [FoldedUNetBlock; 4],
+    conv: Conv2d,
+    pool: MaxPool2d,
+    config: TranslatorConfig,
+}
+
+impl InferenceGenerator {
+    pub fn config(&self) -> TranslatorConfig {
+        self.config
+    }
+
+    /// As [`SmirkGenerator::forward`].
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        check_input(&x, self.config)?;
+        let [e1, e2, e3, e4] = &self.encoders;
+        let [u4, u3, u2, u1] = &self.upconvs;
+        let [d4, d3, d2, d1] = &self.decoders;
+        Ok(UNet {
+            encoders: [e1, e2, e3, e4],
+            bottleneck: &self.bottleneck,
+            resnet_blocks: &self.resnet_blocks,
+            upconvs: [u4, u3, u2, u1],
+            decoders: [d4, d3, d2, d1],
+            conv: &self.conv,
+            pool: &self.pool,
+        }
+        .forward(x))
     }
 }
 

@@ -60,6 +60,17 @@ fn translator_output(net: &Networks) -> Vec<f32> {
     to_vec(net.smirk_generator.as_ref().unwrap().forward(x).unwrap())
 }
 
+/// As [`translator_output`] with the inference form (BatchNorm folded, what the pipeline runs).
+fn folded_translator_output(net: &Networks) -> Vec<f32> {
+    let r = npz("generator_ref.npz");
+    let x = Tensor::<4>::from_data(
+        TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]),
+        &device(),
+    );
+    let g = net.smirk_generator.as_ref().unwrap().for_inference();
+    to_vec(g.forward(x).unwrap())
+}
+
 #[test]
 fn encoder_matches_official() {
     let r = npz("encoder_ref.npz");
@@ -82,6 +93,17 @@ fn translator_matches_official() {
     assert_close(
         "translator",
         &translator_output(networks()),
+        &f32s(&r, "output"),
+        2e-4,
+    );
+}
+
+#[test]
+fn folded_translator_matches_official() {
+    let r = npz("generator_ref.npz");
+    assert_close(
+        "folded translator",
+        &folded_translator_output(networks()),
         &f32s(&r, "output"),
         2e-4,
     );
