@@ -6,6 +6,9 @@
 #                     rasterizer; the CPU backend too, for the fallback): loaded by index.js only
 #                     for backend "auto"/"webgpu" where navigator.gpu has an adapter.
 # SMIRK_PKG_WEBGPU=0 skips the second (then "auto" is the CPU and "webgpu" is refused).
+# Both are WebAssembly SIMD128 builds with burn's `simd` kernels (.cargo/config.toml and the
+# wasm32 dependencies in Cargo.toml): every browser with WebGPU, and Node >= 16.4, has SIMD128,
+# and it is ~3x faster than scalar wasm, so no plain build is made.
 # Installs the wasm target and a wasm-bindgen-cli of exactly the wasm-bindgen version in
 # Cargo.lock when they are missing. wasm-opt (binaryen) is used when present.
 set -euo pipefail
@@ -24,7 +27,7 @@ build() {
   rm -rf "$out"
   wasm-bindgen --target web --out-dir "$out" --out-name smirk "$@" "$wasm"
   if command -v wasm-opt >/dev/null; then
-    wasm-opt -O3 --enable-bulk-memory --enable-nontrapping-float-to-int --enable-sign-ext \
+    wasm-opt -O3 --enable-simd --enable-bulk-memory --enable-nontrapping-float-to-int --enable-sign-ext \
       --enable-mutable-globals "$out/smirk_bg.wasm" -o "$out/smirk_bg.wasm"
   fi
   ls -l "$out/smirk_bg.wasm"
