@@ -44,4 +44,10 @@ for stage in pretrain core; do
   grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
   [ -n "$grid" ] && cp "$grid" "open-model/results/$stage-grid.png"
 done
+VENV="${SMIRK_VENV:-$HOME/.cache/smirk-rs/venv}"
+"$VENV/bin/python" open-model/plot_losses.py open-model/results/pretrain-losses.jsonl \
+  --keys landmark_loss_mp,expression_regularization --out open-model/results/pretrain-curves.png
+"$VENV/bin/python" open-model/plot_losses.py open-model/results/core-losses.jsonl \
+  --keys cycle_loss,total_first_path,reconstruction_loss,perceptual_msssim_loss,landmark_loss_mp \
+  --out open-model/results/core-curves.png
 echo "wrote assets/smirk-open.bundle" >&2
