@@ -149,7 +149,8 @@ export interface ConvertInput {
  */
 export declare class Smirk extends EventTarget {
   /** A bundle's bytes, or its URL (fetched with progress; in Node a path or file: URL is read). */
-  static load(bundle: ArrayBuffer | Uint8Array | string | URL, options?: LoadOptions): Promise<Smirk>;
+  /** `bundle` omitted (or null): the open default shipped in the package ({@link DEFAULT_BUNDLE}). */
+  static load(bundle?: ArrayBuffer | Uint8Array | string | URL | null, options?: LoadOptions): Promise<Smirk>;
   /** Build a bundle from a user's own FLAME + SMIRK files, entirely in the page. */
   static convert(input: ConvertInput): Promise<Uint8Array>;
   /** The asset file names `convert` takes (the keys of `ConvertInput.assets`). */
@@ -176,3 +177,6 @@ export declare class Smirk extends EventTarget {
 }
 
 export default Smirk;
+
+/** URL of the open default bundle inside the package (`models/smirk-open.bundle`). */
+export declare const DEFAULT_BUNDLE: URL;

@@ -193,6 +193,10 @@ function seedOf(options) {
   return seed;
 }
 
+/** The open default bundle inside the package: an open face model (MediaPipe geometry, no
+ * FLAME) and weights trained by smirk-trainer (see the package README for its licence). */
+export const DEFAULT_BUNDLE = new URL("./models/smirk-open.bundle", import.meta.url);
+
 /** A bundle's URL: in browsers relative to the page; in Node a URL, or a file path. */
 async function urlOf(bundle) {
   if (bundle instanceof URL) return bundle;
@@ -308,6 +312,8 @@ export class Smirk extends EventTarget {
       }
     }
     let bytes;
+    // No bundle: the project's open default, shipped in the package (models/).
+    if (bundle === undefined || bundle === null) bundle = DEFAULT_BUNDLE;
     if (typeof bundle === "string" || bundle instanceof URL) {
       bytes = await download(await urlOf(bundle), onProgress);
     } else {

@@ -40,3 +40,9 @@ if [[ "${SMIRK_PKG_WEBGPU:-1}" == 1 ]]; then
 else
   rm -rf pkg/wasm-webgpu
 fi
+
+# The open default bundle, what `Smirk.load()` without a bundle loads (generated copy).
+if [[ -f assets/smirk-open.bundle ]]; then
+  mkdir -p pkg/models
+  install -m 0644 assets/smirk-open.bundle pkg/models/smirk-open.bundle
+fi

@@ -23,7 +23,7 @@ rm -rf www/pkg
 mkdir -p www/pkg
 for f in pkg/*; do
   case "$(basename "$f")" in
-    node_modules|test|*.tgz) ;;
+    node_modules|test|models|*.tgz) ;;
     *) cp -R "$f" www/pkg/ ;;
   esac
 done

@@ -186,3 +186,17 @@ test("a freed instance says so", async () => {
   await assert.rejects(() => other.reconstruct(photoBytes()), /freed/);
   other.free();
 });
+
+test("without a bundle, load gives the open default shipped in the package, at its image size", async () => {
+  const s = await Smirk.load();
+  try {
+    assert.match(s.manifest.weights.name, /open default/);
+    assert.equal(s.imageSize, s.manifest.image_size);
+    const r = await s.reconstruct(photoBytes());
+    assert.equal(r.render.width, s.imageSize);
+    assert.equal(r.synth.width, s.imageSize);
+    assert.ok(r.params.expression.every(Number.isFinite));
+  } finally {
+    s.free();
+  }
+});

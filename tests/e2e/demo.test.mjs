@@ -136,8 +136,17 @@ for (const mode of MODES) {
         assert.match(note, /WebGPU|adapter/);
         if (process.env.SMIRK_E2E_REQUIRE_WEBGPU === "1") assert.fail("SMIRK_E2E_REQUIRE_WEBGPU=1 but no adapter");
       }
-      assert.ok(await page.locator("#random-warning").isVisible(), "the page says the default weights are random");
-      assert.match(await page.locator("#weights-name").textContent(), /RANDOM/);
+      // The default is the open model (assets/smirk-open.bundle); with SMIRK_DEMO_BUNDLE=fixtures
+      // it is made from the fixtures, and the page must say the weights are random.
+      const weights = await page.locator("#weights-name").textContent();
+      t.diagnostic(`default weights: ${weights}`);
+      const randomShown = await page.locator("#random-warning").isVisible();
+      if (/RANDOM/.test(weights)) assert.ok(randomShown, "the page says the default weights are random");
+      else {
+        assert.match(weights, /open default/, "the default bundle is the project's open one");
+        assert.ok(!randomShown, "no random-weights warning on the open default");
+      }
+      const imageSize = await page.evaluate(() => window.smirkDemo.smirk?.imageSize ?? 224);
       await shot("1-loaded");
 
       // 2. upload the photo; MediaPipe finds the face, or the test drags a box around it
@@ -154,7 +163,7 @@ for (const mode of MODES) {
       assert.ok(["landmarks", "box"].includes(face));
       for (const id of ["render", "masked", "synth"]) {
         const s = await canvasSummary(page, id);
-        assert.equal(s.width, 224, `${id} is 224 wide`);
+        assert.equal(s.width, imageSize, `${id} is ${imageSize} wide (the bundle's image size)`);
         assert.ok(s.spread > 0, `${id} is not blank`);
       }
       const photo = await canvasSummary(page, "photo");
