@@ -74,32 +74,34 @@ def main():
     w(f"- Machine: {model}, {cores} CPUs ({isa}), {platform.system()} {platform.release()}; "
       f"rustc `{sh('rustc', '--version')}`; {ort_v}; {ortw_v} in Node {node_v}.")
     w(f"- Load: the training job (`smirk-trainer`) was "
-      f"{'paused (SIGSTOP) while timing' if a.paused == '1' else 'not paused'}; timing took "
+      f"{'paused (SIGSTOP) while timing' if a.paused == '1' else 'not paused (none was running, or BENCH_PAUSE_TRAINER unset)'}; timing took "
       f"{a.seconds} s. Other processes at the start: see `out/bench/load_before.txt` "
       f"(`{(d / 'load_before.txt').read_text().splitlines()[0].strip() if (d / 'load_before.txt').exists() else ''}`).")
     agreement = (d / "agreement.txt").read_text().strip() if (d / "agreement.txt").exists() else ""
     w("- Same network, same weights: " + "; ".join(agreement.splitlines()) + ".")
-    for fname, what in [("agreement_simd.txt", "Native `simd` variant"),
-                        ("agreement_wasm_simd.txt", "wasm SIMD128 variant against the shipped wasm build")]:
+    for fname, what in [("agreement_wasm_scalar.txt", "wasm: the shipped SIMD128 build against the scalar one")]:
         if (d / fname).exists():
             w(f"- {what}: " + "; ".join((d / fname).read_text().strip().splitlines()) + ".")
-    w("- Ours runs burn's CPU backend (`flex`) on **1 thread** (the crate enables neither burn's "
-      "`rayon` nor `simd` feature); onnxruntime is shown with 1 intra-op thread (the fair "
-      "comparison) and with its default (all cores).")
+    threads = get("native.encoder.ours", "threads")
+    w(f"- Ours runs burn's CPU backend (`flex`) natively on **{threads or '?'} thread(s)** "
+      "(`threads` in the JSON; see the README's Speed section), its encoder and translator in "
+      "inference form (BatchNorm folded into the convolutions); onnxruntime is shown with 1 "
+      "intra-op thread and with its default (all cores). In wasm both sides run on 1 thread.")
     w("")
 
     w("## Native CPU")
     w("")
-    w("| network | ours (1 thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours + burn `simd` (experimental) | simd / ort-1 | target |")
-    w("|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    tthreads = get("native.encoder.threads", "threads")
+    w(f"| network | ours ({threads or '?'} thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours, `threads` build ({tthreads or '?'} threads) | threads / ort-default | ours, BatchNorm unfused (before) | unfused / ort-1 | target |")
+    w("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for key, name in [
         ("encoder", "encoder (3x MobileNetV3, 0.46 GMAC)"),
         ("tr_fixture", "translator, fixture size 6/3/8/2"),
         ("tr_released", "translator, released size 6/3/32/5 (13.9 GMAC)"),
     ]:
-        o, t1, tn, sm = (get(f"native.{key}.{s}") for s in ("ours", "ort1", "ortN", "simd"))
+        o, t1, tn, th, sm = (get(f"native.{key}.{s}") for s in ("ours", "ort1", "ortN", "threads", "unfused"))
         w(f"| {name} | {f(o, ' ms')}{err(f'native.{key}.ours')} | {f(t1, ' ms')} | {ratio(o, t1)} | "
-          f"{f(tn, ' ms')} | {ratio(o, tn)} | {f(sm, ' ms')} | {ratio(sm, t1)} | ≤ 1.0x |")
+          f"{f(tn, ' ms')} | {ratio(o, tn)} | {f(th, ' ms')} | {ratio(th, tn)} | {f(sm, ' ms')} | {ratio(sm, t1)} | ≤ 1.0x |")
     w("")
     w("Other components, ours (native CPU):")
     w("")
@@ -125,7 +127,7 @@ def main():
       "`edit` (`timings`); theirs: onnxruntime-web, wasm execution provider, `numThreads = 1`, "
       "on the same ONNX files.")
     w("")
-    w("| network | ours (shipped build) | onnxruntime-web | ours / theirs | ours, SIMD128 + burn `simd` (experimental) | simd / theirs | target |")
+    w("| network | ours (SIMD128 build, shipped) | onnxruntime-web | ours / theirs | ours, scalar build (before) | scalar / theirs | target |")
     w("|---|---:|---:|---:|---:|---:|---|")
     for name, src, st, tid in [
         ("encoder", "reconstruct", "encoder", "wasm.encoder.ort"),
@@ -133,7 +135,7 @@ def main():
         ("translator, released size 6/3/32/5", "edit_released", "translator", "wasm.tr_released.ort"),
     ]:
         o = stage(f"wasm.{src}.ours", st)
-        sm = stage(f"wasm.{src}.simd", st)
+        sm = stage(f"wasm.{src}.scalar", st)
         w(f"| {name} | {f(o, ' ms')} | {f(get(tid), ' ms')}{err(tid)} | {ratio(o, get(tid))} | "
           f"{f(sm, ' ms')} | {ratio(sm, get(tid))} | ≤ 0.7x |")
     w("")
@@ -141,15 +143,15 @@ def main():
         s = get(id_, "stages_median_ms") or {}
         return sum(v for k, v in s.items() if k in ("crop", "encoder", "flame+render")) if s else None
 
-    w("| end to end (wasm, CPU) | ours (shipped build) | ours, SIMD128 (experimental) | target |")
+    w("| end to end (wasm, CPU) | ours (SIMD128, shipped) | ours, scalar build (before) | target |")
     w("|---|---:|---:|---|")
     w(f"| `reconstruct` without the translator (crop + encoder + FLAME + render, stage medians) | "
-      f"{f(no_tr('wasm.reconstruct.ours'), ' ms')} | {f(no_tr('wasm.reconstruct.simd'), ' ms')} | < 150 ms |")
+      f"{f(no_tr('wasm.reconstruct.ours'), ' ms')} | {f(no_tr('wasm.reconstruct.scalar'), ' ms')} | < 150 ms |")
     w(f"| `reconstruct`, fixture bundle, all stages | {f(get('wasm.reconstruct.ours'), ' ms')} | "
-      f"{f(get('wasm.reconstruct.simd'), ' ms')} | |")
+      f"{f(get('wasm.reconstruct.scalar'), ' ms')} | |")
     w(f"| `edit`, released-size translator (FLAME + render, mask, translator) | "
-      f"{f(get('wasm.edit_released.ours'), ' ms')} | {f(get('wasm.edit_released.simd'), ' ms')} | < 1,000 ms |")
-    for id_ in ("wasm.reconstruct.ours", "wasm.edit_released.ours", "wasm.reconstruct.simd", "wasm.edit_released.simd"):
+      f"{f(get('wasm.edit_released.ours'), ' ms')} | {f(get('wasm.edit_released.scalar'), ' ms')} | < 1,000 ms |")
+    for id_ in ("wasm.reconstruct.ours", "wasm.edit_released.ours", "wasm.reconstruct.scalar", "wasm.edit_released.scalar"):
         st = get(id_, "stages_median_ms")
         if st:
             w("")
@@ -180,6 +182,11 @@ def main():
         w(f"| `{id_}` | {f(get(id_, 'first_ms'), ' ms')} | {f(get(id_), ' ms')}{err(id_)} |")
     w("")
 
+    if not any(k.startswith("wgpu.") for k in rows):
+        w("## wgpu, natively")
+        w("")
+        w("Not timed in this run (`BENCH_WGPU=0`); the last run that did is in this file's git history.")
+        w("")
     if any(k.startswith("wgpu.") for k in rows):
         adapter = (d / "wgpu_adapter.txt").read_text().strip() if (d / "wgpu_adapter.txt").exists() else ""
         names = sorted({l.split("=", 1)[1].strip() for l in adapter.splitlines() if "deviceName" in l})

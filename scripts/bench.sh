@@ -8,11 +8,12 @@
 #
 #   scripts/bench.sh                      # everything
 #   BENCH_PAUSE_TRAINER=1 scripts/bench.sh  # SIGSTOP a running `smirk-trainer` while timing, SIGCONT after
-#   BENCH_ITERS=20 BENCH_ITERS_BIG=5 BENCH_WGPU=0 BENCH_SIMD=0 ...
+#   BENCH_ITERS=20 BENCH_ITERS_BIG=5 BENCH_WGPU=0 BENCH_VARIANTS=0 ...
 #
-# BENCH_SIMD=1 (default) also builds and times an experimental variant that the shipped builds
-# do not use yet: burn's `simd` feature natively, and in wasm that plus `+simd128` (a separate
-# target dir, wasm-bindgen output in out/bench/pkg-simd/).
+# BENCH_VARIANTS=1 (default) also times what the shipped builds replaced, for before/after in
+# one run: natively the same binary with `--unfused` (BatchNorm as separate passes, as trained)
+# and a build with the `threads` feature (burn's rayon; all cores, `smirk-threads`), and in wasm the package built without SIMD128 (RUSTFLAGS=-C target-feature=-simd128, a
+# separate target dir, wasm-bindgen output in out/bench/pkg-scalar/; BENCH_SCALAR=0 skips it).
 #
 # Needs: a Rust toolchain, Node/npm, python3 (a venv with onnxruntime, onnx, numpy is made at
 # $BENCH_VENV), ../shared (or SMIRK_SHARED), and for wgpu a Vulkan driver (mesa-vulkan-drivers).
@@ -26,7 +27,8 @@ out=out/bench
 iters="${BENCH_ITERS:-20}"
 big="${BENCH_ITERS_BIG:-5}"
 wgpu="${BENCH_WGPU:-1}"
-simd="${BENCH_SIMD:-1}"
+variants="${BENCH_VARIANTS:-1}"
+scalar="${BENCH_SCALAR:-$variants}"
 venv="${BENCH_VENV:-$HOME/.cache/smirk-rs/bench-venv}"
 native_target="${CARGO_TARGET_DIR:-$HOME/.cache/smirk-rs/target}"
 wasm_target="${WASM_TARGET_DIR:-$HOME/.cache/smirk-wasm-target}"
@@ -46,24 +48,23 @@ if [[ "$wgpu" == 1 ]]; then
   CARGO_TARGET_DIR="$native_target" cargo build --release --features wgpu --bin smirk
   cp "$native_target/release/smirk" "$out/smirk-wgpu"
 fi
-if [[ "$simd" == 1 ]]; then
-  step "native build with burn/simd (experimental variant)"
-  simd_target="${SIMD_TARGET_DIR:-$HOME/.cache/smirk-simd-target}"
-  CARGO_TARGET_DIR="$simd_target" cargo build --release --bin smirk --features burn/simd
-  cp "$simd_target/release/smirk" "$out/smirk-simd"
+if [[ "$variants" == 1 ]]; then
+  step "native build with the threads feature (burn's rayon)"
+  CARGO_TARGET_DIR="$native_target" cargo build --release --bin smirk --features threads
+  cp "$native_target/release/smirk" "$out/smirk-threads"
 fi
 step "wasm package"
 CARGO_TARGET_DIR="$wasm_target" nice -n "$build_nice" scripts/build-pkg.sh
-if [[ "$simd" == 1 ]]; then
-  step "wasm package with burn/simd and +simd128 (experimental variant)"
-  wasm_simd_target="${WASM_SIMD_TARGET_DIR:-$HOME/.cache/smirk-wasm-simd-target}"
-  CARGO_TARGET_DIR="$wasm_simd_target" RUSTFLAGS="-C target-feature=+simd128" \
-    cargo build --release --target wasm32-unknown-unknown --no-default-features --features burn/simd --lib
-  rm -rf "$out/pkg-simd"
-  mkdir -p "$out/pkg-simd"
-  cp pkg/index.js pkg/index.d.ts pkg/package.json "$out/pkg-simd/"
-  wasm-bindgen --target web --out-dir "$out/pkg-simd/wasm" --out-name smirk \
-    "$wasm_simd_target/wasm32-unknown-unknown/release/smirk.wasm"
+if [[ "$scalar" == 1 ]]; then
+  step "wasm package without SIMD128 (the scalar build shipped before, for comparison)"
+  wasm_scalar_target="${WASM_SCALAR_TARGET_DIR:-$HOME/.cache/smirk-wasm-scalar-target}"
+  CARGO_TARGET_DIR="$wasm_scalar_target" RUSTFLAGS="-C target-feature=-simd128" \
+    cargo build --release --target wasm32-unknown-unknown --no-default-features --lib
+  rm -rf "$out/pkg-scalar"
+  mkdir -p "$out/pkg-scalar"
+  cp pkg/index.js pkg/index.d.ts pkg/package.json "$out/pkg-scalar/"
+  wasm-bindgen --target web --out-dir "$out/pkg-scalar/wasm" --out-name smirk \
+    "$wasm_scalar_target/wasm32-unknown-unknown/release/smirk.wasm"
 fi
 if [[ ! -d bench/wasm/node_modules/onnxruntime-web ]]; then
   (cd bench/wasm && npm ci --no-audit --no-fund)
@@ -90,10 +91,10 @@ done
 face_image="$(cat "$out/face.txt")"
 step "agreement (same network, same weights on both sides)"
 "$py" bench/check_agreement.py --smirk "$smirk" --reference "$ref" --dir "$out" | tee "$out/agreement.txt"
-if [[ "$simd" == 1 ]]; then
-  "$py" bench/check_agreement.py --smirk "$out/smirk-simd" --reference "$ref" --dir "$out" | tee "$out/agreement_simd.txt"
-  (cd bench/wasm && node compare.mjs "$root/pkg" "$(abs "$out/pkg-simd")" "$(abs "$out/fixture.bundle")" \
-    "$face_image" "$(abs "$out/face.json")") | tee "$out/agreement_wasm_simd.txt"
+rm -f "$out/agreement_simd.txt" "$out/agreement_wasm_simd.txt"
+if [[ "$scalar" == 1 ]]; then
+  (cd bench/wasm && node compare.mjs "$(abs "$out/pkg-scalar")" "$root/pkg" "$(abs "$out/fixture.bundle")" \
+    "$face_image" "$(abs "$out/face.json")") | tee "$out/agreement_wasm_scalar.txt"
 fi
 
 # ---- timing
@@ -108,10 +109,14 @@ resume() {
   fi
 }
 trap resume EXIT INT TERM
+was_paused=0
 if [[ "${BENCH_PAUSE_TRAINER:-0}" == 1 ]]; then
-  paused="$(pgrep -x smirk-trainer | tr '\n' ' ' || true)"
+  # `smirk-trainer` and copies of it such as `smirk-trainer-open` (a process name is cut to 15
+  # characters: `smirk-trainer-o`).
+  paused="$(pgrep '^smirk-trainer' | tr '\n' ' ' || true)"
   if [[ -n "$paused" ]]; then
     kill -STOP $paused
+    was_paused=1
     echo "paused smirk-trainer ($paused) while timing" >&2
   fi
 fi
@@ -149,10 +154,13 @@ record native.tr_fixture.ortN ortpy "$ref/smirk_generator_random.onnx" --compone
 record native.tr_released.ours "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 record native.tr_released.ort1 ortpy "$out/generator_released.onnx" --component translator --threads 1 --iters "$big"
 record native.tr_released.ortN ortpy "$out/generator_released.onnx" --component translator --threads 0 --iters "$big"
-if [[ "$simd" == 1 ]]; then
-  record native.encoder.simd "$out/smirk-simd" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-  record native.tr_fixture.simd "$out/smirk-simd" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-  record native.tr_released.simd "$out/smirk-simd" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
+if [[ "$variants" == 1 ]]; then
+  record native.encoder.unfused "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --unfused
+  record native.tr_fixture.unfused "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --unfused
+  record native.tr_released.unfused "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --unfused
+  record native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+  record native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+  record native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 fi
 record native.flame.ours "$smirk" bench --component flame --bundle "$out/fixture.bundle" --iters "$iters"
 record native.render.ours "$smirk" bench --component render --bundle "$out/fixture.bundle" --iters "$iters"
@@ -169,10 +177,10 @@ record wasm.reconstruct.ours node_bench smirk --bundle "$(abs "$out/fixture.bund
   --landmarks "$(abs "$out/face.json")" --mode reconstruct --iters "$iters"
 record wasm.edit_released.ours node_bench smirk --bundle "$(abs "$out/released.bundle")" --image "$face_image" \
   --landmarks "$(abs "$out/face.json")" --mode edit --iters "$big"
-if [[ "$simd" == 1 ]]; then
-  record wasm.reconstruct.simd node_bench smirk --pkg "$(abs "$out/pkg-simd")" --bundle "$(abs "$out/fixture.bundle")" \
+if [[ "$scalar" == 1 ]]; then
+  record wasm.reconstruct.scalar node_bench smirk --pkg "$(abs "$out/pkg-scalar")" --bundle "$(abs "$out/fixture.bundle")" \
     --image "$face_image" --landmarks "$(abs "$out/face.json")" --mode reconstruct --iters "$iters"
-  record wasm.edit_released.simd node_bench smirk --pkg "$(abs "$out/pkg-simd")" --bundle "$(abs "$out/released.bundle")" \
+  record wasm.edit_released.scalar node_bench smirk --pkg "$(abs "$out/pkg-scalar")" --bundle "$(abs "$out/released.bundle")" \
     --image "$face_image" --landmarks "$(abs "$out/face.json")" --mode edit --iters "$big"
 fi
 
@@ -196,5 +204,5 @@ resume
 
 step "report"
 "$py" bench/report.py --results "$results" --dir "$out" --seconds $((t_end - t_start)) \
-  --paused "${BENCH_PAUSE_TRAINER:-0}" >bench/RESULTS.md
+  --paused "$was_paused" >bench/RESULTS.md
 echo "wrote bench/RESULTS.md" >&2

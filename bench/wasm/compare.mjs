@@ -1,7 +1,7 @@
 // Two builds of the package on the same bundle and photo: the largest relative difference of each
 // parameter group of `reconstruct` (rule of the fixtures: max |a - b| / max(1, max |a|)), and of
 // the translator pictures of `reconstruct` and `edit` in 8-bit levels.
-//   node compare.mjs ../../pkg ../../out/bench/pkg-simd BUNDLE IMAGE LANDMARKS.json
+//   node compare.mjs ../../out/bench/pkg-scalar ../../pkg BUNDLE IMAGE LANDMARKS.json
 import { readFileSync } from "node:fs";
 import { pathToFileURL } from "node:url";
 const [a, b, bundle, image, lm] = process.argv.slice(2);
