@@ -606,7 +606,9 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         )));
     }
     let idx = &b.assets.mediapipe_indices;
-    let mut csv = String::from("name,nme,mouth_opening,eyelid_left,eyelid_right,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n");
+    let mut csv = String::from(
+        "name,nme,mouth_opening,eyelid_left,eyelid_right,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
+    );
     let (mut nmes, mut l1s) = (vec![], vec![]);
     let (mut ours, mut theirs): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (vec![], vec![]);
     let t0 = Instant::now();

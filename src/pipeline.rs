@@ -416,7 +416,11 @@ impl Smirk {
             }
             (None, Some(b)) => (box_crop(b, image, self.size)?, None),
             (None, None) => (
-                box_crop([0.0, 0.0, image.width as f32, image.height as f32], image, self.size)?,
+                box_crop(
+                    [0.0, 0.0, image.width as f32, image.height as f32],
+                    image,
+                    self.size,
+                )?,
                 None,
             ),
         };
@@ -561,8 +565,7 @@ impl Smirk {
         mask: MaskOptions,
     ) -> Result<Vec<f32>> {
         let hull = masking::hull_mask(hull_points, self.size)?;
-        let hole =
-            masking::face_hole_mask(&hull, &render.mask, self.size, self.dilation_radius())?;
+        let hole = masking::face_hole_mask(&hull, &render.mask, self.size, self.dilation_radius())?;
         let extra = masking::transfer_pixels(crop_image, self.size, from, to)?;
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed.wrapping_add(1));
         masking::masked_image(crop_image, &hole, &extra, self.size, mask.noise, &mut rng)

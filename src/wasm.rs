@@ -43,9 +43,7 @@ fn json<T: serde::Serialize>(v: &T) -> Result<String, JsError> {
 /// A square CHW picture in [0, 1] (the crop size: 224 for SMIRK) as RGBA bytes.
 fn rgba224(chw: &[f32]) -> Result<Vec<u8>, JsError> {
     let side = ((chw.len() / 3) as f64).sqrt().round() as usize;
-    Ok(RgbImage::from_chw(chw, side, side)
-        .map_err(js)?
-        .to_rgba8())
+    Ok(RgbImage::from_chw(chw, side, side).map_err(js)?.to_rgba8())
 }
 
 fn timings_json(t: &Timings) -> Result<String, JsError> {
