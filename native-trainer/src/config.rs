@@ -173,6 +173,10 @@ pub struct Config {
     /// .safetensors). When given, the perceptual term is the official VGG16 feature loss;
     /// otherwise the weight-free 1 − MS-SSIM substitute.
     pub vgg16_weights: Option<String>,
+    /// EMOCA's frozen emotion-recognition ResNet-50, the checkpoint the official code loads
+    /// (`ResNet50/checkpoints/deca-epoch=01-val_loss_total/dataloader_idx_0=1.27607644.ckpt`,
+    /// a PyTorch-Lightning .ckpt). Needed by `train.loss_weights.emotion_loss > 0`.
+    pub emotion_network: Option<String>,
     pub data: DataConfig,
     pub train: TrainConfig,
     pub arch: ArchConfig,
@@ -278,10 +282,14 @@ impl Config {
             "loss weights must be finite and ≥ 0",
         )?;
         check(
-            w.emotion_loss == 0.0,
-            "train.loss_weights.emotion_loss > 0 needs a frozen emotion-recognition network \
-             (the official code uses EMOCA's ResNet-50 emotion checkpoint), which this trainer \
-             cannot load; set emotion_loss = 0",
+            w.emotion_loss == 0.0 || self.emotion_network.is_some(),
+            "train.loss_weights.emotion_loss > 0 needs a frozen emotion-recognition network: \
+             set emotion_network to EMOCA's ResNet-50 emotion checkpoint (the .ckpt the \
+             official code loads), or set emotion_loss = 0",
+        )?;
+        check(
+            self.emotion_network.as_ref().is_none_or(|p| !p.is_empty()),
+            "emotion_network is an empty path",
         )?;
         check(
             self.vgg16_weights.as_ref().is_none_or(|p| !p.is_empty()),
@@ -355,6 +363,13 @@ mod tests {
             e.contains("emotion_loss") && e.contains("emotion-recognition network"),
             "{e}"
         );
+        assert!(e.contains("emotion_network"), "{e}");
+        let c = Config::from_toml(
+            "emotion_network = \"emotion.ckpt\"\n[train.loss_weights]\nemotion_loss = 1.0\n",
+        )
+        .unwrap();
+        assert_eq!(c.emotion_network.as_deref(), Some("emotion.ckpt"));
+        assert!(Config::from_toml("emotion_network = \"\"\n").is_err());
         let c = Config::from_toml("vgg16_weights = \"vgg16-397923af.pth\"\n").unwrap();
         assert_eq!(c.vgg16_weights.as_deref(), Some("vgg16-397923af.pth"));
     }

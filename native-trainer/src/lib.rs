@@ -5,6 +5,7 @@ pub mod augment;
 pub mod config;
 pub mod cycle;
 pub mod data;
+pub mod emotion;
 pub mod losses;
 pub mod run;
 pub mod train;

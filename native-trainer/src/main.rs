@@ -122,12 +122,13 @@ fn run(cmd: Command) -> Result<()> {
             let cfg = config(&common)?;
             let mut run = Run::open_multi(cfg, resume.as_deref(), &devs)?;
             eprintln!(
-                "training {:?} from iteration {} to {} on {} device(s): perceptual loss = {}; logs in {}",
+                "training {:?} from iteration {} to {} on {} device(s): perceptual loss = {}; emotion loss = {}; logs in {}",
                 run.cfg.train.stage,
                 run.trainer.iteration,
                 run.cfg.train.iterations,
                 run.trainer.num_devices(),
                 run.trainer.perceptual_description(),
+                run.trainer.emotion_description(),
                 run.out.display()
             );
             let stop = Arc::new(AtomicBool::new(false));

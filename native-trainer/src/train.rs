@@ -28,6 +28,7 @@ use smirk::weights::Networks;
 use crate::config::{Config, Stage};
 use crate::cycle::{self, CycleParams, TemplateBank};
 use crate::data::Batch;
+use crate::emotion::EmotionLoss;
 use crate::losses;
 use crate::vgg::VggPerceptual;
 
@@ -49,12 +50,13 @@ pub struct Visuals {
 pub type Losses = BTreeMap<String, f64>;
 
 /// What one device of a data-parallel run holds besides the networks: the FLAME layer, the
-/// differentiable renderer and the frozen VGG16, on that device.
+/// differentiable renderer, the frozen VGG16 and emotion network, on that device.
 pub struct Replica {
     pub device: Device,
     flame: Flame,
     renderer: DiffRenderer,
     vgg: Option<VggPerceptual>,
+    emotion: Option<EmotionLoss>,
 }
 
 /// Networks, optimisers and the fixed parts (FLAME, render topology) of a run.
@@ -278,6 +280,14 @@ impl Trainer {
             Some(p) => Some(VggPerceptual::load(std::path::Path::new(p), &device)?),
             None => None,
         };
+        // Loaded only when the term is on (a network given with emotion_loss = 0 is unused).
+        let emotion = match (
+            &cfg.emotion_network,
+            cfg.train.loss_weights.emotion_loss > 0.0,
+        ) {
+            (Some(p), true) => Some(EmotionLoss::load(std::path::Path::new(p), &device)?),
+            _ => None,
+        };
         let mut replicas = Vec::with_capacity(devices.len());
         for (i, d) in devices.iter().enumerate() {
             let dev = if i == 0 {
@@ -296,6 +306,9 @@ impl Trainer {
                 vgg: vgg
                     .as_ref()
                     .map(|v| if i == 0 { v.clone() } else { v.fork(&dev) }),
+                emotion: emotion
+                    .as_ref()
+                    .map(|e| if i == 0 { e.clone() } else { e.fork(&dev) }),
                 device: dev,
             });
         }
@@ -373,6 +386,17 @@ impl Trainer {
         match &self.cfg.vgg16_weights {
             Some(p) => format!("VGG16 features (official VGGPerceptualLoss) from {p}"),
             None => "1 - MS-SSIM (no VGG16 weights given: set vgg16_weights)".into(),
+        }
+    }
+
+    /// Whether the emotion term is on and from which network, for the startup log.
+    pub fn emotion_description(&self) -> String {
+        match (&self.cfg.emotion_network, &self.replicas[0].emotion) {
+            (Some(p), Some(_)) => format!(
+                "on (weight {}; frozen emotion ResNet-50 from {p}, translator frozen for it)",
+                self.cfg.train.loss_weights.emotion_loss
+            ),
+            _ => "off".into(),
         }
     }
 
@@ -680,7 +704,7 @@ impl Trainer {
                     &rep.device,
                 );
                 let input = Tensor::cat(vec![rr.image.clone(), masked_t], 1);
-                let synth = replica_call(i, || gens[i].forward(input))?;
+                let synth = replica_call(i, || gens[i].forward(input.clone()))?;
                 let rec = losses::l1(synth.clone(), rec_i.imgs.clone());
                 let perc = match &rep.vgg {
                     Some(vgg) => vgg.loss(synth.clone(), rec_i.imgs.clone()),
@@ -689,6 +713,23 @@ impl Trainer {
                 add(&mut losses, "reconstruction_loss", scalar(&rec)?, r);
                 add(&mut losses, perceptual_key, scalar(&perc)?, r);
                 total = total + rec * w.reconstruction_loss + perc * w.perceptual_vgg_loss;
+                if let Some(emo) = &rep.emotion {
+                    // The official runs the generator a second time with its parameters set
+                    // to `requires_grad_(False)` and in `eval()` mode, so this term's gradient
+                    // reaches the encoder through the rendered image but never the translator.
+                    // The same here: a copy of the translator frozen with `Module::freeze`
+                    // (parameters as untracked leaves, BatchNorm on its running statistics,
+                    // as `eval()`), run on the same input, in the same graph and the same
+                    // backward as the rest of the path; the copy's parameters record no
+                    // gradient, so `shard_grads` below collects only the other terms for the
+                    // translator. (A second backward would cost a second pass through the
+                    // encoder; detaching the input would cut the encoder off as well.)
+                    let frozen = gens[i].clone().freeze();
+                    let synth_p = replica_call(i, || frozen.forward(input))?;
+                    let e = emo.loss(synth_p, rec_i.imgs.clone());
+                    add(&mut losses, "emotion_loss", scalar(&e)?, r);
+                    total = total + e * w.emotion_loss;
+                }
                 if let Some(v) = vis.as_mut() {
                     v.renders.extend(host(rr.image.clone().detach())?);
                     v.reconstructions.extend(host(synth.detach())?);
@@ -922,6 +963,35 @@ impl Trainer {
 mod tests {
     use super::*;
     use burn::nn::LinearConfig;
+
+    #[test]
+    fn a_frozen_translator_copy_passes_the_gradient_to_its_input_only() {
+        // The emotion term's translator pass: the input (the render) gets a gradient, the
+        // translator's parameters none, while the unfrozen translator still gets one.
+        let device = Device::default().autodiff();
+        let cfg = TranslatorConfig {
+            in_channels: 6,
+            out_channels: 3,
+            init_features: 4,
+            res_blocks: 1,
+        };
+        let g = SmirkGenerator::new(cfg, &device);
+        // As the trainer does: parameters materialised before any copy is taken.
+        g.visit(&mut Materialise);
+        let x = Tensor::<4>::random(
+            [1, 6, 32, 32],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        )
+        .require_grad();
+        let frozen = g.clone().freeze();
+        let grads = frozen.forward(x.clone()).unwrap().sum().backward();
+        assert!(x.grad(&grads).is_some());
+        let gp = GradientsParams::from_grads(grads, &g);
+        assert!(gp.is_empty(), "{} translator gradients", gp.len());
+        let grads = g.forward(x).unwrap().sum().backward();
+        assert!(!GradientsParams::from_grads(grads, &g).is_empty());
+    }
 
     #[test]
     fn global_norm_clip_scales_all_gradients_together() {

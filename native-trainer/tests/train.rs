@@ -28,9 +28,14 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// A bundle of the synthetic FLAME model and SMIRK's assets, no weights.
+/// A bundle of the synthetic FLAME model and SMIRK's assets, no weights; one per test (the
+/// tests run in parallel threads, and one writing the file while another reads it fails).
 fn model_bundle() -> PathBuf {
-    let p = tmp("model").join("model.bundle");
+    let test = std::thread::current()
+        .name()
+        .unwrap_or("main")
+        .replace(':', "_");
+    let p = tmp(&format!("model-{test}")).join("model.bundle");
     let flame =
         load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap();
     let assets = fs::assets_from_dir(&shared("assets/smirk"), flame.num_vertices).unwrap();
@@ -160,4 +165,33 @@ fn bad_configs_are_refused_before_training() {
     c.model = "/nonexistent/model.bundle".into();
     let e = Run::open(c, None, &device).err().unwrap().to_string();
     assert!(e.contains("model.bundle"), "{e}");
+}
+
+#[test]
+fn emotion_loss_from_a_network_file_trains_and_is_logged() {
+    let device = Device::default();
+    let model = model_bundle();
+    let out = tmp("emotion");
+    // A narrow network in the official checkpoint layout (the real one has width 64).
+    let net = out.join("emotion.ckpt");
+    smirk_trainer::emotion::EmotionLoss::random(4, &device, None)
+        .save_checkpoint(&net, &[])
+        .unwrap();
+    let c = config(&model, &out, 2)
+        .with_overrides(&[
+            format!("emotion_network={:?}", net.display().to_string()),
+            "train.loss_weights.emotion_loss=1.0".into(),
+            "train.batch_size=2".into(),
+        ])
+        .unwrap();
+    let mut run = Run::open(c, None, &device).unwrap();
+    let d = run.trainer.emotion_description();
+    assert!(d.starts_with("on") && d.contains("emotion.ckpt"), "{d}");
+    run.train(Arc::new(AtomicBool::new(false))).unwrap();
+    let l = losses(&out);
+    assert_eq!(l.len(), 2);
+    for x in &l {
+        let e = x["emotion_loss"].as_f64().unwrap();
+        assert!(e.is_finite() && e > 0.0, "{x}");
+    }
 }
