@@ -172,6 +172,9 @@ pub struct Request {
     pub edit: Option<String>,
     /// Encoder / translator as trained (separate BatchNorm passes) rather than folded.
     pub unfused: bool,
+    /// Folded networks on burn's modules even on the CPU (the kernels they were replaced by
+    /// in `src/kernels` otherwise).
+    pub burn_kernels: bool,
     pub plan: Plan,
 }
 
@@ -215,8 +218,16 @@ pub fn run(
                 json!({"n_shape": c.n_shape, "n_exp": c.n_exp}),
             );
             // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused).
-            let folded = (!req.unfused).then(|| enc.for_inference());
+            let folded = match (req.unfused, req.burn_kernels) {
+                (true, _) => None,
+                (false, true) => Some(enc.for_inference_burn()),
+                (false, false) => Some(enc.for_inference()?),
+            };
             extra.insert("batchnorm".into(), json!(batchnorm(req.unfused)));
+            extra.insert(
+                "kernels".into(),
+                json!(folded.as_ref().map_or("burn", |f| f.kernels())),
+            );
             let input = uniform(3 * CROP_SIZE * CROP_SIZE, 1);
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(
@@ -281,8 +292,16 @@ pub fn run(
                 json!({"in": c.in_channels, "out": c.out_channels, "F": c.init_features, "R": c.res_blocks}),
             );
             // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused).
-            let folded = (!req.unfused).then(|| g.for_inference());
+            let folded = match (req.unfused, req.burn_kernels) {
+                (true, _) => None,
+                (false, true) => Some(g.for_inference_burn()),
+                (false, false) => Some(g.for_inference()?),
+            };
             extra.insert("batchnorm".into(), json!(batchnorm(req.unfused)));
+            extra.insert(
+                "kernels".into(),
+                json!(folded.as_ref().map_or("burn", |f| f.kernels())),
+            );
             let input = uniform(c.in_channels * CROP_SIZE * CROP_SIZE, 2);
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(

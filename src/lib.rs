@@ -15,6 +15,7 @@ pub mod flame;
 pub mod gpu_render;
 pub mod image_io;
 pub mod io;
+pub mod kernels;
 pub mod masking;
 pub mod model_data;
 pub mod obj;

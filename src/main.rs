@@ -186,6 +186,10 @@ struct BenchArgs {
     /// of its inference form (BatchNorm folded into the convolutions, what the pipeline runs).
     #[arg(long)]
     unfused: bool,
+    /// Encoder / translator on the CPU: run the folded network on burn's modules instead of
+    /// smirk's CPU kernels (src/kernels), to compare the two.
+    #[arg(long)]
+    burn_kernels: bool,
     #[command(flatten)]
     device: DeviceArg,
 }
@@ -478,6 +482,7 @@ fn run(cmd: Command) -> Result<()> {
                     landmarks,
                     edit: a.edit,
                     unfused: a.unfused,
+                    burn_kernels: a.burn_kernels,
                     plan: bench::Plan {
                         iters: a.iters,
                         warmup: a.warmup,

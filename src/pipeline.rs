@@ -282,8 +282,8 @@ impl Smirk {
             flame_device: device.clone(),
             #[cfg(feature = "wgpu")]
             gpu_render: None,
-            encoder: encoder.map(|e| e.for_inference()),
-            translator: translator.map(|t| t.for_inference()),
+            encoder: encoder.map(|e| e.for_inference()).transpose()?,
+            translator: translator.map(|t| t.for_inference()).transpose()?,
             render_triangles,
             region_weights,
             size: CROP_SIZE,

@@ -15,6 +15,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::encoder::inference::fold_batchnorm;
 use crate::error::{Result, SmirkError};
+use crate::kernels::translator::CpuGenerator;
 
 /// (in_channels, out_channels, init_features, res_blocks); released weights: (6, 3, 32, 5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -165,9 +166,9 @@ impl Stage for ResBlock {
 
 /// [`UNetBlock`] with its BatchNorms folded into the convolutions.
 #[derive(Debug, Clone)]
-struct FoldedUNetBlock {
-    conv1: Conv2d,
-    conv2: Conv2d,
+pub(crate) struct FoldedUNetBlock {
+    pub(crate) conv1: Conv2d,
+    pub(crate) conv2: Conv2d,
 }
 
 impl FoldedUNetBlock {
@@ -187,9 +188,9 @@ impl Stage for FoldedUNetBlock {
 
 /// [`ResBlock`] with its BatchNorms folded into the convolutions.
 #[derive(Debug, Clone)]
-struct FoldedResBlock {
-    conv1: Conv2d,
-    conv2: Conv2d,
+pub(crate) struct FoldedResBlock {
+    pub(crate) conv1: Conv2d,
+    pub(crate) conv2: Conv2d,
 }
 
 impl Stage for FoldedResBlock {
@@ -351,10 +352,33 @@ impl SmirkGenerator {
 
     /// The inference form of these weights: every BatchNorm folded into the convolution before
     /// it (running statistics, as in eval mode). Same outputs as [`Self::forward`] up to float
-    /// rounding; the trainer keeps this unfused form.
-    pub fn for_inference(&self) -> InferenceGenerator {
-        let f = FoldedUNetBlock::new;
+    /// rounding; the trainer keeps this unfused form. On burn's CPU backend it runs the kernels
+    /// of [`crate::kernels`]; elsewhere burn's modules ([`Self::for_inference_burn`]).
+    pub fn for_inference(&self) -> Result<InferenceGenerator> {
+        let burn = self.for_inference_burn();
+        if self.devices().first() != Some(&Device::flex()) {
+            return Ok(burn);
+        }
+        let Form::Burn(folded) = &burn.form else {
+            unreachable!("for_inference_burn builds the burn form")
+        };
+        Ok(InferenceGenerator {
+            form: Form::Cpu(Box::new(CpuGenerator::new(folded)?)),
+            config: burn.config,
+        })
+    }
+
+    /// The inference form on burn's modules whatever the device (to compare the kernels with).
+    pub fn for_inference_burn(&self) -> InferenceGenerator {
         InferenceGenerator {
+            form: Form::Burn(Box::new(self.folded())),
+            config: self.config(),
+        }
+    }
+
+    fn folded(&self) -> FoldedGenerator {
+        let f = FoldedUNetBlock::new;
+        FoldedGenerator {
             encoders: [
                 &self.encoder1,
                 &self.encoder2,
@@ -382,21 +406,34 @@ impl SmirkGenerator {
             .map(f),
             conv: self.conv.clone(),
             pool: self.pool.clone(),
-            config: self.config(),
         }
     }
 }
 
-/// [`SmirkGenerator`] for inference ([`SmirkGenerator::for_inference`]): BatchNorm folded.
+/// The U-Net with BatchNorm folded, on burn's modules (any backend).
+#[derive(Debug, Clone)]
+pub(crate) struct FoldedGenerator {
+    pub(crate) encoders: [FoldedUNetBlock; 4],
+    pub(crate) bottleneck: FoldedUNetBlock,
+    pub(crate) resnet_blocks: Vec<FoldedResBlock>,
+    pub(crate) upconvs: [ConvTranspose2d; 4],
+    pub(crate) decoders: [FoldedUNetBlock; 4],
+    pub(crate) conv: Conv2d,
+    pool: MaxPool2d,
+}
+
+#[derive(Debug, Clone)]
+enum Form {
+    Burn(Box<FoldedGenerator>),
+    /// burn's CPU backend: the specialised kernels of [`crate::kernels`].
+    Cpu(Box<CpuGenerator>),
+}
+
+/// [`SmirkGenerator`] for inference ([`SmirkGenerator::for_inference`]): BatchNorm folded, run
+/// by burn's modules or, on burn's CPU backend, by [`crate::kernels`].
 #[derive(Debug, Clone)]
 pub struct InferenceGenerator {
-    encoders: [FoldedUNetBlock; 4],
-    bottleneck: FoldedUNetBlock,
-    resnet_blocks: Vec<FoldedResBlock>,
-    upconvs: [ConvTranspose2d; 4],
-    decoders: [FoldedUNetBlock; 4],
-    conv: Conv2d,
-    pool: MaxPool2d,
+    form: Form,
     config: TranslatorConfig,
 }
 
@@ -405,20 +442,32 @@ impl InferenceGenerator {
         self.config
     }
 
+    /// Which implementation runs: `"cpu kernels"` or `"burn"`.
+    pub fn kernels(&self) -> &'static str {
+        match self.form {
+            Form::Burn(_) => "burn",
+            Form::Cpu(_) => "cpu kernels",
+        }
+    }
+
     /// As [`SmirkGenerator::forward`].
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         check_input(&x, self.config)?;
-        let [e1, e2, e3, e4] = &self.encoders;
-        let [u4, u3, u2, u1] = &self.upconvs;
-        let [d4, d3, d2, d1] = &self.decoders;
+        let g = match &self.form {
+            Form::Cpu(cpu) => return cpu.forward(x),
+            Form::Burn(g) => g,
+        };
+        let [e1, e2, e3, e4] = &g.encoders;
+        let [u4, u3, u2, u1] = &g.upconvs;
+        let [d4, d3, d2, d1] = &g.decoders;
         Ok(UNet {
             encoders: [e1, e2, e3, e4],
-            bottleneck: &self.bottleneck,
-            resnet_blocks: &self.resnet_blocks,
+            bottleneck: &g.bottleneck,
+            resnet_blocks: &g.resnet_blocks,
             upconvs: [u4, u3, u2, u1],
             decoders: [d4, d3, d2, d1],
-            conv: &self.conv,
-            pool: &self.pool,
+            conv: &g.conv,
+            pool: &g.pool,
         }
         .forward(x))
     }

@@ -23,9 +23,28 @@ fn networks() -> &'static Networks {
     N.get_or_init(|| checkpoint::load(&checkpoint_path(), &device()).unwrap())
 }
 
-/// The encoder's outputs on the reference images; `folded`: its inference form (BatchNorm
-/// folded into the convolutions, what the pipeline runs).
-fn encoder_outputs(net: &Networks, folded: bool) -> Vec<(&'static str, Vec<f32>)> {
+/// Which form of a network runs.
+#[derive(Clone, Copy, PartialEq)]
+enum Form {
+    /// As trained: separate BatchNorm passes.
+    Unfused,
+    /// BatchNorm folded, on burn's modules.
+    FoldedBurn,
+    /// What the pipeline runs (`for_inference`): on the CPU, smirk's kernels (src/kernels).
+    Inference,
+}
+
+/// On the CPU device the inference form must be the kernels, not burn's modules.
+fn check_kernels(kernels: &str) {
+    if device() == burn::tensor::Device::flex() {
+        assert_eq!(kernels, "cpu kernels");
+    } else {
+        assert_eq!(kernels, "burn");
+    }
+}
+
+/// The encoder's outputs on the reference images in the given form.
+fn encoder_outputs(net: &Networks, form: Form) -> Vec<(&'static str, Vec<f32>)> {
     let device = device();
     let r = npz("encoder_ref.npz");
     let x = Tensor::<4>::from_data(
@@ -33,10 +52,14 @@ fn encoder_outputs(net: &Networks, folded: bool) -> Vec<(&'static str, Vec<f32>)
         &device,
     );
     let enc = net.smirk_encoder.as_ref().unwrap();
-    let o = if folded {
-        enc.for_inference().forward(x).unwrap()
-    } else {
-        enc.forward(x).unwrap()
+    let o = match form {
+        Form::Unfused => enc.forward(x).unwrap(),
+        Form::FoldedBurn => enc.for_inference_burn().forward(x).unwrap(),
+        Form::Inference => {
+            let e = enc.for_inference().unwrap();
+            check_kernels(e.kernels());
+            e.forward(x).unwrap()
+        }
     };
     vec![
         ("pose_params", to_vec(o.pose_params)),
@@ -60,21 +83,29 @@ fn translator_output(net: &Networks) -> Vec<f32> {
     to_vec(net.smirk_generator.as_ref().unwrap().forward(x).unwrap())
 }
 
-/// As [`translator_output`] with the inference form (BatchNorm folded, what the pipeline runs).
-fn folded_translator_output(net: &Networks) -> Vec<f32> {
+/// As [`translator_output`] with BatchNorm folded: on burn's modules (`burn`), or what the
+/// pipeline runs (on the CPU, smirk's kernels).
+fn folded_translator_output(net: &Networks, burn: bool) -> Vec<f32> {
     let r = npz("generator_ref.npz");
     let x = Tensor::<4>::from_data(
         TensorData::new(f32s(&r, "input"), [2, 6, 224, 224]),
         &device(),
     );
-    let g = net.smirk_generator.as_ref().unwrap().for_inference();
+    let g = net.smirk_generator.as_ref().unwrap();
+    let g = if burn {
+        g.for_inference_burn()
+    } else {
+        let g = g.for_inference().unwrap();
+        check_kernels(g.kernels());
+        g
+    };
     to_vec(g.forward(x).unwrap())
 }
 
 #[test]
 fn encoder_matches_official() {
     let r = npz("encoder_ref.npz");
-    for (name, ours) in encoder_outputs(networks(), false) {
+    for (name, ours) in encoder_outputs(networks(), Form::Unfused) {
         assert_close(name, &ours, &f32s(&r, name), 2e-4);
     }
 }
@@ -82,7 +113,15 @@ fn encoder_matches_official() {
 #[test]
 fn folded_encoder_matches_official() {
     let r = npz("encoder_ref.npz");
-    for (name, ours) in encoder_outputs(networks(), true) {
+    for (name, ours) in encoder_outputs(networks(), Form::FoldedBurn) {
+        assert_close(name, &ours, &f32s(&r, name), 2e-4);
+    }
+}
+
+#[test]
+fn inference_encoder_matches_official() {
+    let r = npz("encoder_ref.npz");
+    for (name, ours) in encoder_outputs(networks(), Form::Inference) {
         assert_close(name, &ours, &f32s(&r, name), 2e-4);
     }
 }
@@ -103,7 +142,18 @@ fn folded_translator_matches_official() {
     let r = npz("generator_ref.npz");
     assert_close(
         "folded translator",
-        &folded_translator_output(networks()),
+        &folded_translator_output(networks(), true),
+        &f32s(&r, "output"),
+        2e-4,
+    );
+}
+
+#[test]
+fn inference_translator_matches_official() {
+    let r = npz("generator_ref.npz");
+    assert_close(
+        "inference translator",
+        &folded_translator_output(networks(), false),
         &f32s(&r, "output"),
         2e-4,
     );

@@ -10,9 +10,13 @@ use burn::nn::{BatchNorm, Linear};
 use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
 
+use burn::module::Module;
+use burn::tensor::Device;
+
 use super::mobilenet::{Block, MobileNetV3};
 use super::{EncoderConfig, EncoderOutput, SmirkEncoder, check_input, outputs};
 use crate::error::Result;
+use crate::kernels::encoder::CpuEncoder;
 
 /// `conv` followed by `bn` (inference statistics) as one convolution with a bias.
 pub fn fold_batchnorm(conv: &Conv2d, bn: &BatchNorm) -> Conv2d {
@@ -34,8 +38,8 @@ pub fn fold_batchnorm(conv: &Conv2d, bn: &BatchNorm) -> Conv2d {
 /// One timm block, folded: its convolutions in order, each with "ReLU after", and the skip.
 #[derive(Debug, Clone)]
 pub struct FoldedBlock {
-    layers: Vec<(Conv2d, bool)>,
-    has_skip: bool,
+    pub(crate) layers: Vec<(Conv2d, bool)>,
+    pub(crate) has_skip: bool,
 }
 
 impl FoldedBlock {
@@ -82,8 +86,8 @@ impl FoldedBlock {
 /// A MobileNetV3 backbone with its BatchNorms folded.
 #[derive(Debug, Clone)]
 pub struct FoldedMobileNetV3 {
-    stem: Conv2d,
-    blocks: Vec<FoldedBlock>,
+    pub(crate) stem: Conv2d,
+    pub(crate) blocks: Vec<FoldedBlock>,
 }
 
 impl FoldedMobileNetV3 {
@@ -105,30 +109,62 @@ impl FoldedMobileNetV3 {
     }
 }
 
-/// [`SmirkEncoder`] for inference: the three backbones folded, the same heads.
+/// The three backbones folded, the same heads, on burn's modules (any backend).
+#[derive(Debug, Clone)]
+pub struct FoldedEncoder {
+    pub(crate) pose: FoldedMobileNetV3,
+    pub(crate) shape: FoldedMobileNetV3,
+    pub(crate) expression: FoldedMobileNetV3,
+    pub(crate) pose_cam_layer: Linear,
+    pub(crate) shape_layer: Linear,
+    pub(crate) expression_layer: Linear,
+}
+
+#[derive(Debug, Clone)]
+enum Form {
+    Burn(Box<FoldedEncoder>),
+    /// burn's CPU backend: the specialised kernels of [`crate::kernels`].
+    Cpu(Box<CpuEncoder>),
+}
+
+/// [`SmirkEncoder`] for inference: BatchNorm folded, run by burn's modules or, on burn's CPU
+/// backend, by [`crate::kernels`].
 #[derive(Debug, Clone)]
 pub struct InferenceEncoder {
-    pose: FoldedMobileNetV3,
-    shape: FoldedMobileNetV3,
-    expression: FoldedMobileNetV3,
-    pose_cam_layer: Linear,
-    shape_layer: Linear,
-    expression_layer: Linear,
+    form: Form,
     config: EncoderConfig,
 }
 
 impl SmirkEncoder {
     /// The inference form of these weights (BatchNorm folded into the convolutions, running
     /// statistics as in eval mode). Same outputs as [`SmirkEncoder::forward`] up to float
-    /// rounding.
-    pub fn for_inference(&self) -> InferenceEncoder {
+    /// rounding. On burn's CPU backend it runs the kernels of [`crate::kernels`]; elsewhere
+    /// burn's modules ([`Self::for_inference_burn`]).
+    pub fn for_inference(&self) -> Result<InferenceEncoder> {
+        let burn = self.for_inference_burn();
+        if self.devices().first() != Some(&Device::flex()) {
+            return Ok(burn);
+        }
+        let Form::Burn(folded) = &burn.form else {
+            unreachable!("for_inference_burn builds the burn form")
+        };
+        Ok(InferenceEncoder {
+            form: Form::Cpu(Box::new(CpuEncoder::new(folded)?)),
+            config: burn.config,
+        })
+    }
+
+    /// The inference form on burn's modules whatever the device (to compare the kernels with).
+    pub fn for_inference_burn(&self) -> InferenceEncoder {
         InferenceEncoder {
-            pose: FoldedMobileNetV3::new(&self.pose_encoder.encoder),
-            shape: FoldedMobileNetV3::new(&self.shape_encoder.encoder),
-            expression: FoldedMobileNetV3::new(&self.expression_encoder.encoder),
-            pose_cam_layer: self.pose_encoder.pose_cam_layers[0].clone(),
-            shape_layer: self.shape_encoder.shape_layers[0].clone(),
-            expression_layer: self.expression_encoder.expression_layers[0].clone(),
+            form: Form::Burn(Box::new(FoldedEncoder {
+                pose: FoldedMobileNetV3::new(&self.pose_encoder.encoder),
+                shape: FoldedMobileNetV3::new(&self.shape_encoder.encoder),
+                expression: FoldedMobileNetV3::new(&self.expression_encoder.encoder),
+                pose_cam_layer: self.pose_encoder.pose_cam_layers[0].clone(),
+                shape_layer: self.shape_encoder.shape_layers[0].clone(),
+                expression_layer: self.expression_encoder.expression_layers[0].clone(),
+            })),
             config: self.config(),
         }
     }
@@ -139,17 +175,29 @@ impl InferenceEncoder {
         self.config
     }
 
+    /// Which implementation runs: `"cpu kernels"` or `"burn"`.
+    pub fn kernels(&self) -> &'static str {
+        match self.form {
+            Form::Burn(_) => "burn",
+            Form::Cpu(_) => "cpu kernels",
+        }
+    }
+
     /// As [`SmirkEncoder::forward`].
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
-        let features_pose = self.pose.pooled_features(images.clone());
-        let features_shape = self.shape.pooled_features(images.clone());
-        let features_expression = self.expression.pooled_features(images);
+        let e = match &self.form {
+            Form::Cpu(cpu) => return cpu.forward(images, self.config.n_exp),
+            Form::Burn(e) => e,
+        };
+        let features_pose = e.pose.pooled_features(images.clone());
+        let features_shape = e.shape.pooled_features(images.clone());
+        let features_expression = e.expression.pooled_features(images);
         Ok(outputs(
             self.config.n_exp,
-            self.pose_cam_layer.forward(features_pose.clone()),
-            self.shape_layer.forward(features_shape.clone()),
-            self.expression_layer.forward(features_expression.clone()),
+            e.pose_cam_layer.forward(features_pose.clone()),
+            e.shape_layer.forward(features_shape.clone()),
+            e.expression_layer.forward(features_expression.clone()),
             [features_pose, features_shape, features_expression],
         ))
     }

@@ -193,7 +193,7 @@ fn check_input(images: &Tensor<4>) -> Result<()> {
 
 /// The heads' outputs split into parameters (jaw and eyelids clamped); `features`: pose,
 /// shape, expression.
-fn outputs(
+pub(crate) fn outputs(
     n_exp: usize,
     pose_cam: Tensor<2>,
     shape_params: Tensor<2>,

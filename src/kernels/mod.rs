@@ -1,0 +1,1276 @@
+//! CPU kernels for inference: the convolutions the encoder (depthwise 3x3, pointwise 1x1) and
+//! the translator (dense 3x3 by Winograd F(2x2, 3x3), 2x2 transposed) spend their time in, on
+//! one image at a time in CHW layout, with bias, activation and skip fused into each
+//! convolution's output pass. Hand-written because burn flex's convolutions are general
+//! purpose (an NHWC copy per call, separate bias and activation passes, no Winograd); these are
+//! the specialised kernels issue 6 asks for. Matrix products go to the `gemm` crate (AVX-512 /
+//! AVX2+FMA on x86 picked at run time, SIMD128 on wasm). The element-wise loops are written as
+//! slice zips so that they vectorise. [`encoder`] and [`translator`] build the networks from
+//! their folded burn modules; the pipeline runs them when the device is burn's CPU backend.
+
+pub mod encoder;
+pub mod translator;
+
+use burn::tensor::Tensor;
+
+use crate::error::{Result, SmirkError};
+
+/// One image's feature map, `[c, h, w]` row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fmap {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub data: Vec<f32>,
+}
+
+impl Fmap {
+    pub fn zeros(c: usize, h: usize, w: usize) -> Self {
+        Fmap {
+            c,
+            h,
+            w,
+            data: vec![0.0; c * h * w],
+        }
+    }
+
+    /// A map whose every value the caller writes (contents unspecified until then).
+    fn scratch(c: usize, h: usize, w: usize) -> Self {
+        Fmap {
+            c,
+            h,
+            w,
+            data: scratch(c * h * w),
+        }
+    }
+
+    fn plane(&self, c: usize) -> &[f32] {
+        let n = self.h * self.w;
+        &self.data[c * n..(c + 1) * n]
+    }
+
+    /// Channel concatenation (`torch.cat(dim=1)`): CHW planes simply follow each other.
+    pub fn concat(mut self, other: &Fmap) -> Fmap {
+        assert_eq!(
+            (self.h, self.w),
+            (other.h, other.w),
+            "concat of unequal maps"
+        );
+        self.data.extend_from_slice(&other.data);
+        self.c += other.c;
+        self
+    }
+}
+
+impl Drop for Fmap {
+    fn drop(&mut self) {
+        recycle(std::mem::take(&mut self.data));
+    }
+}
+
+// Buffers handed back by finished layers for the next ones (per thread, at most `POOL_MAX`):
+// in steady state a forward pass neither allocates nor zero-fills its maps.
+thread_local! {
+    static POOL: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+const POOL_MAX: usize = 48;
+
+/// `n` floats with unspecified (initialised) contents, for a caller that overwrites them all.
+fn scratch(n: usize) -> Vec<f32> {
+    let reused = POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        let best = (0..p.len())
+            .filter(|&i| p[i].capacity() >= n)
+            .min_by_key(|&i| p[i].capacity());
+        best.map(|i| p.swap_remove(i))
+    });
+    match reused {
+        Some(mut v) => {
+            if v.len() >= n {
+                v.truncate(n);
+            } else {
+                v.resize(n, 0.0);
+            }
+            v
+        }
+        None => vec![0.0; n],
+    }
+}
+
+fn recycle(v: Vec<f32>) {
+    if v.capacity() == 0 {
+        return;
+    }
+    POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        if p.len() < POOL_MAX {
+            p.push(v);
+        }
+    });
+}
+
+/// What follows a convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    None,
+    Relu,
+    Sigmoid,
+}
+
+/// How a 3x3 convolution pads its input by one pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pad {
+    Zero,
+    /// `torch.nn.ReflectionPad2d(1)` (the edge pixel is not repeated).
+    Reflect,
+}
+
+/// Host copy of a tensor as `f32`, whatever its stored precision.
+pub(crate) fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
+}
+
+#[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+const PARALLELISM: gemm::Parallelism = gemm::Parallelism::Rayon(0);
+#[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+const PARALLELISM: gemm::Parallelism = gemm::Parallelism::None;
+
+/// `dst[m×n] = a[m×k] · b[k×n]`, all row-major with the given row strides (leading dimensions).
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    ldd: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= (m - 1) * ldd + n, "matmul: dst too short");
+    // SAFETY: `dst` holds every element written (row-major, column stride 1, row stride ldd).
+    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [ldd, 1], a, [lda, 1], b, ldb) }
+}
+
+/// Column-major `a` (`[k][m]` in memory) and `dst` (`dst[j·m + i] = (a · b)[i][j]`):
+/// gemm's preferred layouts, no transposition when packing.
+fn matmul_cm(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], b: &[f32], ldb: usize) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= m * n, "matmul: dst too short");
+    // SAFETY: `dst` holds every element written (row stride 1, column stride m).
+    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [1, m], a, [1, m], b, ldb) }
+}
+
+/// [`matmul`] into a new `m×n` matrix.
+fn matmul_new(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+) -> Vec<f32> {
+    let mut v = scratch(m * n);
+    matmul(m, n, k, &mut v, n, a, lda, b, ldb);
+    v
+}
+
+/// # Safety
+/// `dst` must be valid for writes of element (i, j) at `i·rs + j·cs` for `i < m`, `j < n`
+/// (`[rs, cs] = strides`); `m, n > 0`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    strides: [usize; 2],
+    a: &[f32],
+    a_strides: [usize; 2],
+    b: &[f32],
+    ldb: usize,
+) {
+    if k == 0 {
+        for r in 0..m {
+            for c in 0..n {
+                // SAFETY: inside the rows and columns the caller vouches for.
+                unsafe { dst.add(r * strides[0] + c * strides[1]).write(0.0) };
+            }
+        }
+        return;
+    }
+    // The pointer arithmetic in gemm stays inside these slices.
+    assert!(
+        a.len() > (m - 1) * a_strides[0] + (k - 1) * a_strides[1],
+        "matmul: lhs too short"
+    );
+    assert!(b.len() >= (k - 1) * ldb + n, "matmul: rhs too short");
+    // SAFETY: the asserts bound every element gemm reads, the caller every element it writes;
+    // with `read_dst = false` gemm never reads `dst`, which does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            strides[1] as isize,
+            strides[0] as isize,
+            false,
+            a.as_ptr(),
+            a_strides[1] as isize,
+            a_strides[0] as isize,
+            b.as_ptr(),
+            1,
+            ldb as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            PARALLELISM,
+        )
+    }
+}
+
+/// `max(v, 0)` as a compare and select: `f32::max`'s NaN rule costs a libm call (`fmaxf`) in
+/// wasm and a fix-up natively.
+#[inline(always)]
+fn relu(v: f32) -> f32 {
+    if v > 0.0 { v } else { 0.0 }
+}
+
+/// The larger of two values (either one when they compare equal), as a compare and select.
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a >= b { a } else { b }
+}
+
+/// `(top, left, bottom, right)` of TensorFlow's 'SAME' padding (timm's `tf_` models): the odd
+/// pixel goes to the bottom/right.
+pub fn same_padding(h: usize, w: usize, k: usize, stride: usize) -> [usize; 4] {
+    let total = |n: usize| {
+        let out = n.div_ceil(stride);
+        ((out - 1) * stride + k).saturating_sub(n)
+    };
+    let (th, tw) = (total(h), total(w));
+    [th / 2, tw / 2, th - th / 2, tw - tw / 2]
+}
+
+/// Copy one `h×w` plane into `dst` (`(h+t+b) × (w+l+r)`) with zero or reflected borders.
+/// Reflection needs `t, b < h` and `l, r < w`.
+fn pad_plane(src: &[f32], h: usize, w: usize, pads: [usize; 4], mode: Pad, dst: &mut [f32]) {
+    let [t, l, b, r] = pads;
+    let (hp, wp) = (h + t + b, w + l + r);
+    debug_assert_eq!(dst.len(), hp * wp);
+    let reflect = |i: isize, n: usize| -> usize {
+        let n = n as isize;
+        let i = if i < 0 { -i } else { i };
+        (if i >= n { 2 * (n - 1) - i } else { i }) as usize
+    };
+    for y in 0..hp {
+        let row = &mut dst[y * wp..(y + 1) * wp];
+        let sy = y as isize - t as isize;
+        let inside = sy >= 0 && (sy as usize) < h;
+        if !inside && mode == Pad::Zero {
+            row.fill(0.0);
+            continue;
+        }
+        let sy = reflect(sy, h);
+        let s = &src[sy * w..(sy + 1) * w];
+        row[l..l + w].copy_from_slice(s);
+        for x in 0..l {
+            row[x] = match mode {
+                Pad::Zero => 0.0,
+                Pad::Reflect => s[reflect(x as isize - l as isize, w)],
+            };
+        }
+        for x in l + w..wp {
+            row[x] = match mode {
+                Pad::Zero => 0.0,
+                Pad::Reflect => s[reflect(x as isize - l as isize, w)],
+            };
+        }
+    }
+}
+
+/// Defines each element-wise loop twice, for the baseline target and with AVX2+FMA enabled,
+/// and a dispatcher that picks the latter where the CPU has it (run-time detection, cached by
+/// std). The loops are plain slice zips; what changes is how wide LLVM vectorises them.
+/// Numerics are identical: no FMA contraction either way.
+macro_rules! multiversion {
+    ($($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block)*) => {
+        mod baseline {
+            #[allow(unused_imports)]
+            use super::*;
+            $(#[inline] pub fn $name($($arg: $ty),*) $body)*
+        }
+        #[cfg(target_arch = "x86_64")]
+        mod avx2 {
+            #[allow(unused_imports)]
+            use super::*;
+            $(#[target_feature(enable = "avx2,fma")] pub fn $name($($arg: $ty),*) $body)*
+        }
+        $($(#[$m])* fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has the features `avx2::$name` is compiled for.
+                return unsafe { avx2::$name($($arg),*) };
+            }
+            baseline::$name($($arg),*)
+        })*
+    };
+}
+
+multiversion! {
+    /// `v += bias`, then the activation, over one output plane (and the skip, added last).
+    fn epilogue(v: &mut [f32], bias: f32, act: Act, skip: Option<&[f32]>) {
+        match act {
+            Act::None => v.iter_mut().for_each(|x| *x += bias),
+            Act::Relu => v.iter_mut().for_each(|x| *x = relu(*x + bias)),
+            Act::Sigmoid => v
+                .iter_mut()
+                .for_each(|x| *x = 1.0 / (1.0 + (-(*x + bias)).exp())),
+        }
+        if let Some(s) = skip {
+            v.iter_mut().zip(s).for_each(|(x, s)| *x += s);
+        }
+    }
+
+    /// Even and odd columns of a row: `even[j] = row[2j]`, `odd[j] = row[2j+1]` (stride-2
+    /// access turned into two contiguous ones); missing trailing entries are 0.
+    fn deinterleave(row: &[f32], even: &mut [f32], odd: &mut [f32]) {
+        let pairs = row.chunks_exact(2);
+        let rest = pairs.remainder();
+        let n = pairs.len();
+        for ((e, o), p) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+            *e = p[0];
+            *o = p[1];
+        }
+        let (ne, no) = (n.min(even.len()), n.min(odd.len()));
+        even[ne..].fill(0.0);
+        odd[no..].fill(0.0);
+        if let (Some(r), Some(e)) = (rest.first(), even.get_mut(n)) {
+            *e = *r;
+        }
+    }
+
+    fn add_to(out: &mut [f32], a: &[f32], b: &[f32]) {
+        out.iter_mut()
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (a, b))| *o = a + b);
+    }
+
+    fn sub_to(out: &mut [f32], a: &[f32], b: &[f32]) {
+        out.iter_mut()
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (a, b))| *o = a - b);
+    }
+
+    /// `out = p + q + r`
+    fn sum3(out: &mut [f32], p: &[f32], q: &[f32], r: &[f32]) {
+        out.iter_mut()
+            .zip(p.iter().zip(q.iter().zip(r)))
+            .for_each(|(o, (p, (q, r)))| *o = p + q + r);
+    }
+
+    /// `out = p − q − r`
+    fn diff3(out: &mut [f32], p: &[f32], q: &[f32], r: &[f32]) {
+        out.iter_mut()
+            .zip(p.iter().zip(q.iter().zip(r)))
+            .for_each(|(o, (p, (q, r)))| *o = p - q - r);
+    }
+
+    /// `out[2j] = a[j] + bias`, `out[2j+1] = b[j] + bias`.
+    fn interleave(out: &mut [f32], a: &[f32], b: &[f32], bias: f32) {
+        out.chunks_exact_mut(2)
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (a, b))| {
+                o[0] = a + bias;
+                o[1] = b + bias;
+            });
+    }
+
+    /// A 3x3 depthwise convolution's outputs as one loop: `rows[ky][kx]` holds tap (ky, kx)'s
+    /// input for each output (each at least `out.len()` long), then bias and activation.
+    fn depthwise_row(out: &mut [f32], rows: [[&[f32]; 3]; 3], k: &[f32], bias: f32, relu: bool) {
+        let n = out.len();
+        let [[a0, a1, a2], [b0, b1, b2], [c0, c1, c2]] =
+            rows.map(|r| r.map(|s| &s[..n]));
+        let k: &[f32; 9] = k.try_into().expect("nine taps");
+        for i in 0..n {
+            let v = bias
+                + k[0] * a0[i]
+                + k[1] * a1[i]
+                + k[2] * a2[i]
+                + k[3] * b0[i]
+                + k[4] * b1[i]
+                + k[5] * b2[i]
+                + k[6] * c0[i]
+                + k[7] * c1[i]
+                + k[8] * c2[i];
+            out[i] = if relu { self::relu(v) } else { v };
+        }
+    }
+
+    /// `v[i] += bias[i mod n]`, then the activation (`n = bias.len()`).
+    fn bias_act(v: &mut [f32], bias: &[f32], act: Act) {
+        for chunk in v.chunks_exact_mut(bias.len()) {
+            match act {
+                Act::None => chunk.iter_mut().zip(bias).for_each(|(x, b)| *x += b),
+                Act::Relu => chunk
+                    .iter_mut()
+                    .zip(bias)
+                    .for_each(|(x, b)| *x = relu(*x + b)),
+                Act::Sigmoid => chunk
+                    .iter_mut()
+                    .zip(bias)
+                    .for_each(|(x, b)| *x = 1.0 / (1.0 + (-(*x + b)).exp())),
+            }
+        }
+    }
+
+    /// `out += k · a`
+    fn axpy(out: &mut [f32], k: f32, a: &[f32]) {
+        out.iter_mut().zip(a).for_each(|(o, a)| *o += k * a);
+    }
+}
+
+/// Pointwise convolution (+ bias, activation, skip): a matrix product over the plane.
+#[derive(Debug, Clone)]
+pub struct Conv1x1 {
+    cout: usize,
+    cin: usize,
+    /// `[cout, cin]`
+    w: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+}
+
+impl Conv1x1 {
+    pub fn new(w: Vec<f32>, b: Vec<f32>, act: Act) -> Self {
+        let cout = b.len();
+        assert!(cout > 0 && w.len().is_multiple_of(cout), "1x1 weights");
+        Conv1x1 {
+            cout,
+            cin: w.len() / cout,
+            w,
+            b,
+            act,
+        }
+    }
+
+    pub fn forward(&self, x: &Fmap, skip: Option<&Fmap>) -> Fmap {
+        assert_eq!(x.c, self.cin, "1x1 conv input channels");
+        let hw = x.h * x.w;
+        let mut out = Fmap {
+            c: self.cout,
+            h: x.h,
+            w: x.w,
+            data: matmul_new(self.cout, hw, self.cin, &self.w, self.cin, &x.data, hw),
+        };
+        for (c, v) in out.data.chunks_exact_mut(hw).enumerate() {
+            epilogue(v, self.b[c], self.act, skip.map(|s| s.plane(c)));
+        }
+        out
+    }
+}
+
+/// Depthwise 3x3 convolution with TensorFlow 'SAME' padding, stride 1 or 2, fused bias + ReLU.
+#[derive(Debug, Clone)]
+pub struct Depthwise3x3 {
+    stride: usize,
+    /// `[c, 3, 3]`
+    w: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+}
+
+impl Depthwise3x3 {
+    pub fn new(w: Vec<f32>, b: Vec<f32>, stride: usize, act: Act) -> Self {
+        assert_eq!(w.len(), 9 * b.len(), "depthwise weights");
+        assert!(stride == 1 || stride == 2, "depthwise stride");
+        Depthwise3x3 { stride, w, b, act }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Fmap {
+        assert_eq!(x.c, self.b.len(), "depthwise channels");
+        let s = self.stride;
+        let [pt, pl, _, _] = same_padding(x.h, x.w, 3, s);
+        let (h, w) = (x.h, x.w);
+        let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
+        let relu = match self.act {
+            Act::None => false,
+            Act::Relu => true,
+            Act::Sigmoid => unreachable!("depthwise layers end in ReLU or nothing"),
+        };
+        let mut out = Fmap::scratch(x.c, oh, ow);
+        // Stride 2: each input row's even and odd columns (of the row padded on the left by
+        // `pl`), one extra zero at the end for the last tap; rows outside the image are zero.
+        let half = ow + 1;
+        let mut even = scratch(if s == 2 { h * half } else { 0 });
+        let mut odd = scratch(even.len());
+        let zeros = vec![0.0; w.max(half) + 2];
+        for c in 0..x.c {
+            let src = x.plane(c);
+            let k = &self.w[9 * c..9 * c + 9];
+            let bias = self.b[c];
+            let o = &mut out.data[c * oh * ow..(c + 1) * oh * ow];
+            // One output by the definition (zero padding), for the borders.
+            let one = |oy: usize, ox: usize| {
+                let mut v = bias;
+                for ky in 0..3 {
+                    let y = (oy * s + ky) as isize - pt as isize;
+                    if y < 0 || y >= h as isize {
+                        continue;
+                    }
+                    for kx in 0..3 {
+                        let xx = (ox * s + kx) as isize - pl as isize;
+                        if xx >= 0 && xx < w as isize {
+                            v += k[3 * ky + kx] * src[y as usize * w + xx as usize];
+                        }
+                    }
+                }
+                if relu { self::relu(v) } else { v }
+            };
+            if s == 1 && h >= 3 && w >= 3 {
+                // Interior: the plane read as one long row, tap (ky, kx) at offset
+                // (ky−1)·w + kx−1 from the output; the first and last column of each row wrap
+                // around and are redone below with the first and last row.
+                let (i0, i1) = (w + 1, (h - 1) * w - 1);
+                let t = |ky: usize, kx: usize| &src[i0 + ky * w + kx - w - 1..];
+                let rows = [0, 1, 2].map(|ky| [t(ky, 0), t(ky, 1), t(ky, 2)]);
+                depthwise_row(&mut o[i0..i1], rows, k, bias, relu);
+                // First and last rows: from zero-padded copies of the rows they read.
+                let mut pad = [vec![0.0; w + 2], vec![0.0; w + 2], vec![0.0; w + 2]];
+                for (oy, ys) in [
+                    (0, [None, Some(0), Some(1)]),
+                    (h - 1, [Some(h - 2), Some(h - 1), None]),
+                ] {
+                    for (p, y) in pad.iter_mut().zip(ys) {
+                        match y {
+                            Some(y) => p[1..w + 1].copy_from_slice(&src[y * w..(y + 1) * w]),
+                            None => p.fill(0.0),
+                        }
+                    }
+                    let rows = [0, 1, 2].map(|ky| [&pad[ky][0..], &pad[ky][1..], &pad[ky][2..]]);
+                    depthwise_row(&mut o[oy * w..(oy + 1) * w], rows, k, bias, relu);
+                }
+                // First and last columns of the other rows: the six taps inside the image.
+                let act = |v: f32| if relu { self::relu(v) } else { v };
+                for oy in 1..h - 1 {
+                    let r = |ky: usize| &src[(oy + ky - 1) * w..(oy + ky) * w];
+                    let (a, b, c) = (r(0), r(1), r(2));
+                    o[oy * w] = act(bias
+                        + k[1] * a[0]
+                        + k[2] * a[1]
+                        + k[4] * b[0]
+                        + k[5] * b[1]
+                        + k[7] * c[0]
+                        + k[8] * c[1]);
+                    let l = w - 1;
+                    o[oy * w + l] = act(bias
+                        + k[0] * a[l - 1]
+                        + k[1] * a[l]
+                        + k[3] * b[l - 1]
+                        + k[4] * b[l]
+                        + k[6] * c[l - 1]
+                        + k[7] * c[l]);
+                }
+            } else if s == 2 {
+                let mut row = vec![0.0; 2 * half];
+                for y in 0..h {
+                    row.fill(0.0);
+                    row[pl..pl + w].copy_from_slice(&src[y * w..(y + 1) * w]);
+                    deinterleave(
+                        &row,
+                        &mut even[y * half..(y + 1) * half],
+                        &mut odd[y * half..(y + 1) * half],
+                    );
+                }
+                for (oy, orow) in o.chunks_exact_mut(ow).enumerate() {
+                    let r = |ky: usize| -> [&[f32]; 3] {
+                        let y = (2 * oy + ky) as isize - pt as isize;
+                        if y < 0 || y >= h as isize {
+                            return [&zeros[..], &zeros[..], &zeros[1..]];
+                        }
+                        let y = y as usize;
+                        let e = &even[y * half..(y + 1) * half];
+                        [e, &odd[y * half..(y + 1) * half], &e[1..]]
+                    };
+                    depthwise_row(orow, [r(0), r(1), r(2)], k, bias, relu);
+                }
+            } else {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        o[oy * ow + ox] = one(oy, ox);
+                    }
+                }
+            }
+        }
+        recycle(even);
+        recycle(odd);
+        out
+    }
+}
+
+/// A dense k×k convolution by im2col and one matrix product, TensorFlow 'SAME' padding (the
+/// encoder's 3-channel stem, where Winograd's transforms would cost more than they save).
+#[derive(Debug, Clone)]
+pub struct ConvIm2col {
+    cout: usize,
+    cin: usize,
+    k: usize,
+    stride: usize,
+    /// `[cout, cin, k, k]`
+    w: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+}
+
+impl ConvIm2col {
+    pub fn new(w: Vec<f32>, b: Vec<f32>, cin: usize, k: usize, stride: usize, act: Act) -> Self {
+        let cout = b.len();
+        assert_eq!(w.len(), cout * cin * k * k, "conv weights");
+        ConvIm2col {
+            cout,
+            cin,
+            k,
+            stride,
+            w,
+            b,
+            act,
+        }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Fmap {
+        assert_eq!(x.c, self.cin, "conv input channels");
+        let (k, s) = (self.k, self.stride);
+        let pads = same_padding(x.h, x.w, k, s);
+        let (hp, wp) = (x.h + pads[0] + pads[2], x.w + pads[1] + pads[3]);
+        let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
+        let n = oh * ow;
+        let kk = self.cin * k * k;
+        let mut col = scratch(kk * n);
+        let mut padded = scratch(hp * wp);
+        for c in 0..self.cin {
+            pad_plane(x.plane(c), x.h, x.w, pads, Pad::Zero, &mut padded);
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &mut col[((c * k + ky) * k + kx) * n..][..n];
+                    for (oy, r) in row.chunks_exact_mut(ow).enumerate() {
+                        let src = &padded[(oy * s + ky) * wp + kx..];
+                        for (ox, v) in r.iter_mut().enumerate() {
+                            *v = src[ox * s];
+                        }
+                    }
+                }
+            }
+        }
+        let mut out = Fmap {
+            c: self.cout,
+            h: oh,
+            w: ow,
+            data: matmul_new(self.cout, n, kk, &self.w, kk, &col, n),
+        };
+        recycle(col);
+        recycle(padded);
+        for (c, v) in out.data.chunks_exact_mut(n).enumerate() {
+            epilogue(v, self.b[c], self.act, None);
+        }
+        out
+    }
+}
+
+/// Dense 3x3 convolution, stride 1, one pixel of zero or reflected padding, by Winograd's
+/// F(2x2, 3x3): each 2x2 output tile costs 16 multiply-adds per channel pair instead of 36, as
+/// 16 matrix products `U_ξ[cout×cin] · V_ξ[cin×tiles]` between the transforms (Lavin & Gray
+/// 2016). Filters are transformed once, at construction.
+#[derive(Debug, Clone)]
+pub struct Winograd3x3 {
+    cout: usize,
+    cin: usize,
+    /// `U = G g Gᵀ` as `[16, cout, cin]`, or `[16, cin, cout]` when cout is a multiple of 64
+    /// (the tile-major products).
+    u: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+    pad: Pad,
+}
+
+/// Tiles per block of work: V and M of a block fit in a few MB of cache.
+const WINOGRAD_BLOCK_BYTES: usize = 3 << 20;
+
+impl Winograd3x3 {
+    /// `w`: `[cout, cin, 3, 3]` (PyTorch layout).
+    pub fn new(w: &[f32], b: Vec<f32>, cin: usize, act: Act, pad: Pad) -> Self {
+        let cout = b.len();
+        assert_eq!(w.len(), cout * cin * 9, "3x3 weights");
+        let mut u = vec![0.0; 16 * cout * cin];
+        for co in 0..cout {
+            for ci in 0..cin {
+                let g = &w[(co * cin + ci) * 9..][..9];
+                // G g: 4x3; (G g) Gᵀ: 4x4. G = [[1,0,0],[½,½,½],[½,−½,½],[0,0,1]].
+                let mut gg = [[0.0f32; 3]; 4];
+                for j in 0..3 {
+                    let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
+                    gg[0][j] = g0;
+                    gg[1][j] = 0.5 * (g0 + g1 + g2);
+                    gg[2][j] = 0.5 * (g0 - g1 + g2);
+                    gg[3][j] = g2;
+                }
+                for (i, r) in gg.iter().enumerate() {
+                    let t = [
+                        r[0],
+                        0.5 * (r[0] + r[1] + r[2]),
+                        0.5 * (r[0] - r[1] + r[2]),
+                        r[2],
+                    ];
+                    for (j, v) in t.into_iter().enumerate() {
+                        // Column-major per ξ where the products are tile-major.
+                        let at = if cout.is_multiple_of(64) {
+                            ((4 * i + j) * cin + ci) * cout + co
+                        } else {
+                            ((4 * i + j) * cout + co) * cin + ci
+                        };
+                        u[at] = v;
+                    }
+                }
+            }
+        }
+        Winograd3x3 {
+            cout,
+            cin,
+            u,
+            b,
+            act,
+            pad,
+        }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Fmap {
+        assert_eq!(x.c, self.cin, "3x3 conv input channels");
+        let (h, w) = (x.h, x.w);
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        // One pixel of padding all round, plus one zero row/column where a side is odd so that
+        // tiles cover the output; the extra outputs are dropped.
+        let (hp, wp) = (2 * th + 2, 2 * tw + 2);
+        let half = tw + 1;
+        let (cin, cout) = (self.cin, self.cout);
+        let mut even = scratch(cin * hp * half);
+        let mut odd = scratch(cin * hp * half);
+        {
+            let mut padded = scratch((h + 2) * (w + 2));
+            let mut row = vec![0.0; wp];
+            for c in 0..cin {
+                pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, &mut padded);
+                for y in 0..hp {
+                    row.fill(0.0);
+                    if y < h + 2 {
+                        row[..w + 2].copy_from_slice(&padded[y * (w + 2)..(y + 1) * (w + 2)]);
+                    }
+                    let o = (c * hp + y) * half;
+                    deinterleave(&row, &mut even[o..o + half], &mut odd[o..o + half]);
+                }
+            }
+            recycle(padded);
+        }
+        let rows_per_block = (WINOGRAD_BLOCK_BYTES / (4 * 16 * (cin + cout) * tw)).clamp(1, th);
+        let (oh2, ow2) = (2 * th, 2 * tw);
+        let mut out_full = if (oh2, ow2) == (h, w) {
+            Fmap::scratch(cout, h, w)
+        } else {
+            Fmap::scratch(cout, oh2, ow2)
+        };
+        let max_t = rows_per_block * tw;
+        let mut v = scratch(16 * cin * max_t);
+        let mut m = scratch(16 * cout * max_t);
+        let mut e = vec![0.0; 16 * tw];
+        let mut mm = vec![0.0; 8 * tw];
+        let mut y = vec![0.0; 4 * tw];
+        let mut mt = vec![0.0; 8 * cout];
+        let mut yt = vec![0.0; 4 * cout];
+        let mut ty0 = 0;
+        while ty0 < th {
+            let ty1 = (ty0 + rows_per_block).min(th);
+            let nt = (ty1 - ty0) * tw;
+            // Input transform V = Bᵀ d B, Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],[0,1,0,−1]].
+            for ci in 0..cin {
+                for ty in ty0..ty1 {
+                    for i in 0..4 {
+                        let o = (ci * hp + 2 * ty + i) * half;
+                        let (ev, od) = (&even[o..o + half], &odd[o..o + half]);
+                        let (d0, d1, d2, d3) = (&ev[..tw], &od[..tw], &ev[1..], &od[1..]);
+                        let er = &mut e[4 * i * tw..(4 * i + 4) * tw];
+                        let (e0, rest) = er.split_at_mut(tw);
+                        let (e1, rest) = rest.split_at_mut(tw);
+                        let (e2, e3) = rest.split_at_mut(tw);
+                        sub_to(e0, d0, d2);
+                        add_to(e1, d1, d2);
+                        sub_to(e2, d2, d1);
+                        sub_to(e3, d1, d3);
+                    }
+                    let t0 = (ty - ty0) * tw;
+                    for j in 0..4 {
+                        let er = |i: usize| &e[(4 * i + j) * tw..(4 * i + j + 1) * tw];
+                        let dst = |xi: usize| ((xi * cin + ci) * nt) + t0;
+                        let d = dst(j);
+                        sub_to(&mut v[d..d + tw], er(0), er(2));
+                        let d = dst(4 + j);
+                        add_to(&mut v[d..d + tw], er(1), er(2));
+                        let d = dst(8 + j);
+                        sub_to(&mut v[d..d + tw], er(2), er(1));
+                        let d = dst(12 + j);
+                        sub_to(&mut v[d..d + tw], er(1), er(3));
+                    }
+                }
+            }
+            // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
+            // micro-tile: few tiles per block (the deep levels) then waste no lanes.
+            let tile_major = cout.is_multiple_of(64);
+            for xi in 0..16 {
+                let (dst, u, vv) = (
+                    &mut m[xi * cout * nt..(xi + 1) * cout * nt],
+                    &self.u[xi * cout * cin..(xi + 1) * cout * cin],
+                    &v[xi * cin * nt..(xi + 1) * cin * nt],
+                );
+                if tile_major {
+                    matmul_cm(cout, nt, cin, dst, u, vv, nt);
+                } else {
+                    matmul(cout, nt, cin, dst, nt, u, cin, vv, nt);
+                }
+            }
+            // Output transform Y = Aᵀ M A, Aᵀ = [[1,1,1,0],[0,1,−1,−1]], then bias/activation.
+            let (ow_full, plane) = (out_full.w, out_full.h * out_full.w);
+            if tile_major {
+                for ty in ty0..ty1 {
+                    for tx in 0..tw {
+                        let t = (ty - ty0) * tw + tx;
+                        let ms = |xi: usize| &m[(xi * nt + t) * cout..(xi * nt + t + 1) * cout];
+                        for j in 0..4 {
+                            let (a, rest) = mt[j * 2 * cout..(j * 2 + 2) * cout].split_at_mut(cout);
+                            sum3(a, ms(j), ms(4 + j), ms(8 + j));
+                            diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
+                        }
+                        for i in 0..2 {
+                            let col = |j: usize| &mt[(j * 2 + i) * cout..(j * 2 + i + 1) * cout];
+                            let (y0, y1) = yt[2 * i * cout..(2 * i + 2) * cout].split_at_mut(cout);
+                            sum3(y0, col(0), col(1), col(2));
+                            diff3(y1, col(1), col(2), col(3));
+                        }
+                        bias_act(&mut yt, &self.b, self.act);
+                        let o = (2 * ty) * ow_full + 2 * tx;
+                        for co in 0..cout {
+                            let p = co * plane + o;
+                            out_full.data[p] = yt[co];
+                            out_full.data[p + 1] = yt[cout + co];
+                            out_full.data[p + ow_full] = yt[2 * cout + co];
+                            out_full.data[p + ow_full + 1] = yt[3 * cout + co];
+                        }
+                    }
+                }
+            } else {
+                for co in 0..cout {
+                    let bias = self.b[co];
+                    for ty in ty0..ty1 {
+                        let t0 = (ty - ty0) * tw;
+                        let ms = |xi: usize| {
+                            let o = (xi * cout + co) * nt + t0;
+                            &m[o..o + tw]
+                        };
+                        for j in 0..4 {
+                            let (a, rest) = mm[j * 2 * tw..(j * 2 + 2) * tw].split_at_mut(tw);
+                            // rows: m'0 = M0 + M1 + M2, m'1 = M1 − M2 − M3 (column j).
+                            sum3(a, ms(j), ms(4 + j), ms(8 + j));
+                            diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
+                        }
+                        for i in 0..2 {
+                            let col = |j: usize| &mm[(j * 2 + i) * tw..(j * 2 + i + 1) * tw];
+                            let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at_mut(tw);
+                            sum3(y0, col(0), col(1), col(2));
+                            diff3(y1, col(1), col(2), col(3));
+                            epilogue(&mut y[2 * i * tw..(2 * i + 2) * tw], bias, self.act, None);
+                            let row = co * plane + (2 * ty + i) * ow_full;
+                            let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at(tw);
+                            interleave(&mut out_full.data[row..row + 2 * tw], y0, y1, 0.0);
+                        }
+                    }
+                }
+            }
+            ty0 = ty1;
+        }
+        for b in [even, odd, v, m] {
+            recycle(b);
+        }
+        if (out_full.h, out_full.w) == (h, w) {
+            return out_full;
+        }
+        let mut out = Fmap::scratch(cout, h, w);
+        for c in 0..cout {
+            for r in 0..h {
+                let src = &out_full.data[(c * out_full.h + r) * out_full.w..][..w];
+                out.data[(c * h + r) * w..][..w].copy_from_slice(src);
+            }
+        }
+        out
+    }
+}
+
+/// `ConvTranspose2d(cin, cout, 2, stride=2)`: four matrix products, one per output phase.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose2x2 {
+    cout: usize,
+    cin: usize,
+    /// `[4 (dy·2+dx), cout, cin]`
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl ConvTranspose2x2 {
+    /// `w`: `[cin, cout, 2, 2]` (PyTorch layout).
+    pub fn new(w: &[f32], b: Vec<f32>, cin: usize) -> Self {
+        let cout = b.len();
+        assert_eq!(w.len(), cin * cout * 4, "transposed conv weights");
+        let mut t = vec![0.0; 4 * cout * cin];
+        for ci in 0..cin {
+            for co in 0..cout {
+                for p in 0..4 {
+                    t[(p * cout + co) * cin + ci] = w[(ci * cout + co) * 4 + p];
+                }
+            }
+        }
+        ConvTranspose2x2 { cout, cin, w: t, b }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Fmap {
+        assert_eq!(x.c, self.cin, "transposed conv input channels");
+        let (hw, cout) = (x.h * x.w, self.cout);
+        // The four phases stacked as one [4·cout, cin] · [cin, hw] product.
+        let phases = matmul_new(4 * cout, hw, self.cin, &self.w, self.cin, &x.data, hw);
+        let (oh, ow) = (2 * x.h, 2 * x.w);
+        let mut out = Fmap::scratch(cout, oh, ow);
+        for co in 0..cout {
+            let bias = self.b[co];
+            for y in 0..x.h {
+                for dy in 0..2 {
+                    let a = &phases[((2 * dy) * cout + co) * hw + y * x.w..][..x.w];
+                    let b = &phases[((2 * dy + 1) * cout + co) * hw + y * x.w..][..x.w];
+                    let row = &mut out.data[(co * oh + 2 * y + dy) * ow..][..ow];
+                    interleave(row, a, b, bias);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// 2x2 max-pooling, stride 2 (odd trailing rows/columns dropped, as PyTorch does).
+pub fn max_pool2(x: &Fmap) -> Fmap {
+    let (oh, ow) = (x.h / 2, x.w / 2);
+    let mut out = Fmap::scratch(x.c, oh, ow);
+    let mut even = vec![0.0; ow];
+    let mut odd = vec![0.0; ow];
+    for c in 0..x.c {
+        let p = x.plane(c);
+        for y in 0..oh {
+            let o = &mut out.data[(c * oh + y) * ow..][..ow];
+            for dy in 0..2 {
+                deinterleave(&p[(2 * y + dy) * x.w..][..2 * ow], &mut even, &mut odd);
+                if dy == 0 {
+                    o.iter_mut()
+                        .zip(even.iter().zip(&odd))
+                        .for_each(|(o, (a, b))| *o = max(*a, *b));
+                } else {
+                    o.iter_mut()
+                        .zip(even.iter().zip(&odd))
+                        .for_each(|(o, (a, b))| *o = max(*o, max(*a, *b)));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Global average pooling: one value per channel.
+pub fn mean_pool(x: &Fmap) -> Vec<f32> {
+    let n = (x.h * x.w) as f32;
+    (0..x.c)
+        .map(|c| x.plane(c).iter().sum::<f32>() / n)
+        .collect()
+}
+
+/// `y = x · W + b` with burn's `[d_in, d_out]` weight layout.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    d_in: usize,
+    d_out: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Dense {
+    pub fn new(w: Vec<f32>, b: Vec<f32>) -> Self {
+        let d_out = b.len();
+        assert!(d_out > 0 && w.len().is_multiple_of(d_out), "linear weights");
+        Dense {
+            d_in: w.len() / d_out,
+            d_out,
+            w,
+            b,
+        }
+    }
+
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        assert_eq!(x.len(), self.d_in, "linear input");
+        let mut y = self.b.clone();
+        for (xi, row) in x.iter().zip(self.w.chunks_exact(self.d_out)) {
+            axpy(&mut y, *xi, row);
+        }
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct convolution, the definition: `x` zero- or reflect-padded by `pads`.
+    #[allow(clippy::too_many_arguments)]
+    fn reference_conv(
+        x: &Fmap,
+        w: &[f32],
+        b: &[f32],
+        k: usize,
+        stride: usize,
+        pads: [usize; 4],
+        mode: Pad,
+        groups: usize,
+    ) -> Fmap {
+        let cout = b.len();
+        let cin_g = x.c / groups;
+        let cout_g = cout / groups;
+        let (hp, wp) = (x.h + pads[0] + pads[2], x.w + pads[1] + pads[3]);
+        let (oh, ow) = ((hp - k) / stride + 1, (wp - k) / stride + 1);
+        let mut planes = vec![0.0; x.c * hp * wp];
+        for c in 0..x.c {
+            pad_plane(
+                x.plane(c),
+                x.h,
+                x.w,
+                pads,
+                mode,
+                &mut planes[c * hp * wp..(c + 1) * hp * wp],
+            );
+        }
+        let mut out = Fmap::zeros(cout, oh, ow);
+        for co in 0..cout {
+            let g = co / cout_g;
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = b[co] as f64;
+                    for ci in 0..cin_g {
+                        let c = g * cin_g + ci;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                acc += (w[((co * cin_g + ci) * k + ky) * k + kx]
+                                    * planes[(c * hp + oy * stride + ky) * wp + ox * stride + kx])
+                                    as f64;
+                            }
+                        }
+                    }
+                    out.data[(co * oh + oy) * ow + ox] = acc as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn fmap(c: usize, h: usize, w: usize, seed: u64) -> Fmap {
+        Fmap {
+            c,
+            h,
+            w,
+            data: rand(c * h * w, seed),
+        }
+    }
+
+    fn assert_close(a: &Fmap, b: &Fmap, tol: f32) {
+        assert_eq!((a.c, a.h, a.w), (b.c, b.h, b.w));
+        let worst = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= tol, "worst difference {worst}");
+    }
+
+    fn relu(mut f: Fmap) -> Fmap {
+        f.data.iter_mut().for_each(|v| *v = v.max(0.0));
+        f
+    }
+
+    #[test]
+    fn same_padding_puts_the_odd_pixel_last() {
+        assert_eq!(same_padding(224, 224, 3, 2), [0, 0, 1, 1]);
+        assert_eq!(same_padding(7, 7, 3, 2), [1, 1, 1, 1]);
+        assert_eq!(same_padding(14, 15, 3, 1), [1, 1, 1, 1]);
+    }
+
+    #[test]
+    fn reflect_padding_matches_torch() {
+        // ReflectionPad2d(1) of [[1,2,3]] over 2 rows [[1,2,3],[4,5,6]].
+        let src = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let mut dst = vec![0.0; 4 * 5];
+        pad_plane(&src, 2, 3, [1, 1, 1, 1], Pad::Reflect, &mut dst);
+        #[rustfmt::skip]
+        let want = [5.0, 4.0, 5.0, 6.0, 5.0,
+                    2.0, 1.0, 2.0, 3.0, 2.0,
+                    5.0, 4.0, 5.0, 6.0, 5.0,
+                    2.0, 1.0, 2.0, 3.0, 2.0];
+        assert_eq!(dst, want);
+    }
+
+    #[test]
+    fn pointwise_with_skip_matches_the_definition() {
+        let x = fmap(5, 6, 7, 1);
+        let w = rand(4 * 5, 2);
+        let b = rand(4, 3);
+        let skip = fmap(4, 6, 7, 4);
+        let got = Conv1x1::new(w.clone(), b.clone(), Act::None).forward(&x, Some(&skip));
+        let mut want = reference_conv(&x, &w, &b, 1, 1, [0; 4], Pad::Zero, 1);
+        want.data
+            .iter_mut()
+            .zip(&skip.data)
+            .for_each(|(a, s)| *a += s);
+        assert_close(&got, &want, 1e-5);
+    }
+
+    #[test]
+    fn depthwise_matches_the_definition_for_both_strides_and_odd_sizes() {
+        for (h, w, s) in [
+            (8, 8, 1),
+            (8, 8, 2),
+            (7, 9, 2),
+            (5, 6, 1),
+            (2, 5, 1),
+            (3, 3, 1),
+            (1, 1, 2),
+        ] {
+            let x = fmap(3, h, w, 5);
+            let k = rand(27, 6);
+            let b = rand(3, 7);
+            let got = Depthwise3x3::new(k.clone(), b.clone(), s, Act::Relu).forward(&x);
+            let pads = same_padding(h, w, 3, s);
+            let want = relu(reference_conv(&x, &k, &b, 3, s, pads, Pad::Zero, 3));
+            assert_close(&got, &want, 1e-5);
+        }
+    }
+
+    #[test]
+    fn im2col_stem_matches_the_definition() {
+        let x = fmap(3, 10, 12, 8);
+        let w = rand(4 * 3 * 9, 9);
+        let b = rand(4, 10);
+        let got = ConvIm2col::new(w.clone(), b.clone(), 3, 3, 2, Act::Relu).forward(&x);
+        let want = relu(reference_conv(
+            &x,
+            &w,
+            &b,
+            3,
+            2,
+            same_padding(10, 12, 3, 2),
+            Pad::Zero,
+            1,
+        ));
+        assert_close(&got, &want, 1e-5);
+    }
+
+    #[test]
+    fn winograd_matches_the_definition_zero_and_reflect_even_and_odd() {
+        for (h, w, pad) in [
+            (8, 8, Pad::Zero),
+            (6, 10, Pad::Reflect),
+            (7, 5, Pad::Zero),
+            (3, 3, Pad::Reflect),
+        ] {
+            let (cin, cout) = (6, 5);
+            let x = fmap(cin, h, w, 11);
+            let k = rand(cout * cin * 9, 12);
+            let b = rand(cout, 13);
+            let got = Winograd3x3::new(&k, b.clone(), cin, Act::None, pad).forward(&x);
+            let want = reference_conv(&x, &k, &b, 3, 1, [1; 4], pad, 1);
+            assert_close(&got, &want, 2e-5);
+        }
+    }
+
+    #[test]
+    fn winograd_blocks_of_tile_rows_agree_with_one_block() {
+        // Enough channels that a block holds fewer tile rows than the map.
+        let (cin, cout, h, w) = (96, 64, 40, 40);
+        let x = fmap(cin, h, w, 14);
+        let k = rand(cout * cin * 9, 15);
+        let b = rand(cout, 16);
+        let got = Winograd3x3::new(&k, b.clone(), cin, Act::Relu, Pad::Zero).forward(&x);
+        let want = relu(reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Zero, 1));
+        assert_close(&got, &want, 1e-4);
+    }
+
+    #[test]
+    fn transposed_conv_matches_the_definition() {
+        let (cin, cout, h, w) = (4, 3, 3, 5);
+        let x = fmap(cin, h, w, 17);
+        let k = rand(cin * cout * 4, 18);
+        let b = rand(cout, 19);
+        let got = ConvTranspose2x2::new(&k, b.clone(), cin).forward(&x);
+        let mut want = Fmap::zeros(cout, 2 * h, 2 * w);
+        for co in 0..cout {
+            for y in 0..2 * h {
+                for xx in 0..2 * w {
+                    let mut acc = b[co];
+                    for ci in 0..cin {
+                        acc += k[(ci * cout + co) * 4 + (y % 2) * 2 + xx % 2]
+                            * x.data[(ci * h + y / 2) * w + xx / 2];
+                    }
+                    want.data[(co * 2 * h + y) * 2 * w + xx] = acc;
+                }
+            }
+        }
+        assert_close(&got, &want, 1e-5);
+    }
+
+    #[test]
+    fn max_pool_and_mean_pool_and_dense() {
+        let x = Fmap {
+            c: 1,
+            h: 2,
+            w: 4,
+            data: vec![1.0, 5.0, 2.0, 0.0, 3.0, 4.0, -1.0, 7.0],
+        };
+        assert_eq!(max_pool2(&x).data, vec![5.0, 7.0]);
+        assert_eq!(mean_pool(&x), vec![21.0 / 8.0]);
+        let d = Dense::new(vec![1.0, 2.0, 3.0, 4.0], vec![0.5, -0.5]);
+        assert_eq!(d.forward(&[1.0, 1.0]), vec![4.5, 5.5]);
+    }
+}

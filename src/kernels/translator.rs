@@ -1,0 +1,164 @@
+//! The translator (U-Net) on [`crate::kernels`]: every 3x3 convolution by Winograd F(2x2, 3x3)
+//! with its ReLU fused (zero padding in the U-Net blocks, reflection in the residual blocks),
+//! max-pooling, the 2x2 transposed convolutions, channel concatenation and the final 1x1 +
+//! sigmoid, one image at a time. Built from the burn-module form ([`FoldedGenerator`]).
+
+use burn::nn::conv::{Conv2d, ConvTranspose2d};
+use burn::tensor::{Tensor, TensorData};
+
+use super::{Act, Conv1x1, ConvTranspose2x2, Fmap, Pad, Winograd3x3, host, max_pool2};
+use crate::error::{Result, SmirkError};
+use crate::translator::{FoldedGenerator, FoldedResBlock, FoldedUNetBlock};
+
+fn bias_of(bias: &Option<burn::module::Param<Tensor<1>>>, n: usize) -> Result<Vec<f32>> {
+    match bias {
+        Some(b) => host(b.val()),
+        None => Ok(vec![0.0; n]),
+    }
+}
+
+fn winograd(conv: &Conv2d, act: Act, pad: Pad) -> Result<Winograd3x3> {
+    let [cout, cin, kh, kw] = conv.weight.dims();
+    if (kh, kw, conv.groups, conv.stride, conv.dilation) != (3, 3, 1, [1, 1], [1, 1]) {
+        return Err(SmirkError::Invalid(format!(
+            "translator kernels: unsupported convolution {:?}",
+            conv.weight.dims()
+        )));
+    }
+    let w = host(conv.weight.val())?;
+    Ok(Winograd3x3::new(
+        &w,
+        bias_of(&conv.bias, cout)?,
+        cin,
+        act,
+        pad,
+    ))
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    conv1: Winograd3x3,
+    conv2: Winograd3x3,
+}
+
+impl Block {
+    fn unet(b: &FoldedUNetBlock) -> Result<Self> {
+        Ok(Block {
+            conv1: winograd(&b.conv1, Act::Relu, Pad::Zero)?,
+            conv2: winograd(&b.conv2, Act::Relu, Pad::Zero)?,
+        })
+    }
+
+    fn res(b: &FoldedResBlock) -> Result<Self> {
+        Ok(Block {
+            conv1: winograd(&b.conv1, Act::Relu, Pad::Reflect)?,
+            conv2: winograd(&b.conv2, Act::None, Pad::Reflect)?,
+        })
+    }
+
+    fn forward(&self, x: &Fmap) -> Fmap {
+        self.conv2.forward(&self.conv1.forward(x))
+    }
+}
+
+fn up(u: &ConvTranspose2d) -> Result<ConvTranspose2x2> {
+    let [cin, cout, kh, kw] = u.weight.dims();
+    if (kh, kw, u.stride, u.groups, u.padding) != (2, 2, [2, 2], 1, [0, 0]) {
+        return Err(SmirkError::Invalid(format!(
+            "translator kernels: unsupported transposed convolution {:?}",
+            u.weight.dims()
+        )));
+    }
+    Ok(ConvTranspose2x2::new(
+        &host(u.weight.val())?,
+        bias_of(&u.bias, cout)?,
+        cin,
+    ))
+}
+
+/// The U-Net on the CPU kernels.
+#[derive(Debug, Clone)]
+pub struct CpuGenerator {
+    encoders: [Block; 4],
+    bottleneck: Block,
+    resnet_blocks: Vec<Block>,
+    upconvs: [ConvTranspose2x2; 4],
+    decoders: [Block; 4],
+    conv: Conv1x1,
+}
+
+impl CpuGenerator {
+    pub(crate) fn new(g: &FoldedGenerator) -> Result<Self> {
+        let blocks = |b: &[FoldedUNetBlock; 4]| -> Result<[Block; 4]> {
+            Ok([
+                Block::unet(&b[0])?,
+                Block::unet(&b[1])?,
+                Block::unet(&b[2])?,
+                Block::unet(&b[3])?,
+            ])
+        };
+        let u = &g.upconvs;
+        let [cout, _, _, _] = g.conv.weight.dims();
+        Ok(CpuGenerator {
+            encoders: blocks(&g.encoders)?,
+            bottleneck: Block::unet(&g.bottleneck)?,
+            resnet_blocks: g
+                .resnet_blocks
+                .iter()
+                .map(Block::res)
+                .collect::<Result<_>>()?,
+            upconvs: [up(&u[0])?, up(&u[1])?, up(&u[2])?, up(&u[3])?],
+            decoders: blocks(&g.decoders)?,
+            conv: Conv1x1::new(
+                host(g.conv.weight.val())?,
+                bias_of(&g.conv.bias, cout)?,
+                Act::Sigmoid,
+            ),
+        })
+    }
+
+    fn forward_one(&self, x: &Fmap) -> Fmap {
+        let [enc1, enc2, enc3, enc4] = &self.encoders;
+        let e1 = enc1.forward(x);
+        let e2 = enc2.forward(&max_pool2(&e1));
+        let e3 = enc3.forward(&max_pool2(&e2));
+        let e4 = enc4.forward(&max_pool2(&e3));
+        let mut b = self.bottleneck.forward(&max_pool2(&e4));
+        for r in &self.resnet_blocks {
+            let mut y = r.forward(&b);
+            y.data.iter_mut().zip(&b.data).for_each(|(a, s)| *a += s);
+            b = y;
+        }
+        let [up4, up3, up2, up1] = &self.upconvs;
+        let [dec4, dec3, dec2, dec1] = &self.decoders;
+        let d4 = dec4.forward(&up4.forward(&b).concat(&e4));
+        let d3 = dec3.forward(&up3.forward(&d4).concat(&e3));
+        let d2 = dec2.forward(&up2.forward(&d3).concat(&e2));
+        let d1 = dec1.forward(&up1.forward(&d2).concat(&e1));
+        self.conv.forward(&d1, None)
+    }
+
+    /// `[N, in, H, W]` (checked by the caller) → `[N, out, H, W]` on the input's device.
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        let [n, c, h, w] = x.dims();
+        let device = x.device();
+        let data = host(x)?;
+        let mut out = Vec::new();
+        let mut cout = 0;
+        for i in 0..n {
+            let img = Fmap {
+                c,
+                h,
+                w,
+                data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
+            };
+            let y = self.forward_one(&img);
+            cout = y.c;
+            out.extend_from_slice(&y.data);
+        }
+        Ok(Tensor::from_data(
+            TensorData::new(out, [n, cout, h, w]),
+            &device,
+        ))
+    }
+}
