@@ -52,6 +52,16 @@ impl SmirkError {
             got: got.into(),
         }
     }
+    /// The message, when the backend failed (a lost device, a failed draw, readback or
+    /// allocation) rather than the input or the call: what the wasm API records as
+    /// `gpuFailure` on WebGPU, for the npm package to move the model to the CPU.
+    pub fn backend_failure(&self) -> Option<&str> {
+        match self {
+            SmirkError::Backend(m) => Some(m),
+            _ => None,
+        }
+    }
+
     pub fn missing(what: impl Into<String>, keys: Vec<String>) -> Self {
         SmirkError::Missing {
             what: what.into(),

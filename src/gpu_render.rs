@@ -23,7 +23,10 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll, Waker};
 
+use burn::backend::Wgpu;
 use burn::tensor::wgpu::wgpu;
+use burn::tensor::{Device, Tensor};
+use cubecl_wgpu::{AutoCompiler, WgpuServer};
 use wgpu::util::DeviceExt;
 
 use crate::camera::{RASTER_DEPTH_OFFSET, check_points3};
@@ -216,6 +219,101 @@ impl GpuRenderer {
         triangles: &[u32],
         size: usize,
     ) -> Result<Render> {
+        self.draw(
+            screen_vertices,
+            model_vertices,
+            faces,
+            triangles,
+            size,
+            None,
+        )
+        .await?
+        .read()
+        .await
+    }
+
+    /// [`Self::render`] whose shaded image also stays on the GPU: the draw's shade target is
+    /// copied, on the GPU, into the storage of a burn tensor on `device` (burn-wgpu on this
+    /// renderer's wgpu device), returned as the `[1, 1, size, size]` render value (the CPU
+    /// render's `image` is it in each channel). The host [`Render`] comes later from
+    /// [`DrawnRender::read`], which nothing on the GPU waits for.
+    ///
+    /// burn has no public way to wrap a wgpu buffer in a tensor, so this goes the other way:
+    /// an empty burn tensor of the padded copy layout (`size` rows of
+    /// [`padded_bytes_per_row`]`(size, 16)` bytes, RGBA f32 texels), its wgpu buffer and
+    /// offset from cubecl-wgpu (`Client::get_resource::<WgpuServer>`), burn's queued work
+    /// flushed to the shared queue first (so whatever used that memory before is done with it
+    /// when the copy lands; the kernels that read the tensor are recorded later, so they run
+    /// after it), then the draw and `copy_texture_to_buffer` into it, and a slice of its value
+    /// channel.
+    pub async fn render_to_tensor(
+        &self,
+        screen_vertices: &[f32],
+        model_vertices: &[f32],
+        faces: &[[u32; 3]],
+        triangles: &[u32],
+        size: usize,
+        device: &Device,
+    ) -> Result<(Tensor<4>, DrawnRender)> {
+        render::check_size(size)?;
+        let texels = padded_bytes_per_row(size, 16) / 16;
+        let target = Tensor::<3>::empty([size, texels, 4], device);
+        let cube = target
+            .try_into_primitive::<Wgpu>()
+            .map_err(|e| gpu_error("the render's tensor is not on burn-wgpu", format!("{e:?}")))?;
+        if !cube.is_contiguous() {
+            return Err(gpu_error(
+                "the render's tensor",
+                format!("burn allocated it strided ({:?})", cube.meta.strides()),
+            ));
+        }
+        let bytes = (size * texels * 16) as u64;
+        let resource = cube
+            .client
+            .get_resource::<WgpuServer<AutoCompiler>>(cube.handle.clone())
+            .map_err(|e| gpu_error("the render tensor's buffer", e))?;
+        let (buffer, offset) = (&resource.resource().buffer, resource.resource().offset);
+        if resource.resource().size < bytes || offset % 16 != 0 {
+            return Err(gpu_error(
+                "the render tensor's buffer",
+                format!(
+                    "{} bytes at offset {offset}, need {bytes} at a multiple of 16",
+                    resource.resource().size
+                ),
+            ));
+        }
+        cube.client
+            .flush()
+            .map_err(|e| gpu_error("flushing burn's queued work", e))?;
+        let drawn = self
+            .draw(
+                screen_vertices,
+                model_vertices,
+                faces,
+                triangles,
+                size,
+                Some((buffer, offset)),
+            )
+            .await?;
+        drop(resource);
+        let value = Tensor::<3>::from_primitive::<Wgpu>(cube)
+            .slice([0..size, 0..size, 3..4])
+            .reshape([1, 1, size, size]);
+        Ok((value, drawn))
+    }
+
+    /// Validate, draw and submit: the targets copied into a readback buffer and, with
+    /// `target`, the shade target also into `target` (buffer, offset) with the same padded
+    /// rows. Returns once the commands are submitted and their errors checked.
+    async fn draw(
+        &self,
+        screen_vertices: &[f32],
+        model_vertices: &[f32],
+        faces: &[[u32; 3]],
+        triangles: &[u32],
+        size: usize,
+        target: Option<(&wgpu::Buffer, u64)>,
+    ) -> Result<DrawnRender> {
         if screen_vertices.len() != model_vertices.len() {
             return Err(SmirkError::shape(
                 "model vertices",
@@ -227,10 +325,6 @@ impl GpuRenderer {
         render::check_mesh(nv, faces, triangles)?;
         render::check_size(size)?;
         let normals = render::vertex_normals(model_vertices, faces, triangles)?;
-        let n = size * size;
-        if triangles.is_empty() {
-            return Ok(empty_render(size));
-        }
 
         // Each drawn triangle's three corners, in the order given (the tie-break order).
         let mut corners = Vec::with_capacity(triangles.len() * 3 * CORNER_BYTES as usize);
@@ -246,13 +340,15 @@ impl GpuRenderer {
 
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let vertex_buffer = self
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("smirk render corners"),
-                contents: &corners,
-                usage: wgpu::BufferUsages::VERTEX,
-            });
+        // No triangles: no vertex buffer (an empty one cannot be bound), the cleared targets.
+        let vertex_buffer = (!triangles.is_empty()).then(|| {
+            self.device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some("smirk render corners"),
+                    contents: &corners,
+                    usage: wgpu::BufferUsages::VERTEX,
+                })
+        });
         let extent = wgpu::Extent3d {
             width: size as u32,
             height: size as u32,
@@ -335,12 +431,19 @@ impl GpuRenderer {
                 occlusion_query_set: None,
                 multiview_mask: None,
             });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.bind_group, &[]);
-            pass.set_vertex_buffer(0, vertex_buffer.slice(..));
-            pass.draw(0..(triangles.len() * 3) as u32, 0..1);
+            if let Some(vertex_buffer) = &vertex_buffer {
+                pass.set_pipeline(&self.pipeline);
+                pass.set_bind_group(0, &self.bind_group, &[]);
+                pass.set_vertex_buffer(0, vertex_buffer.slice(..));
+                pass.draw(0..(triangles.len() * 3) as u32, 0..1);
+            }
         }
-        for (texture, offset, row) in [(&shade, 0, shade_row), (&face, face_offset, face_row)] {
+        let copies = [
+            (&shade, &readback, 0, shade_row),
+            (&face, &readback, face_offset as u64, face_row),
+        ];
+        let on_device = target.map(|(buffer, offset)| (&shade, buffer, offset, shade_row));
+        for (texture, buffer, offset, row) in copies.into_iter().chain(on_device) {
             encoder.copy_texture_to_buffer(
                 wgpu::TexelCopyTextureInfo {
                     texture,
@@ -349,9 +452,9 @@ impl GpuRenderer {
                     aspect: wgpu::TextureAspect::All,
                 },
                 wgpu::TexelCopyBufferInfo {
-                    buffer: &readback,
+                    buffer,
                     layout: wgpu::TexelCopyBufferLayout {
-                        offset: offset as u64,
+                        offset,
                         bytes_per_row: Some(row as u32),
                         rows_per_image: Some(size as u32),
                     },
@@ -366,7 +469,41 @@ impl GpuRenderer {
         if let Some(e) = scope.pop().await {
             return Err(gpu_error("drawing", e));
         }
+        Ok(DrawnRender {
+            device: self.device.clone(),
+            size,
+            readback,
+            shade_row,
+            face_row,
+            face_offset,
+        })
+    }
+}
 
+/// A submitted draw whose targets are still to be read back to the host.
+#[derive(Debug)]
+#[must_use = "the render is only on the GPU until read"]
+pub struct DrawnRender {
+    device: wgpu::Device,
+    size: usize,
+    readback: wgpu::Buffer,
+    shade_row: usize,
+    face_row: usize,
+    face_offset: usize,
+}
+
+impl DrawnRender {
+    /// The draw as a host [`Render`] (image, mask, `pix_to_face`, barycentrics).
+    pub async fn read(self) -> Result<Render> {
+        let DrawnRender {
+            device,
+            size,
+            readback,
+            shade_row,
+            face_row,
+            face_offset,
+        } = self;
+        let n = size * size;
         let mapped = MapFuture::default();
         let done = mapped.state.clone();
         readback
@@ -375,9 +512,11 @@ impl GpuRenderer {
         // Natively this runs the copy and the callback; in a browser it does nothing and the
         // callback comes from the event loop.
         #[cfg(not(target_family = "wasm"))]
-        self.device
+        device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| gpu_error("waiting for the device", e))?;
+        #[cfg(target_family = "wasm")]
+        let _ = &device;
         mapped
             .await
             .map_err(|e| gpu_error("reading the render back", e))?;

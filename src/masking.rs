@@ -290,10 +290,16 @@ pub fn face_hole_mask(
 ) -> Result<Vec<f32>> {
     check_image("rendered mask", rendered_mask, 1, size)?;
     let mut m = dilate_hole(hull_mask, size, radius)?;
-    for (a, r) in m.iter_mut().zip(rendered_mask) {
+    hide_rendered(&mut m, rendered_mask);
+    Ok(m)
+}
+
+/// The last step of [`face_hole_mask`]: `hole · (1 − rendered_mask)`, in place (what the GPU
+/// path does on the device with the render it keeps there).
+pub fn hide_rendered(hole: &mut [f32], rendered_mask: &[f32]) {
+    for (a, r) in hole.iter_mut().zip(rendered_mask) {
         *a *= 1.0 - r;
     }
-    Ok(m)
 }
 
 /// Separable square max-pool of radius r (stride 1, window clipped at the borders).
@@ -504,7 +510,8 @@ pub fn transfer_pixels(
 }
 
 /// The masked image: `image · mask`, then every element of `extra_points` that is > 0 (after the
-/// optional noise) replaces the masked value (the official `masking` after its dilation).
+/// optional noise) replaces the masked value (the official `masking` after its dilation):
+/// [`perturb_extra_points`] then [`combine_masked`].
 ///
 /// `image` and `extra_points` are 3 x size x size, `mask` size x size. `rng` is only drawn from
 /// when `noise` is not [`MaskingNoise::NONE`].
@@ -518,6 +525,19 @@ pub fn masked_image<R: RngCore>(
 ) -> Result<Vec<f32>> {
     check_image("image", image, 3, size)?;
     check_image("mask", mask, 1, size)?;
+    let extra = perturb_extra_points(extra_points, size, noise, rng)?;
+    combine_masked(image, mask, &extra, size)
+}
+
+/// The training-time perturbations of the extra points (3 x size x size): the multiplicative
+/// N(1, σ) noise, then the random 11 x 11 patches removed. `rng` is only drawn from when
+/// `noise` is not [`MaskingNoise::NONE`].
+pub fn perturb_extra_points<R: RngCore>(
+    extra_points: &[f32],
+    size: usize,
+    noise: MaskingNoise,
+    rng: &mut R,
+) -> Result<Vec<f32>> {
     check_image("extra points", extra_points, 3, size)?;
     let n = size * size;
     let mut extra = extra_points.to_vec();
@@ -543,6 +563,15 @@ pub fn masked_image<R: RngCore>(
             }
         }
     }
+    Ok(extra)
+}
+
+/// `extra` where it is > 0, else `image · mask` (3 x size x size images, a size x size mask).
+pub fn combine_masked(image: &[f32], mask: &[f32], extra: &[f32], size: usize) -> Result<Vec<f32>> {
+    check_image("image", image, 3, size)?;
+    check_image("mask", mask, 1, size)?;
+    check_image("extra points", extra, 3, size)?;
+    let n = size * size;
     let mut out = Vec::with_capacity(3 * n);
     for c in 0..3 {
         for k in 0..n {

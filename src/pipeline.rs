@@ -101,6 +101,24 @@ pub struct Posed {
     pub render: Render,
 }
 
+/// A [`Posed`] before its render.
+struct Placed {
+    vertices: Vec<f32>,
+    screen_vertices: Vec<f32>,
+    landmarks_mp_crop: Vec<[f32; 2]>,
+}
+
+impl Placed {
+    fn with_render(self, render: Render) -> Posed {
+        Posed {
+            vertices: self.vertices,
+            screen_vertices: self.screen_vertices,
+            landmarks_mp_crop: self.landmarks_mp_crop,
+            render,
+        }
+    }
+}
+
 /// Everything a reconstruction produced.
 #[derive(Debug, Clone)]
 pub struct Reconstruction {
@@ -121,6 +139,13 @@ pub struct Reconstruction {
     pub warnings: Vec<String>,
     /// Milliseconds per stage, in the order first run (see [`Timings`]).
     pub timings: Timings,
+}
+
+/// A render with the translator's input and output for it.
+struct Translated {
+    posed: Posed,
+    masked: Vec<f32>,
+    synth: Vec<f32>,
 }
 
 /// The result of an edit.
@@ -198,10 +223,11 @@ async fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
 }
 
 /// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
-/// once (the CPU backend), else an error pointing at the async method.
+/// once (the CPU backend), else an error pointing at the async method — a misuse, not a failure
+/// of the backend (so not [`SmirkError::Backend`], which the wasm API takes for a GPU failure).
 fn run<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<T> {
     burn::tensor::try_read_sync(f).unwrap_or_else(|| {
-        Err(SmirkError::Backend(
+        Err(SmirkError::Invalid(
             "this backend reads results back asynchronously: use the *_async methods".into(),
         ))
     })
@@ -338,6 +364,15 @@ impl Smirk {
 
     /// [`Self::pose`], awaiting readbacks.
     pub async fn pose_async(&self, params: &FaceParams) -> Result<Posed> {
+        let placed = self.place(params).await?;
+        let render = self
+            .rasterize(&placed.screen_vertices, &placed.vertices)
+            .await?;
+        Ok(placed.with_render(render))
+    }
+
+    /// FLAME and projection: everything of [`Posed`] but the render.
+    async fn place(&self, params: &FaceParams) -> Result<Placed> {
         let out = self.flame.forward(&params.to_flame(&self.flame_device)?)?;
         let vertices = host(out.vertices).await?;
         let cam = params.cam3();
@@ -352,12 +387,10 @@ impl Smirk {
                 ]
             })
             .collect();
-        let render = self.rasterize(&screen_vertices, &vertices).await?;
-        Ok(Posed {
+        Ok(Placed {
             vertices,
             screen_vertices,
             landmarks_mp_crop,
-            render,
         })
     }
 
@@ -429,13 +462,14 @@ impl Smirk {
         timings.lap("crop", &mut clock);
         let mut params = self.encode(&crop_image).await?;
         timings.lap("encoder", &mut clock);
-        let mut posed = self.pose_async(&params).await?;
+        // The mesh is rendered once, for the crop that stands (below).
+        let mut placed = self.place(&params).await?;
         timings.lap("flame+render", &mut clock);
         let mut warnings = Vec::new();
         if hull_image_points.is_none() {
             // Self-crop: once more, centred on the face FLAME found — unless what it found is
             // not a face in the photo (then the first crop stands, and the caller is told).
-            let found = tform.points_to_image(&posed.landmarks_mp_crop);
+            let found = tform.points_to_image(&placed.landmarks_mp_crop);
             match check_found(&found, image) {
                 Ok(()) => {
                     tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, self.size)?;
@@ -443,7 +477,7 @@ impl Smirk {
                     timings.lap("crop", &mut clock);
                     params = self.encode(&crop_image).await?;
                     timings.lap("encoder", &mut clock);
-                    posed = self.pose_async(&params).await?;
+                    placed = self.place(&params).await?;
                     timings.lap("flame+render", &mut clock);
                 }
                 Err(e) => {
@@ -453,24 +487,35 @@ impl Smirk {
         }
         let hull_points = match &hull_image_points {
             Some(l) => tform.points_to_crop(l),
-            None => posed.landmarks_mp_crop.clone(),
+            None => placed.landmarks_mp_crop.clone(),
         };
-        let landmarks_mp_image = tform.points_to_image(&posed.landmarks_mp_crop);
-        let (masked, synth) = if self.translator.is_some() {
-            let samples = self.sample(&posed, mask)?;
+        let landmarks_mp_image = tform.points_to_image(&placed.landmarks_mp_crop);
+        let (posed, masked, synth) = if self.translator.is_some() {
+            let samples = self.sample(&placed.screen_vertices, mask)?;
             let pts = masking::locate_points(
-                &posed.screen_vertices,
+                &placed.screen_vertices,
                 self.flame.faces(),
                 &samples,
                 self.size,
             )?;
-            let masked = self.masked(&crop_image, &hull_points, &posed.render, &pts, &pts, mask)?;
-            timings.lap("mask", &mut clock);
-            let synth = self.translate(&posed.render, &masked).await?;
-            timings.lap("translator", &mut clock);
-            (Some(masked), Some(synth))
+            let t = self
+                .render_and_translate(
+                    placed,
+                    &crop_image,
+                    &hull_points,
+                    &pts,
+                    &pts,
+                    mask,
+                    (&mut timings, &mut clock),
+                )
+                .await?;
+            (t.posed, Some(t.masked), Some(t.synth))
         } else {
-            (None, None)
+            let render = self
+                .rasterize(&placed.screen_vertices, &placed.vertices)
+                .await?;
+            timings.lap("flame+render", &mut clock);
+            (placed.with_render(render), None, None)
         };
         Ok(Reconstruction {
             params,
@@ -510,38 +555,35 @@ impl Smirk {
         }
         let mut timings = Timings::default();
         let mut clock = Instant::now();
-        let posed = self.pose_async(params).await?;
+        let placed = self.place(params).await?;
         timings.lap("flame+render", &mut clock);
-        let samples = self.sample(&recon.posed, mask)?;
+        let samples = self.sample(&recon.posed.screen_vertices, mask)?;
         let faces = self.flame.faces();
         let from =
             masking::locate_points(&recon.posed.screen_vertices, faces, &samples, self.size)?;
-        let to = masking::locate_points(&posed.screen_vertices, faces, &samples, self.size)?;
-        let masked = self.masked(
-            &recon.crop_image,
-            &recon.hull_points,
-            &posed.render,
-            &from,
-            &to,
-            mask,
-        )?;
-        timings.lap("mask", &mut clock);
-        let synth = self.translate(&posed.render, &masked).await?;
-        timings.lap("translator", &mut clock);
+        let to = masking::locate_points(&placed.screen_vertices, faces, &samples, self.size)?;
+        let t = self
+            .render_and_translate(
+                placed,
+                &recon.crop_image,
+                &recon.hull_points,
+                &from,
+                &to,
+                mask,
+                (&mut timings, &mut clock),
+            )
+            .await?;
         Ok(Edit {
-            posed,
-            masked,
-            synth,
+            posed: t.posed,
+            masked: t.masked,
+            synth: t.synth,
             timings,
         })
     }
 
-    fn sample(&self, posed: &Posed, mask: MaskOptions) -> Result<MeshSamples> {
-        let weights = masking::sampling_weights(
-            &posed.screen_vertices,
-            self.flame.faces(),
-            &self.region_weights,
-        )?;
+    fn sample(&self, screen_vertices: &[f32], mask: MaskOptions) -> Result<MeshSamples> {
+        let weights =
+            masking::sampling_weights(screen_vertices, self.flame.faces(), &self.region_weights)?;
         let count = masking::num_sample_points(mask.ratio, self.size);
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed);
         match masking::sample_mesh_points(&weights, count, &mut rng) {
@@ -555,20 +597,128 @@ impl Smirk {
         }
     }
 
-    fn masked(
+    /// The translator's mask input up to the render, from host data alone: the hull hole
+    /// (dilated; [`masking::hide_rendered`] with the render's mask finishes it) and the extra
+    /// points moved `from` → `to` and perturbed.
+    fn mask_parts(
         &self,
         crop_image: &[f32],
         hull_points: &[[f32; 2]],
-        render: &Render,
         from: &[masking::PixelPoint],
         to: &[masking::PixelPoint],
         mask: MaskOptions,
-    ) -> Result<Vec<f32>> {
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
         let hull = masking::hull_mask(hull_points, self.size)?;
-        let hole = masking::face_hole_mask(&hull, &render.mask, self.size, self.dilation_radius())?;
+        let hole = masking::dilate_hole(&hull, self.size, self.dilation_radius())?;
         let extra = masking::transfer_pixels(crop_image, self.size, from, to)?;
         let mut rng = ChaCha8Rng::seed_from_u64(mask.seed.wrapping_add(1));
-        masking::masked_image(crop_image, &hole, &extra, self.size, mask.noise, &mut rng)
+        let extra = masking::perturb_extra_points(&extra, self.size, mask.noise, &mut rng)?;
+        Ok((hole, extra))
+    }
+
+    /// Render `placed`, build the translator's input (render ⊕ masked photo) and run it.
+    ///
+    /// With the GPU rasterizer on the networks' burn-wgpu device the render never comes back
+    /// for this: it lands in a burn tensor by a GPU copy, the masked photo is assembled on the
+    /// device from it and the host parts ([`Self::mask_parts`]), and the render, the masked
+    /// photo and the re-render are read back once the translator is queued (the caller gets
+    /// them). Otherwise the render is read back, the mask finished on the host and the input
+    /// uploaded.
+    #[allow(clippy::too_many_arguments)]
+    async fn render_and_translate(
+        &self,
+        placed: Placed,
+        crop_image: &[f32],
+        hull_points: &[[f32; 2]],
+        from: &[masking::PixelPoint],
+        to: &[masking::PixelPoint],
+        mask: MaskOptions,
+        (timings, clock): (&mut Timings, &mut Instant),
+    ) -> Result<Translated> {
+        let (mut hole, extra) = self.mask_parts(crop_image, hull_points, from, to, mask)?;
+        #[cfg(feature = "wgpu")]
+        if let Some(r) = self.device_render() {
+            return self
+                .translate_on_device(r, placed, crop_image, hole, extra, (timings, clock))
+                .await;
+        }
+        let render = self
+            .rasterize(&placed.screen_vertices, &placed.vertices)
+            .await?;
+        timings.lap("flame+render", clock);
+        masking::hide_rendered(&mut hole, &render.mask);
+        let masked = masking::combine_masked(crop_image, &hole, &extra, self.size)?;
+        timings.lap("mask", clock);
+        let synth = self.translate(&render, &masked).await?;
+        timings.lap("translator", clock);
+        Ok(Translated {
+            posed: placed.with_render(render),
+            masked,
+            synth,
+        })
+    }
+
+    /// The GPU rasterizer, when the render can be handed to the translator on the device: the
+    /// networks run on burn's cubecl backend (here: burn-wgpu), which the renderer must share.
+    #[cfg(feature = "wgpu")]
+    fn device_render(&self) -> Option<&crate::gpu_render::GpuRenderer> {
+        let on_cube = matches!(
+            self.device.as_dispatch(),
+            burn::backend::DispatchDevice::Cube(_)
+        );
+        self.gpu_render.as_ref().filter(|_| on_cube)
+    }
+
+    /// [`Self::render_and_translate`] on the device (see there).
+    #[cfg(feature = "wgpu")]
+    async fn translate_on_device(
+        &self,
+        renderer: &crate::gpu_render::GpuRenderer,
+        placed: Placed,
+        crop_image: &[f32],
+        hole: Vec<f32>,
+        extra: Vec<f32>,
+        (timings, clock): (&mut Timings, &mut Instant),
+    ) -> Result<Translated> {
+        let t = self.translator.as_ref().expect("checked by callers");
+        let s = self.size;
+        let (value, drawn) = renderer
+            .render_to_tensor(
+                &placed.screen_vertices,
+                &placed.vertices,
+                self.flame.faces(),
+                &self.render_triangles,
+                s,
+                &self.device,
+            )
+            .await?;
+        timings.lap("flame+render", clock);
+        let upload = |v: Vec<f32>, c: usize| {
+            Tensor::<4>::from_data(TensorData::new(v, [1, c, s, s]), &self.device)
+        };
+        let (crop, hole, extra) = (
+            upload(crop_image.to_vec(), 3),
+            upload(hole, 1),
+            upload(extra, 3),
+        );
+        // As on the host: the render's mask is value ≠ 0, the hole hides it, and the extra
+        // points replace the masked photo where they are > 0 (the same products of 0s and 1s).
+        let rendered = value.clone().not_equal_elem(0.0).float();
+        let hole = hole * rendered.neg().add_scalar(1.0);
+        let masked = (crop * hole).mask_where(extra.clone().greater_elem(0.0), extra);
+        let input = Tensor::cat(vec![value.repeat_dim(1, 3), masked.clone()], 1);
+        timings.lap("mask", clock);
+        let synth = t.forward(input)?;
+        // One readback for both pictures, then the render's (already drawn) for the caller.
+        let both = host(Tensor::cat(vec![masked, synth], 1)).await?;
+        let render = drawn.read().await?;
+        timings.lap("translator", clock);
+        let (masked, synth) = both.split_at(3 * s * s);
+        Ok(Translated {
+            posed: placed.with_render(render),
+            masked: masked.to_vec(),
+            synth: synth.to_vec(),
+        })
     }
 
     async fn translate(&self, render: &Render, masked: &[f32]) -> Result<Vec<f32>> {

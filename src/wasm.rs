@@ -198,12 +198,12 @@ impl Engine {
     /// a lost device) is also recorded, for the package to fall back to the CPU.
     fn fail(&self, e: SmirkError) -> JsError {
         if self.backend == "webgpu"
-            && let SmirkError::Backend(m) = &e
+            && let Some(m) = e.backend_failure()
         {
-            *self.gpu_failure.borrow_mut() = Some(m.clone());
+            *self.gpu_failure.borrow_mut() = Some(m.to_string());
             #[cfg(feature = "wgpu")]
             if let Some(w) = webgpu::get() {
-                w.failed.borrow_mut().get_or_insert_with(|| m.clone());
+                w.failed.borrow_mut().get_or_insert_with(|| m.to_string());
             }
         }
         js(e)
