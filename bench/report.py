@@ -83,23 +83,26 @@ def main():
         if (d / fname).exists():
             w(f"- {what}: " + "; ".join((d / fname).read_text().strip().splitlines()) + ".")
     threads = get("native.encoder.ours", "threads")
-    w(f"- Ours runs burn's CPU backend (`flex`) natively on **{threads or '?'} thread(s)** "
-      "(`threads` in the JSON; see the README's Speed section), its encoder and translator in "
-      "inference form (BatchNorm folded into the convolutions); onnxruntime is shown with 1 "
-      "intra-op thread and with its default (all cores). In wasm both sides run on 1 thread.")
+    w(f"- Ours runs on the CPU natively on **{threads or '?'} thread(s)** "
+      "(`threads` in the JSON; see the README's Speed section): the encoder and translator in "
+      "inference form (BatchNorm folded into the convolutions) on smirk's CPU kernels "
+      "(`src/kernels`: depthwise/pointwise convolutions, Winograd F(2x2,3x3), gemm with AVX-512; "
+      "SIMD128 in wasm), the rest on burn's `flex` backend; \"before\" is the same networks on "
+      "burn flex's convolutions (`--burn-kernels`). onnxruntime is shown with 1 intra-op thread "
+      "and with its default (all cores). In wasm both sides run on 1 thread.")
     w("")
 
     w("## Native CPU")
     w("")
     tthreads = get("native.encoder.threads", "threads")
-    w(f"| network | ours ({threads or '?'} thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours, `threads` build ({tthreads or '?'} threads) | threads / ort-default | ours, BatchNorm unfused (before) | unfused / ort-1 | target |")
+    w(f"| network | ours ({threads or '?'} thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours, `threads` build ({tthreads or '?'} threads) | threads / ort-default | ours on burn's convolutions (before) | before / ort-1 | target |")
     w("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for key, name in [
         ("encoder", "encoder (3x MobileNetV3, 0.46 GMAC)"),
         ("tr_fixture", "translator, fixture size 6/3/8/2"),
         ("tr_released", "translator, released size 6/3/32/5 (13.9 GMAC)"),
     ]:
-        o, t1, tn, th, sm = (get(f"native.{key}.{s}") for s in ("ours", "ort1", "ortN", "threads", "unfused"))
+        o, t1, tn, th, sm = (get(f"native.{key}.{s}") for s in ("ours", "ort1", "ortN", "threads", "burn"))
         w(f"| {name} | {f(o, ' ms')}{err(f'native.{key}.ours')} | {f(t1, ' ms')} | {ratio(o, t1)} | "
           f"{f(tn, ' ms')} | {ratio(o, tn)} | {f(th, ' ms')} | {ratio(th, tn)} | {f(sm, ' ms')} | {ratio(sm, t1)} | ≤ 1.0x |")
     w("")
@@ -127,7 +130,7 @@ def main():
       "`edit` (`timings`); theirs: onnxruntime-web, wasm execution provider, `numThreads = 1`, "
       "on the same ONNX files.")
     w("")
-    w("| network | ours (SIMD128 build, shipped) | onnxruntime-web | ours / theirs | ours, scalar build (before) | scalar / theirs | target |")
+    w("| network | ours (SIMD128 build, shipped) | onnxruntime-web | ours / theirs | ours, scalar build (`BENCH_SCALAR=1`) | scalar / theirs | target |")
     w("|---|---:|---:|---:|---:|---:|---|")
     for name, src, st, tid in [
         ("encoder", "reconstruct", "encoder", "wasm.encoder.ort"),
@@ -143,7 +146,7 @@ def main():
         s = get(id_, "stages_median_ms") or {}
         return sum(v for k, v in s.items() if k in ("crop", "encoder", "flame+render")) if s else None
 
-    w("| end to end (wasm, CPU) | ours (SIMD128, shipped) | ours, scalar build (before) | target |")
+    w("| end to end (wasm, CPU) | ours (SIMD128, shipped) | ours, scalar build (`BENCH_SCALAR=1`) | target |")
     w("|---|---:|---:|---|")
     w(f"| `reconstruct` without the translator (crop + encoder + FLAME + render, stage medians) | "
       f"{f(no_tr('wasm.reconstruct.ours'), ' ms')} | {f(no_tr('wasm.reconstruct.scalar'), ' ms')} | < 150 ms |")

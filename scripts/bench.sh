@@ -11,9 +11,11 @@
 #   BENCH_ITERS=20 BENCH_ITERS_BIG=5 BENCH_WGPU=0 BENCH_VARIANTS=0 ...
 #
 # BENCH_VARIANTS=1 (default) also times what the shipped builds replaced, for before/after in
-# one run: natively the same binary with `--unfused` (BatchNorm as separate passes, as trained)
-# and a build with the `threads` feature (burn's rayon; all cores, `smirk-threads`), and in wasm the package built without SIMD128 (RUSTFLAGS=-C target-feature=-simd128, a
-# separate target dir, wasm-bindgen output in out/bench/pkg-scalar/; BENCH_SCALAR=0 skips it).
+# one run: natively the same binary with `--burn-kernels` (the folded networks on burn flex's
+# convolutions instead of src/kernels) and a build with the `threads` feature (burn's rayon and
+# gemm on all cores, `smirk-threads`). BENCH_SCALAR=1 also builds the wasm package without
+# SIMD128 (RUSTFLAGS=-C target-feature=-simd128, a separate target dir, wasm-bindgen output in
+# out/bench/pkg-scalar/), the build shipped two rounds ago.
 #
 # Needs: a Rust toolchain, Node/npm, python3 (a venv with onnxruntime, onnx, numpy is made at
 # $BENCH_VENV), ../shared (or SMIRK_SHARED), and for wgpu a Vulkan driver (mesa-vulkan-drivers).
@@ -28,7 +30,7 @@ iters="${BENCH_ITERS:-20}"
 big="${BENCH_ITERS_BIG:-5}"
 wgpu="${BENCH_WGPU:-1}"
 variants="${BENCH_VARIANTS:-1}"
-scalar="${BENCH_SCALAR:-$variants}"
+scalar="${BENCH_SCALAR:-0}"
 venv="${BENCH_VENV:-$HOME/.cache/smirk-rs/bench-venv}"
 native_target="${CARGO_TARGET_DIR:-$HOME/.cache/smirk-rs/target}"
 wasm_target="${WASM_TARGET_DIR:-$HOME/.cache/smirk-wasm-target}"
@@ -155,9 +157,9 @@ record native.tr_released.ours "$smirk" bench --component translator --checkpoin
 record native.tr_released.ort1 ortpy "$out/generator_released.onnx" --component translator --threads 1 --iters "$big"
 record native.tr_released.ortN ortpy "$out/generator_released.onnx" --component translator --threads 0 --iters "$big"
 if [[ "$variants" == 1 ]]; then
-  record native.encoder.unfused "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --unfused
-  record native.tr_fixture.unfused "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --unfused
-  record native.tr_released.unfused "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --unfused
+  record native.encoder.burn "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_fixture.burn "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_released.burn "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --burn-kernels
   record native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
   record native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
   record native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
