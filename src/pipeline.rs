@@ -273,7 +273,10 @@ impl Smirk {
         Ok(s)
     }
 
-    /// Rasterize with `renderer` (the GPU) instead of the CPU rasterizer.
+    /// Rasterize with `renderer` (the GPU) instead of the CPU rasterizer. With the networks on
+    /// burn-wgpu the renderer must be on burn's own wgpu device and queue (its `WgpuSetup`):
+    /// the render then reaches the translator on the GPU (see `render_and_translate`), and a
+    /// renderer on another device fails as a backend error.
     #[cfg(feature = "wgpu")]
     pub fn with_gpu_render(mut self, renderer: crate::gpu_render::GpuRenderer) -> Self {
         self.gpu_render = Some(renderer);
