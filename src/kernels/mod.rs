@@ -331,7 +331,64 @@ macro_rules! multiversion {
     };
 }
 
+#[inline(always)]
+fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
+    out.iter_mut()
+        .zip(a.iter().zip(b))
+        .for_each(|(o, (a, b))| *o = a + b);
+}
+
+#[inline(always)]
+fn sub_into(out: &mut [f32], a: &[f32], b: &[f32]) {
+    out.iter_mut()
+        .zip(a.iter().zip(b))
+        .for_each(|(o, (a, b))| *o = a - b);
+}
+
 multiversion! {
+    /// Winograd's input transform `V = Bᵀ d B` (Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],
+    /// [0,1,0,−1]]) of one channel's tile rows `ty0..ty1` (`dims = [half, tw, ty0, ty1]`):
+    /// `even`/`odd` are the channel's padded rows split by column parity, `e` scratch of
+    /// 16·tw, `v[ξ·xi_stride + t]` the output (t counted from `ty0`). One call per channel so
+    /// that the short per-row loops stay inlined.
+    fn winograd_input(
+        even: &[f32],
+        odd: &[f32],
+        dims: [usize; 4],
+        e: &mut [f32],
+        v: &mut [f32],
+        xi_stride: usize,
+    ) {
+        let [half, tw, ty0, ty1] = dims;
+        for ty in ty0..ty1 {
+            for i in 0..4 {
+                let o = (2 * ty + i) * half;
+                let (ev, od) = (&even[o..o + half], &odd[o..o + half]);
+                let (d0, d1, d2, d3) = (&ev[..tw], &od[..tw], &ev[1..], &od[1..]);
+                let er = &mut e[4 * i * tw..(4 * i + 4) * tw];
+                let (e0, rest) = er.split_at_mut(tw);
+                let (e1, rest) = rest.split_at_mut(tw);
+                let (e2, e3) = rest.split_at_mut(tw);
+                sub_into(e0, d0, d2);
+                add_into(e1, d1, d2);
+                sub_into(e2, d2, d1);
+                sub_into(e3, d1, d3);
+            }
+            let t0 = (ty - ty0) * tw;
+            for j in 0..4 {
+                let er = |i: usize| &e[(4 * i + j) * tw..(4 * i + j + 1) * tw];
+                let d = j * xi_stride + t0;
+                sub_into(&mut v[d..d + tw], er(0), er(2));
+                let d = (4 + j) * xi_stride + t0;
+                add_into(&mut v[d..d + tw], er(1), er(2));
+                let d = (8 + j) * xi_stride + t0;
+                sub_into(&mut v[d..d + tw], er(2), er(1));
+                let d = (12 + j) * xi_stride + t0;
+                sub_into(&mut v[d..d + tw], er(1), er(3));
+            }
+        }
+    }
+
     /// `v += bias`, then the activation, over one output plane (and the skip, added last).
     fn epilogue(v: &mut [f32], bias: f32, act: Act, skip: Option<&[f32]>) {
         match act {
@@ -362,18 +419,6 @@ multiversion! {
         if let (Some(r), Some(e)) = (rest.first(), even.get_mut(n)) {
             *e = *r;
         }
-    }
-
-    fn add_to(out: &mut [f32], a: &[f32], b: &[f32]) {
-        out.iter_mut()
-            .zip(a.iter().zip(b))
-            .for_each(|(o, (a, b))| *o = a + b);
-    }
-
-    fn sub_to(out: &mut [f32], a: &[f32], b: &[f32]) {
-        out.iter_mut()
-            .zip(a.iter().zip(b))
-            .for_each(|(o, (a, b))| *o = a - b);
     }
 
     /// `out = p + q + r`
@@ -805,34 +850,15 @@ impl Winograd3x3 {
             let nt = (ty1 - ty0) * tw;
             // Input transform V = Bᵀ d B, Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],[0,1,0,−1]].
             for ci in 0..cin {
-                for ty in ty0..ty1 {
-                    for i in 0..4 {
-                        let o = (ci * hp + 2 * ty + i) * half;
-                        let (ev, od) = (&even[o..o + half], &odd[o..o + half]);
-                        let (d0, d1, d2, d3) = (&ev[..tw], &od[..tw], &ev[1..], &od[1..]);
-                        let er = &mut e[4 * i * tw..(4 * i + 4) * tw];
-                        let (e0, rest) = er.split_at_mut(tw);
-                        let (e1, rest) = rest.split_at_mut(tw);
-                        let (e2, e3) = rest.split_at_mut(tw);
-                        sub_to(e0, d0, d2);
-                        add_to(e1, d1, d2);
-                        sub_to(e2, d2, d1);
-                        sub_to(e3, d1, d3);
-                    }
-                    let t0 = (ty - ty0) * tw;
-                    for j in 0..4 {
-                        let er = |i: usize| &e[(4 * i + j) * tw..(4 * i + j + 1) * tw];
-                        let dst = |xi: usize| ((xi * cin + ci) * nt) + t0;
-                        let d = dst(j);
-                        sub_to(&mut v[d..d + tw], er(0), er(2));
-                        let d = dst(4 + j);
-                        add_to(&mut v[d..d + tw], er(1), er(2));
-                        let d = dst(8 + j);
-                        sub_to(&mut v[d..d + tw], er(2), er(1));
-                        let d = dst(12 + j);
-                        sub_to(&mut v[d..d + tw], er(1), er(3));
-                    }
-                }
+                let plane = ci * hp * half;
+                winograd_input(
+                    &even[plane..plane + hp * half],
+                    &odd[plane..plane + hp * half],
+                    [half, tw, ty0, ty1],
+                    &mut e,
+                    &mut v[ci * nt..],
+                    cin * nt,
+                );
             }
             // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
             // micro-tile: few tiles per block (the deep levels) then waste no lanes.
