@@ -355,16 +355,12 @@ impl SmirkGenerator {
     /// rounding; the trainer keeps this unfused form. On burn's CPU backend it runs the kernels
     /// of [`crate::kernels`]; elsewhere burn's modules ([`Self::for_inference_burn`]).
     pub fn for_inference(&self) -> Result<InferenceGenerator> {
-        let burn = self.for_inference_burn();
         if self.devices().first() != Some(&Device::flex()) {
-            return Ok(burn);
+            return Ok(self.for_inference_burn());
         }
-        let Form::Burn(folded) = &burn.form else {
-            unreachable!("for_inference_burn builds the burn form")
-        };
         Ok(InferenceGenerator {
-            form: Form::Cpu(Box::new(CpuGenerator::new(folded)?)),
-            config: burn.config,
+            form: Form::Cpu(Box::new(CpuGenerator::new(self)?)),
+            config: self.config(),
         })
     }
 

@@ -68,12 +68,15 @@ impl Drop for Fmap {
     }
 }
 
-// Buffers handed back by finished layers for the next ones (per thread, at most `POOL_MAX`):
+// Buffers handed back by finished layers for the next ones (per thread, at most `POOL_MAX`
+// buffers and `POOL_MAX_FLOATS` floats):
 // in steady state a forward pass neither allocates nor zero-fills its maps.
 thread_local! {
     static POOL: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 const POOL_MAX: usize = 48;
+/// At most this many floats (64 MiB) held: beyond that, freed maps go back to the allocator.
+const POOL_MAX_FLOATS: usize = 16 << 20;
 
 /// `n` floats with unspecified (initialised) contents, for a caller that overwrites them all.
 fn scratch(n: usize) -> Vec<f32> {
@@ -103,7 +106,8 @@ fn recycle(v: Vec<f32>) {
     }
     POOL.with(|p| {
         let mut p = p.borrow_mut();
-        if p.len() < POOL_MAX {
+        let held: usize = p.iter().map(Vec::capacity).sum();
+        if p.len() < POOL_MAX && held + v.capacity() <= POOL_MAX_FLOATS {
             p.push(v);
         }
     });

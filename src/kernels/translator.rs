@@ -1,14 +1,17 @@
 //! The translator (U-Net) on [`crate::kernels`]: every 3x3 convolution by Winograd F(2x2, 3x3)
 //! with its ReLU fused (zero padding in the U-Net blocks, reflection in the residual blocks),
 //! max-pooling, the 2x2 transposed convolutions, channel concatenation and the final 1x1 +
-//! sigmoid, one image at a time. Built from the burn-module form ([`FoldedGenerator`]).
+//! sigmoid, one image at a time. Built from the trained modules one convolution at a time
+//! (BatchNorm folded, transformed, the folded copy dropped) so that loading never holds the
+//! network's weights more than about twice.
 
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::tensor::{Tensor, TensorData};
 
 use super::{Act, Conv1x1, ConvTranspose2x2, Fmap, Pad, Winograd3x3, host, max_pool2};
 use crate::error::{Result, SmirkError};
-use crate::translator::{FoldedGenerator, FoldedResBlock, FoldedUNetBlock};
+use crate::encoder::inference::fold_batchnorm;
+use crate::translator::{ResBlock, SmirkGenerator, UNetBlock};
 
 fn bias_of(bias: &Option<burn::module::Param<Tensor<1>>>, n: usize) -> Result<Vec<f32>> {
     match bias {
@@ -42,17 +45,17 @@ struct Block {
 }
 
 impl Block {
-    fn unet(b: &FoldedUNetBlock) -> Result<Self> {
+    fn unet(b: &UNetBlock) -> Result<Self> {
         Ok(Block {
-            conv1: winograd(&b.conv1, Act::Relu, Pad::Zero)?,
-            conv2: winograd(&b.conv2, Act::Relu, Pad::Zero)?,
+            conv1: winograd(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Zero)?,
+            conv2: winograd(&fold_batchnorm(&b.conv2, &b.norm2), Act::Relu, Pad::Zero)?,
         })
     }
 
-    fn res(b: &FoldedResBlock) -> Result<Self> {
+    fn res(b: &ResBlock) -> Result<Self> {
         Ok(Block {
-            conv1: winograd(&b.conv1, Act::Relu, Pad::Reflect)?,
-            conv2: winograd(&b.conv2, Act::None, Pad::Reflect)?,
+            conv1: winograd(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Reflect)?,
+            conv2: winograd(&fold_batchnorm(&b.conv2, &b.norm2), Act::None, Pad::Reflect)?,
         })
     }
 
@@ -88,27 +91,27 @@ pub struct CpuGenerator {
 }
 
 impl CpuGenerator {
-    pub(crate) fn new(g: &FoldedGenerator) -> Result<Self> {
-        let blocks = |b: &[FoldedUNetBlock; 4]| -> Result<[Block; 4]> {
+    pub fn new(g: &SmirkGenerator) -> Result<Self> {
+        let blocks = |b: [&UNetBlock; 4]| -> Result<[Block; 4]> {
             Ok([
-                Block::unet(&b[0])?,
-                Block::unet(&b[1])?,
-                Block::unet(&b[2])?,
-                Block::unet(&b[3])?,
+                Block::unet(b[0])?,
+                Block::unet(b[1])?,
+                Block::unet(b[2])?,
+                Block::unet(b[3])?,
             ])
         };
-        let u = &g.upconvs;
+        let u = [&g.upconv4, &g.upconv3, &g.upconv2, &g.upconv1];
         let [cout, _, _, _] = g.conv.weight.dims();
         Ok(CpuGenerator {
-            encoders: blocks(&g.encoders)?,
+            encoders: blocks([&g.encoder1, &g.encoder2, &g.encoder3, &g.encoder4])?,
             bottleneck: Block::unet(&g.bottleneck)?,
             resnet_blocks: g
                 .resnet_blocks
                 .iter()
                 .map(Block::res)
                 .collect::<Result<_>>()?,
-            upconvs: [up(&u[0])?, up(&u[1])?, up(&u[2])?, up(&u[3])?],
-            decoders: blocks(&g.decoders)?,
+            upconvs: [up(u[0])?, up(u[1])?, up(u[2])?, up(u[3])?],
+            decoders: blocks([&g.decoder4, &g.decoder3, &g.decoder2, &g.decoder1])?,
             conv: Conv1x1::new(
                 host(g.conv.weight.val())?,
                 bias_of(&g.conv.bias, cout)?,
