@@ -6,7 +6,7 @@
 #   2. core: expression encoder + translator, both SMIRK paths (open-model/configs/core.toml),
 #      from stage 1's encoder;
 #   3. export as f16 into assets/, with the loss logs and the last grid in open-model/results/.
-# About 1.5 hours on this 2-core CPU (96 px). For a GPU build: --device wgpu after building
+# About 2 hours on this 2-core CPU (96 px; 3,600 pretraining + 800 core iterations). For a GPU build: --device wgpu after building
 # smirk-trainer with `--features wgpu`, and raise data.image_size / translator width with --set.
 #   DEVICE=cpu open-model/train.sh [extra --set overrides for both stages]
 set -euo pipefail
@@ -37,7 +37,7 @@ mkdir -p assets open-model/results
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}" \
   --checkpoint "$WORK/runs/open-core" --out assets/smirk-open.bundle --f16 \
-  --weights-name "smirk-rs open default v1: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2" \
+  --weights-name "smirk-rs open default v2: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2" \
   --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0): non-commercial research use"
 for stage in pretrain core; do
   cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
