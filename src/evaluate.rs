@@ -9,6 +9,9 @@ use crate::pipeline::Reconstruction;
 pub const OUTER_EYE_CORNERS: [usize; 2] = [33, 263];
 /// MediaPipe's inner-lip midpoints (upper, lower): the mouth opening.
 pub const INNER_LIP_MIDPOINTS: [usize; 2] = [13, 14];
+/// MediaPipe's eyelid midpoints (upper, lower) and eye corners of the subject's right eye
+/// (`FACEMESH_RIGHT_EYE`) and left eye (`FACEMESH_LEFT_EYE`): the eyes' closure.
+pub const EYES: [([usize; 2], [usize; 2]); 2] = [([159, 145], [33, 133]), ([386, 374], [362, 263])];
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
@@ -45,15 +48,19 @@ pub fn nme(pred: &[[f32; 2]], detected_478: &[[f32; 2]], indices: &[u32]) -> Res
     Ok(sum / pred.len() as f32 / iod)
 }
 
-/// The reconstruction's mouth opening: the projected inner-lip gap over the projected
-/// outer-eye-corner distance (both in the crop, so scale-free). Needs MediaPipe points 13, 14,
-/// 33 and 263 among the model's landmarks (SMIRK's 105 and the open model's have them).
-pub fn mouth_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
+/// `|p[a] − p[b]| / |p[c] − p[d]|` of projected landmarks `points` (MediaPipe numbering through
+/// `indices`), or an error naming a point the model lacks.
+pub fn landmark_ratio(
+    points: &[[f32; 2]],
+    indices: &[u32],
+    gap: [usize; 2],
+    norm: [usize; 2],
+) -> Result<f32> {
     let find = |mp: usize| {
         indices
             .iter()
             .position(|&i| i as usize == mp)
-            .map(|k| rec.posed.landmarks_mp_crop[k])
+            .and_then(|k| points.get(k).copied())
             .ok_or_else(|| {
                 SmirkError::missing(
                     "the model's MediaPipe landmarks",
@@ -61,9 +68,31 @@ pub fn mouth_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
                 )
             })
     };
-    let gap = dist(find(INNER_LIP_MIDPOINTS[0])?, find(INNER_LIP_MIDPOINTS[1])?);
-    let iod = dist(find(OUTER_EYE_CORNERS[0])?, find(OUTER_EYE_CORNERS[1])?);
-    Ok(gap / iod.max(1e-6))
+    let g = dist(find(gap[0])?, find(gap[1])?);
+    let n = dist(find(norm[0])?, find(norm[1])?);
+    Ok(g / n.max(1e-6))
+}
+
+/// The reconstruction's mouth opening: the projected inner-lip gap over the projected
+/// outer-eye-corner distance (both in the crop, so scale-free). Needs MediaPipe points 13, 14,
+/// 33 and 263 among the model's landmarks (SMIRK's 105 and the open model's have them).
+pub fn mouth_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
+    landmark_ratio(
+        &rec.posed.landmarks_mp_crop,
+        indices,
+        INNER_LIP_MIDPOINTS,
+        OUTER_EYE_CORNERS,
+    )
+}
+
+/// The reconstructed mesh's eye closure, subject's right then left eye: `1 − lid gap / eye
+/// width` of the projected eyelid midpoints and corners ([`EYES`]). It sees whatever closes the
+/// eye (the eyelid blendshapes and the expression basis), unlike the eyelid parameters alone.
+pub fn eye_closure(rec: &Reconstruction, indices: &[u32]) -> Result<[f32; 2]> {
+    let c = |(gap, norm): ([usize; 2], [usize; 2])| {
+        landmark_ratio(&rec.posed.landmarks_mp_crop, indices, gap, norm).map(|r| 1.0 - r)
+    };
+    Ok([c(EYES[0])?, c(EYES[1])?])
 }
 
 /// Mean absolute difference of two CHW images over the pixels where `mask` (H x W) is > 0.5;
@@ -132,6 +161,17 @@ pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn landmark_ratio_by_hand_and_missing_points_named() {
+        // Points 159 (0, 1) and 145 (0, 3): gap 2; corners 33 (0, 0) and 133 (4, 0): width 4.
+        let pts = [[0.0, 1.0], [0.0, 3.0], [0.0, 0.0], [4.0, 0.0]];
+        let idx = [159, 145, 33, 133];
+        let r = landmark_ratio(&pts, &idx, EYES[0].0, EYES[0].1).unwrap();
+        assert!((r - 0.5).abs() < 1e-6, "{r}");
+        let e = landmark_ratio(&pts, &idx, [386, 374], EYES[0].1).unwrap_err();
+        assert!(e.to_string().contains("386"), "{e}");
+    }
 
     #[test]
     fn spearman_on_hand_worked_cases() {

@@ -561,7 +561,10 @@ fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32
 }
 
 fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
-    use smirk::evaluate::{masked_l1, mouth_opening, nme, spearman};
+    use smirk::evaluate::{
+        EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, eye_closure, landmark_ratio, masked_l1,
+        mouth_opening, nme, spearman,
+    };
     let (names, shape, lm) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
     if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
         return Err(SmirkError::shape(
@@ -612,10 +615,12 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     }
     let idx = &b.assets.mediapipe_indices;
     let mut csv = String::from(
-        "name,nme,mouth_opening,eyelid_left,eyelid_right,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
+        "name,nme,mouth_opening,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
     );
     let (mut nmes, mut l1s) = (vec![], vec![]);
-    let (mut ours, mut theirs): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    let (mut ours, mut theirs): (Vec<[f64; 8]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    // The same measures on the detected landmarks: how far landmark geometry alone can go.
+    let all: Vec<u32> = (0..478).collect();
     let t0 = Instant::now();
     for (k, &i) in keep.iter().enumerate() {
         let name = &names[i];
@@ -636,20 +641,40 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
             .as_ref()
             .and_then(|s| masked_l1(s, &rec.crop_image, &rec.posed.render.mask));
         let lids = [rec.params.eyelid[0], rec.params.eyelid[1]];
+        // NaN where the model lacks the eye points (then those correlations are n/a).
+        let closure = eye_closure(&rec, idx).unwrap_or([f32::NAN; 2]);
+        let detected =
+            |gap, norm| landmark_ratio(&pts, &all, gap, norm).map_or(f64::NAN, |r| r as f64);
+        let det = [
+            detected(INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS),
+            1.0 - detected(EYES[0].0, EYES[0].1),
+            1.0 - detected(EYES[1].0, EYES[1].1),
+        ];
         nmes.push(e as f64);
         if let Some(l) = l1 {
             l1s.push(l as f64);
         }
         let bs = blend.as_ref().and_then(|m| m.get(name));
         if let Some(s) = bs {
-            ours.push([mouth as f64, lids[0] as f64, lids[1] as f64]);
+            ours.push([
+                mouth as f64,
+                lids[0] as f64,
+                lids[1] as f64,
+                closure[0] as f64,
+                closure[1] as f64,
+                det[0],
+                det[1],
+                det[2],
+            ]);
             theirs.push(s.map(|x| x as f64));
         }
         let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
         csv.push_str(&format!(
-            "{name},{e:.5},{mouth:.5},{:.5},{:.5},{},{},{},{}\n",
+            "{name},{e:.5},{mouth:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
             lids[0],
             lids[1],
+            closure[0],
+            closure[1],
             f(l1),
             f(bs.map(|s| s[0])),
             f(bs.map(|s| s[1])),
@@ -668,8 +693,15 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         fs::write(path, csv.as_bytes())?;
     }
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-    let col = |v: &[[f64; 3]], c: usize| v.iter().map(|x| x[c]).collect::<Vec<_>>();
-    let rho = |a: usize, b: usize| spearman(&col(&ours, a), &col(&theirs, b));
+    let rho = |a: usize, b: usize| {
+        let (x, y): (Vec<f64>, Vec<f64>) = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(o, t)| (o[a], t[b]))
+            .filter(|(o, t)| o.is_finite() && t.is_finite())
+            .unzip();
+        spearman(&x, &y)
+    };
     let mut sorted = nmes.clone();
     sorted.sort_by(f64::total_cmp);
     let report = serde_json::json!({
@@ -683,6 +715,15 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "eyelid_right_vs_eyeBlinkRight_spearman": rho(2, 2),
         "eyelid_left_vs_eyeBlinkRight_spearman": rho(1, 2),
         "eyelid_right_vs_eyeBlinkLeft_spearman": rho(2, 1),
+        "eye_closure_right_vs_eyeBlinkRight_spearman": rho(3, 2),
+        "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(4, 1),
+        "eye_closure_right_vs_eyeBlinkLeft_spearman": rho(3, 1),
+        "eye_closure_left_vs_eyeBlinkRight_spearman": rho(4, 2),
+        "detected_landmarks": {
+            "mouth_vs_jawOpen_spearman": rho(5, 0),
+            "eye_closure_right_vs_eyeBlinkRight_spearman": rho(6, 2),
+            "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(7, 1),
+        },
         "blendshape_photos": ours.len(),
         "rerender_l1_face": mean(&l1s),
     });
@@ -691,7 +732,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         None => "n/a".into(),
     };
     eprintln!(
-        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening vs jawOpen (Spearman): {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  unedited re-render L1 inside the face: {}",
+        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening vs jawOpen (Spearman): {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
         keep.len(),
         args.data.display(),
         show(&report["nme_mean"]),
@@ -700,6 +741,11 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         show(&report["eyelid_left_vs_eyeBlinkLeft_spearman"]),
         show(&report["eyelid_right_vs_eyeBlinkRight_spearman"]),
         ours.len(),
+        show(&report["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
+        show(&report["eye_closure_right_vs_eyeBlinkRight_spearman"]),
+        show(&report["detected_landmarks"]["mouth_vs_jawOpen_spearman"]),
+        show(&report["detected_landmarks"]["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
+        show(&report["detected_landmarks"]["eye_closure_right_vs_eyeBlinkRight_spearman"]),
         show(&report["rerender_l1_face"]),
     );
     println!("{report}");
