@@ -59,6 +59,10 @@ pub struct LossWeights {
     pub expression_regularization: f64,
     pub shape_regularization: f64,
     pub cycle_loss: f64,
+    /// Not in the official config: DECA-style eye-closure and lip-gap terms on the projected
+    /// MediaPipe landmarks (`losses::gap_loss`), 0 (off) by default.
+    pub eye_closure: f64,
+    pub lip_gap: f64,
 }
 
 impl Default for LossWeights {
@@ -72,6 +76,8 @@ impl Default for LossWeights {
             expression_regularization: 1e-3,
             shape_regularization: 100.0,
             cycle_loss: 1.0,
+            eye_closure: 0.0,
+            lip_gap: 0.0,
         }
     }
 }
@@ -276,6 +282,8 @@ impl Config {
             w.expression_regularization,
             w.shape_regularization,
             w.cycle_loss,
+            w.eye_closure,
+            w.lip_gap,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),

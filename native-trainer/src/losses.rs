@@ -4,7 +4,7 @@
 
 use burn::tensor::module::{avg_pool2d, conv2d};
 use burn::tensor::ops::{AvgPoolOptions, ConvOptions};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
 
 /// Mean squared error over all elements.
 pub fn mse<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
@@ -14,6 +14,45 @@ pub fn mse<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
 /// Mean absolute error over all elements.
 pub fn l1<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
     (a - b).abs().mean()
+}
+
+/// MediaPipe's upper/lower eyelid pairs (subject's right eye, then left): the eye-closure term.
+pub const EYE_PAIRS: [[u32; 2]; 6] = [
+    [159, 145],
+    [158, 153],
+    [160, 144],
+    [386, 374],
+    [385, 380],
+    [387, 373],
+];
+/// MediaPipe's upper/lower inner-lip pairs: the lip-gap term.
+pub const LIP_PAIRS: [[u32; 2]; 3] = [[13, 14], [82, 87], [312, 317]];
+
+/// Where the MediaPipe point pairs `pairs` sit in a model's landmark list `indices` (pairs
+/// with a point the model lacks are left out).
+pub fn landmark_pairs(indices: &[u32], pairs: &[[u32; 2]]) -> Vec<[usize; 2]> {
+    let at = |mp: u32| indices.iter().position(|&i| i == mp);
+    pairs
+        .iter()
+        .filter_map(|&[a, b]| Some([at(a)?, at(b)?]))
+        .collect()
+}
+
+/// DECA's eye-closure / lip-gap losses: mean |(p_a − p_b) − (g_a − g_b)| over the point pairs
+/// (positions in `[N, K, 2]` landmarks), so that an eye's aperture or a lip gap counts as much
+/// as it matters, not as the few pixels it moves a mean landmark loss; `None` without pairs.
+pub fn gap_loss(pred: Tensor<3>, gt: Tensor<3>, pairs: &[[usize; 2]]) -> Option<Tensor<1>> {
+    if pairs.is_empty() {
+        return None;
+    }
+    let device = pred.device();
+    let index = |k: usize| {
+        let v: Vec<i64> = pairs.iter().map(|p| p[k] as i64).collect();
+        Tensor::<1, Int>::from_data(TensorData::new(v, [pairs.len()]), &device)
+    };
+    let (a, b) = (index(0), index(1));
+    let gap = |t: Tensor<3>| t.clone().select(1, a.clone()) - t.select(1, b.clone());
+    Some(l1(gap(pred), gap(gt)))
 }
 
 /// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
@@ -128,6 +167,27 @@ mod tests {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .unwrap()[0]
+    }
+
+    #[test]
+    fn gap_loss_by_hand_and_pairs_the_model_lacks_are_dropped() {
+        let device = Device::default();
+        // One sample, three points: pred gap (0, 2) for pair (0, 1), detected gap (0, 3).
+        let t =
+            |v: [f32; 6]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 3, 2]), &device);
+        let pred = t([0.0, 1.0, 0.0, 3.0, 5.0, 5.0]);
+        let gt = t([0.0, 0.0, 0.0, 3.0, 9.0, 9.0]);
+        // |(0, −2) − (0, −3)| averaged over 2 coordinates: 0.5.
+        let l = scalar(gap_loss(pred.clone(), gt.clone(), &[[0, 1]]).unwrap());
+        assert!((l - 0.5).abs() < 1e-6, "{l}");
+        assert_eq!(
+            scalar(gap_loss(gt.clone(), gt, &[[0, 1], [1, 2]]).unwrap()),
+            0.0
+        );
+        assert!(gap_loss(pred.clone(), pred, &[]).is_none());
+        // 145 is missing: only the 13/14 pair is kept, at its positions.
+        let pairs = landmark_pairs(&[14, 159, 13], &[[159, 145], [13, 14]]);
+        assert_eq!(pairs, vec![[2, 0]]);
     }
 
     #[test]

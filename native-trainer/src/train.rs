@@ -76,6 +76,9 @@ pub struct Trainer {
     pub encoder_optim: ModuleOptimizer,
     pub translator_optim: ModuleOptimizer,
     pub bank: TemplateBank,
+    /// Positions of `losses::EYE_PAIRS` / `LIP_PAIRS` in the model's landmarks.
+    eye_pairs: Vec<[usize; 2]>,
+    lip_pairs: Vec<[usize; 2]>,
     /// Iterations done.
     pub iteration: u64,
 }
@@ -368,6 +371,8 @@ impl Trainer {
             encoder_optim,
             translator_optim,
             bank,
+            eye_pairs: losses::landmark_pairs(&bundle.assets.mediapipe_indices, &losses::EYE_PAIRS),
+            lip_pairs: losses::landmark_pairs(&bundle.assets.mediapipe_indices, &losses::LIP_PAIRS),
             iteration: 0,
         })
     }
@@ -621,9 +626,23 @@ impl Trainer {
                 0..k,
                 0..2,
             ]);
+            let gaps = [
+                ("eye_closure_loss", w.eye_closure, &self.eye_pairs),
+                ("lip_gap_loss", w.lip_gap, &self.lip_pairs),
+            ]
+            .map(|(name, weight, pairs)| {
+                (weight > 0.0)
+                    .then(|| losses::gap_loss(lmk.clone(), gt_mp.clone(), pairs))
+                    .flatten()
+                    .map(|l| (name, weight, l))
+            });
             let lmk_mp = losses::mse(lmk, gt_mp);
             add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
             let mut total = lmk_mp * w.landmark_loss;
+            for (name, weight, l) in gaps.into_iter().flatten() {
+                add(&mut losses, name, scalar(&l)?, r);
+                total = total + l * weight;
+            }
             let fan = camera::project_tensor(f.landmarks_fan.clone(), out.cam.clone()).slice([
                 0..m,
                 0..68,

@@ -195,3 +195,29 @@ fn emotion_loss_from_a_network_file_trains_and_is_logged() {
         assert!(e.is_finite() && e > 0.0, "{x}");
     }
 }
+
+#[test]
+fn eye_closure_and_lip_gap_terms_train_and_are_logged() {
+    let device = Device::default();
+    let model = model_bundle();
+    let out = tmp("gaps");
+    let c = config(&model, &out, 2)
+        .with_overrides(&[
+            "train.loss_weights.eye_closure=10.0".into(),
+            "train.loss_weights.lip_gap=10.0".into(),
+            "train.batch_size=2".into(),
+        ])
+        .unwrap();
+    let mut run = Run::open(c, None, &device).unwrap();
+    run.train(Arc::new(AtomicBool::new(false))).unwrap();
+    let l = losses(&out);
+    assert_eq!(l.len(), 2);
+    for x in &l {
+        for k in ["eye_closure_loss", "lip_gap_loss"] {
+            let v = x[k]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{k} not logged: {x}"));
+            assert!(v.is_finite() && v >= 0.0, "{x}");
+        }
+    }
+}
