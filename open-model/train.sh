@@ -5,7 +5,8 @@
 #   1. pretraining: all three encoders on the landmark loss (open-model/configs/pretrain.toml);
 #   2. core: expression encoder + translator, both SMIRK paths (open-model/configs/core.toml),
 #      from stage 1's encoder;
-#   3. export as f16 into assets/, with the loss logs and the last grid in open-model/results/.
+#   3. a short core stage with the eye-closure and lip-gap terms, from stage 2's bundle;
+#   4. export as f16 into assets/, with the loss logs and the last grid in open-model/results/.
 # About 2 hours on this 2-core CPU (96 px; 3,600 pretraining + 800 core iterations). For a GPU build: --device wgpu after building
 # smirk-trainer with `--features wgpu`, and raise data.image_size / translator width with --set.
 #   DEVICE=cpu open-model/train.sh [extra --set overrides for both stages]
@@ -33,13 +34,26 @@ echo "== stage 1: pretraining the encoders" >&2
 echo "== stage 2: core (reconstruction + cycle paths)" >&2
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}"
-mkdir -p assets open-model/results
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-core" --out assets/smirk-open.bundle --f16 \
-  --weights-name "smirk-rs open default v2: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2" \
+  --checkpoint "$WORK/runs/open-core" --out "$WORK/open-core.bundle" \
+  --weights-name "smirk-rs open default, stage 2 (core: reconstruction + cycle paths)"
+
+# Stage 3: the core stage again, short, from stage 2's bundle, with the eye-closure and lip-gap
+# terms (loss_weights.eye_closure / lip_gap): the mean landmark loss hardly sees an eye's
+# aperture or a lip gap.
+GAPS=(--set train.iterations=450 --set train.save_every=50 --set train.validate_every=150
+  --set train.lr=3e-4 --set train.loss_weights.eye_closure=20.0 --set train.loss_weights.lip_gap=20.0)
+echo "== stage 3: eye-closure and lip-gap fine-tuning" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-core.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps\"" "${GAPS[@]}" "${SETS[@]}"
+mkdir -p assets open-model/results
+"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-core.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps\"" "${GAPS[@]}" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-gaps" --out assets/smirk-open.bundle --f16 \
+  --weights-name "smirk-rs open default v3: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2; v2 fine-tuned 450 core iterations with the eye-closure and lip-gap terms" \
   --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0): non-commercial research use"
-for stage in pretrain core; do
+for stage in pretrain core gaps; do
   cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
   grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
   [ -n "$grid" ] && cp "$grid" "open-model/results/$stage-grid.png"
@@ -50,4 +64,6 @@ VENV="${SMIRK_VENV:-$HOME/.cache/smirk-rs/venv}"
 "$VENV/bin/python" open-model/plot_losses.py open-model/results/core-losses.jsonl \
   --keys cycle_loss,total_first_path,reconstruction_loss,perceptual_msssim_loss,landmark_loss_mp \
   --out open-model/results/core-curves.png
+"$VENV/bin/python" open-model/plot_losses.py open-model/results/gaps-losses.jsonl \
+  --keys eye_closure_loss,lip_gap_loss,landmark_loss_mp,cycle_loss --out open-model/results/gaps-curves.png
 echo "wrote assets/smirk-open.bundle" >&2
