@@ -13,6 +13,7 @@ use serde_json::{Value, json};
 
 use smirk::bundle::Bundle;
 use smirk::camera::{self, CROP_SIZE};
+use smirk::device::to_host as host;
 use smirk::encoder::{EncoderConfig, SmirkEncoder};
 use smirk::error::{Result, SmirkError};
 use smirk::flame::FlameConfig;
@@ -151,13 +152,6 @@ pub fn uniform(n: usize, seed: u64) -> Vec<f32> {
             (s >> 40) as f32 / (1u64 << 24) as f32
         })
         .collect()
-}
-
-fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
 /// Everything `smirk bench` was asked.

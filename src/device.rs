@@ -1,7 +1,7 @@
 //! Choosing where the networks and the FLAME layer run: `cpu` (burn's flex backend, every
 //! target) or `wgpu` (WebGPU/Vulkan/Metal through burn-wgpu, with the `wgpu` feature).
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 
 use crate::error::{Result, SmirkError};
 
@@ -19,4 +19,13 @@ pub fn parse_device(name: &str) -> Result<Device> {
             "unknown device {other:?}: use cpu or wgpu"
         ))),
     }
+}
+
+/// A tensor's values on the host as `f32`, whatever its stored precision (synchronous: the CPU
+/// backend, or native wgpu; the pipeline awaits its readbacks instead).
+pub fn to_host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }

@@ -798,12 +798,7 @@ fn write_npz_file(path: &Path, arrays: Vec<(&str, NdArray)>) -> Result<()> {
 
 fn array<const D: usize>(t: Tensor<D>) -> Result<NdArray> {
     let shape = t.dims().to_vec();
-    let v = t
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))?;
-    NdArray::new(shape, ArrayData::F32(v))
+    NdArray::new(shape, ArrayData::F32(smirk::device::to_host(t)?))
 }
 
 fn get<'a>(a: &'a Arrays, key: &str, what: &str) -> Result<&'a NdArray> {

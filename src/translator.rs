@@ -166,9 +166,9 @@ impl Stage for ResBlock {
 
 /// [`UNetBlock`] with its BatchNorms folded into the convolutions.
 #[derive(Debug, Clone)]
-pub(crate) struct FoldedUNetBlock {
-    pub(crate) conv1: Conv2d,
-    pub(crate) conv2: Conv2d,
+struct FoldedUNetBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
 }
 
 impl FoldedUNetBlock {
@@ -188,9 +188,9 @@ impl Stage for FoldedUNetBlock {
 
 /// [`ResBlock`] with its BatchNorms folded into the convolutions.
 #[derive(Debug, Clone)]
-pub(crate) struct FoldedResBlock {
-    pub(crate) conv1: Conv2d,
-    pub(crate) conv2: Conv2d,
+struct FoldedResBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
 }
 
 impl Stage for FoldedResBlock {
@@ -408,13 +408,13 @@ impl SmirkGenerator {
 
 /// The U-Net with BatchNorm folded, on burn's modules (any backend).
 #[derive(Debug, Clone)]
-pub(crate) struct FoldedGenerator {
-    pub(crate) encoders: [FoldedUNetBlock; 4],
-    pub(crate) bottleneck: FoldedUNetBlock,
-    pub(crate) resnet_blocks: Vec<FoldedResBlock>,
-    pub(crate) upconvs: [ConvTranspose2d; 4],
-    pub(crate) decoders: [FoldedUNetBlock; 4],
-    pub(crate) conv: Conv2d,
+struct FoldedGenerator {
+    encoders: [FoldedUNetBlock; 4],
+    bottleneck: FoldedUNetBlock,
+    resnet_blocks: Vec<FoldedResBlock>,
+    upconvs: [ConvTranspose2d; 4],
+    decoders: [FoldedUNetBlock; 4],
+    conv: Conv2d,
     pool: MaxPool2d,
 }
 

@@ -16,6 +16,7 @@ use rand_core::SeedableRng;
 
 use smirk::bundle::Bundle;
 use smirk::camera;
+use smirk::device::to_host as host;
 use smirk::diff_render::{DiffRender, DiffRenderer};
 use smirk::encoder::{EncoderConfig, EncoderOutput, SmirkEncoder};
 use smirk::error::{Result, SmirkError};
@@ -81,13 +82,6 @@ pub struct Trainer {
     lip_pairs: Vec<[usize; 2]>,
     /// Iterations done.
     pub iteration: u64,
-}
-
-fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
 fn scalar(t: &Tensor<1>) -> Result<f64> {

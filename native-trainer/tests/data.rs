@@ -15,12 +15,8 @@ use smirk::masking::hull_mask;
 use smirk_trainer::augment::{AugmentConfig, ShiftScaleRotate, warp_mask};
 use smirk_trainer::data::{Batch, Dataset, DatasetConfig, Loader, LoaderConfig};
 
-fn shared(p: &str) -> PathBuf {
-    let root = std::env::var_os("SMIRK_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    root.join(p)
-}
+mod common;
+use common::shared;
 
 /// SMIRK's 105 MediaPipe indices (`landmark_indices` of the embedding).
 fn mp_indices() -> Vec<u32> {

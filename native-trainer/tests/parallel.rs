@@ -6,44 +6,22 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use burn::tensor::Device;
-use smirk::bundle::{Bundle, Provenance, Storage};
-use smirk::io::{fs, load_flame};
 use smirk_trainer::config::Config;
 use smirk_trainer::run::Run;
+
+mod common;
+use common::{shared, write_model_bundle};
 
 /// One test at a time in this binary (the global RNG again).
 static SERIAL: Mutex<()> = Mutex::new(());
 
-fn shared(p: &str) -> PathBuf {
-    std::env::var_os("SMIRK_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join(p)
-}
-
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("smirk-dp-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmp("dp", name)
 }
 
 fn model_bundle(name: &str) -> PathBuf {
     let p = tmp(name).join("model.bundle");
-    let flame =
-        load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap();
-    let assets = fs::assets_from_dir(&shared("assets/smirk"), flame.num_vertices).unwrap();
-    let pr = Provenance::default();
-    let b = Bundle::new(
-        flame,
-        assets,
-        None,
-        Storage::F32,
-        (pr.clone(), pr, None),
-        Default::default(),
-    )
-    .unwrap();
-    fs::write(&p, &b.to_bytes().unwrap()).unwrap();
+    write_model_bundle(&p);
     p
 }
 

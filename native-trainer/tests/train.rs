@@ -9,23 +9,16 @@ use std::sync::atomic::AtomicBool;
 use burn::tensor::Device;
 use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::image_io::RgbImage;
-use smirk::io::{fs, load_flame};
+use smirk::io::fs;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk_trainer::config::Config;
 use smirk_trainer::run::Run;
 
-fn shared(p: &str) -> PathBuf {
-    std::env::var_os("SMIRK_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join(p)
-}
+mod common;
+use common::{shared, write_model_bundle};
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("smirk-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmp("train", name)
 }
 
 /// A bundle of the synthetic FLAME model and SMIRK's assets, no weights; one per test (the
@@ -36,20 +29,7 @@ fn model_bundle() -> PathBuf {
         .unwrap_or("main")
         .replace(':', "_");
     let p = tmp(&format!("model-{test}")).join("model.bundle");
-    let flame =
-        load_flame(&fs::read(&shared("reference/flame_synthetic_py2.pkl")).unwrap()).unwrap();
-    let assets = fs::assets_from_dir(&shared("assets/smirk"), flame.num_vertices).unwrap();
-    let pr = Provenance::default();
-    let b = Bundle::new(
-        flame,
-        assets,
-        None,
-        Storage::F32,
-        (pr.clone(), pr, None),
-        Default::default(),
-    )
-    .unwrap();
-    fs::write(&p, &b.to_bytes().unwrap()).unwrap();
+    write_model_bundle(&p);
     p
 }
 

@@ -7,7 +7,8 @@ use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Tensor, TensorData};
 
-use super::{Act, Conv1x1, ConvIm2col, Dense, Depthwise3x3, Fmap, host, mean_pool};
+use super::{Act, Conv1x1, ConvIm2col, Dense, Depthwise3x3, Fmap, mean_pool};
+use crate::device::to_host as host;
 use crate::encoder::inference::{FoldedEncoder, FoldedMobileNetV3};
 use crate::encoder::{EncoderOutput, outputs};
 use crate::error::{Result, SmirkError};
@@ -70,12 +71,19 @@ impl CpuMobileNet {
             .blocks
             .iter()
             .map(|b| {
+                let layers: Vec<Layer> = b
+                    .layers
+                    .iter()
+                    .map(|(c, r)| layer(c, *r))
+                    .collect::<Result<_>>()?;
+                // timm's skips close on the pointwise projection, where the kernel fuses them.
+                if b.has_skip && !matches!(layers.last(), Some(Layer::Pointwise(_))) {
+                    return Err(SmirkError::Invalid(
+                        "encoder kernels: a residual block must end in a 1x1 convolution".into(),
+                    ));
+                }
                 Ok(CpuBlock {
-                    layers: b
-                        .layers
-                        .iter()
-                        .map(|(c, r)| layer(c, *r))
-                        .collect::<Result<_>>()?,
+                    layers,
                     has_skip: b.has_skip,
                 })
             })
@@ -97,13 +105,7 @@ impl CpuMobileNet {
                 let skip = (block.has_skip && i == last).then_some(&input);
                 h = Some(match l {
                     Layer::Pointwise(c) => c.forward(src, skip),
-                    Layer::Depthwise(d) => {
-                        let mut y = d.forward(src);
-                        if let Some(s) = skip {
-                            y.data.iter_mut().zip(&s.data).for_each(|(a, b)| *a += b);
-                        }
-                        y
-                    }
+                    Layer::Depthwise(d) => d.forward(src),
                 });
             }
             x = h.unwrap_or(input);

@@ -11,10 +11,6 @@
 pub mod encoder;
 pub mod translator;
 
-use burn::tensor::Tensor;
-
-use crate::error::{Result, SmirkError};
-
 /// One image's feature map, `[c, h, w]` row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fmap {
@@ -127,14 +123,6 @@ pub enum Pad {
     Zero,
     /// `torch.nn.ReflectionPad2d(1)` (the edge pixel is not repeated).
     Reflect,
-}
-
-/// Host copy of a tensor as `f32`, whatever its stored precision.
-pub(crate) fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
 
 #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
@@ -811,24 +799,25 @@ impl Winograd3x3 {
         let (h, w) = (x.h, x.w);
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
         // One pixel of padding all round, plus one zero row/column where a side is odd so that
-        // tiles cover the output; the extra outputs are dropped.
-        let (hp, wp) = (2 * th + 2, 2 * tw + 2);
-        let half = tw + 1;
+        // tiles cover the output (hp x 2·half); the extra outputs are dropped.
+        let (hp, half) = (2 * th + 2, tw + 1);
         let (cin, cout) = (self.cin, self.cout);
         let mut even = scratch(cin * hp * half);
         let mut odd = scratch(cin * hp * half);
         {
             let mut padded = scratch((h + 2) * (w + 2));
-            let mut row = vec![0.0; wp];
             for c in 0..cin {
                 pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, &mut padded);
                 for y in 0..hp {
-                    row.fill(0.0);
-                    if y < h + 2 {
-                        row[..w + 2].copy_from_slice(&padded[y * (w + 2)..(y + 1) * (w + 2)]);
-                    }
                     let o = (c * hp + y) * half;
-                    deinterleave(&row, &mut even[o..o + half], &mut odd[o..o + half]);
+                    let (e, d) = (&mut even[o..o + half], &mut odd[o..o + half]);
+                    if y < h + 2 {
+                        // A row one short of `wp` (odd w) ends in the zero deinterleave adds.
+                        deinterleave(&padded[y * (w + 2)..(y + 1) * (w + 2)], e, d);
+                    } else {
+                        e.fill(0.0);
+                        d.fill(0.0);
+                    }
                 }
             }
             recycle(padded);

@@ -8,7 +8,8 @@
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::tensor::{Tensor, TensorData};
 
-use super::{Act, Conv1x1, ConvTranspose2x2, Fmap, Pad, Winograd3x3, host, max_pool2};
+use super::{Act, Conv1x1, ConvTranspose2x2, Fmap, Pad, Winograd3x3, max_pool2};
+use crate::device::to_host as host;
 use crate::encoder::inference::fold_batchnorm;
 use crate::error::{Result, SmirkError};
 use crate::translator::{ResBlock, SmirkGenerator, UNetBlock};
