@@ -1,13 +1,14 @@
 //! The encoder on [`crate::kernels`]: each folded MobileNetV3 block as its depthwise and
-//! pointwise kernels (skip fused into the last one), global pooling and the three heads, one
-//! image at a time. Built from the burn-module form ([`FoldedEncoder`]), so the weights and
+//! pointwise kernels (skip fused into the last one) on channels-last maps ([`super::hwc`]),
+//! global pooling and the three heads, one image at a time. Built from the burn-module form ([`FoldedEncoder`]), so the weights and
 //! the block structure come from one place.
 
 use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Tensor, TensorData};
 
-use super::{Act, Conv1x1, ConvIm2col, Dense, Depthwise3x3, Fmap, mean_pool};
+use super::hwc::{DepthwiseHwc, Hwc, PointwiseHwc, StemIm2col};
+use super::{Act, Dense, Fmap};
 use crate::device::to_host as host;
 use crate::encoder::inference::{FoldedEncoder, FoldedMobileNetV3};
 use crate::encoder::{EncoderOutput, outputs};
@@ -15,8 +16,8 @@ use crate::error::{Result, SmirkError};
 
 #[derive(Debug, Clone)]
 enum Layer {
-    Pointwise(Conv1x1),
-    Depthwise(Depthwise3x3),
+    Pointwise(PointwiseHwc),
+    Depthwise(DepthwiseHwc),
 }
 
 #[derive(Debug, Clone)]
@@ -28,7 +29,7 @@ struct CpuBlock {
 /// One backbone: stem, blocks, pooled features.
 #[derive(Debug, Clone)]
 struct CpuMobileNet {
-    stem: ConvIm2col,
+    stem: StemIm2col,
     blocks: Vec<CpuBlock>,
 }
 
@@ -49,10 +50,10 @@ fn layer(conv: &Conv2d, relu: bool) -> Result<Layer> {
     let (w, b) = conv_parts(conv)?;
     match (kh, kw, conv.groups, conv.dilation) {
         (1, 1, 1, _) if conv.stride == [1, 1] => {
-            Ok(Layer::Pointwise(Conv1x1::new(w, b, act(relu))))
+            Ok(Layer::Pointwise(PointwiseHwc::new(&w, b, act(relu))))
         }
         (3, 3, g, [1, 1]) if g == cout && cin_g == 1 && conv.stride[0] == conv.stride[1] => Ok(
-            Layer::Depthwise(Depthwise3x3::new(w, b, conv.stride[0], act(relu))),
+            Layer::Depthwise(DepthwiseHwc::new(&w, b, conv.stride[0], act(relu))),
         ),
         _ => Err(SmirkError::Invalid(format!(
             "encoder kernels: unsupported convolution {:?} groups {} stride {:?}",
@@ -89,7 +90,7 @@ impl CpuMobileNet {
             })
             .collect::<Result<_>>()?;
         Ok(CpuMobileNet {
-            stem: ConvIm2col::new(w, b, cin, k, net.stem.stride[0], Act::Relu),
+            stem: StemIm2col::new(w, b, cin, k, net.stem.stride[0], Act::Relu),
             blocks,
         })
     }
@@ -98,7 +99,7 @@ impl CpuMobileNet {
         let mut x = self.stem.forward(x);
         for block in &self.blocks {
             let input = x;
-            let mut h: Option<Fmap> = None;
+            let mut h: Option<Hwc> = None;
             let last = block.layers.len() - 1;
             for (i, l) in block.layers.iter().enumerate() {
                 let src = h.as_ref().unwrap_or(&input);
@@ -110,7 +111,7 @@ impl CpuMobileNet {
             }
             x = h.unwrap_or(input);
         }
-        mean_pool(&x)
+        x.mean_pool()
     }
 }
 

@@ -9,6 +9,7 @@
 //! their folded burn modules; the pipeline runs them when the device is burn's CPU backend.
 
 pub mod encoder;
+pub mod hwc;
 pub mod translator;
 
 /// One image's feature map, `[c, h, w]` row-major.
@@ -148,7 +149,19 @@ fn matmul(
     }
     assert!(dst.len() >= (m - 1) * ldd + n, "matmul: dst too short");
     // SAFETY: `dst` holds every element written (row-major, column stride 1, row stride ldd).
-    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [ldd, 1], a, [lda, 1], b, ldb) }
+    unsafe {
+        matmul_raw(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            [ldd, 1],
+            a,
+            [lda, 1],
+            b,
+            [ldb, 1],
+        )
+    }
 }
 
 /// Column-major `a` (`[k][m]` in memory) and `dst` (`dst[j·m + i] = (a · b)[i][j]`):
@@ -159,7 +172,7 @@ fn matmul_cm(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], b: &[f32]
     }
     assert!(dst.len() >= m * n, "matmul: dst too short");
     // SAFETY: `dst` holds every element written (row stride 1, column stride m).
-    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [1, m], a, [1, m], b, ldb) }
+    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [1, m], a, [1, m], b, [ldb, 1]) }
 }
 
 /// [`matmul`] into a new `m×n` matrix.
@@ -177,6 +190,8 @@ fn matmul_new(
     v
 }
 
+/// `dst(i, j) = Σ_k a(i, k) · b(k, j)` with every operand addressed by `[row, column]` strides.
+///
 /// # Safety
 /// `dst` must be valid for writes of element (i, j) at `i·rs + j·cs` for `i < m`, `j < n`
 /// (`[rs, cs] = strides`); `m, n > 0`.
@@ -190,7 +205,7 @@ unsafe fn matmul_raw(
     a: &[f32],
     a_strides: [usize; 2],
     b: &[f32],
-    ldb: usize,
+    b_strides: [usize; 2],
 ) {
     if k == 0 {
         for r in 0..m {
@@ -206,7 +221,10 @@ unsafe fn matmul_raw(
         a.len() > (m - 1) * a_strides[0] + (k - 1) * a_strides[1],
         "matmul: lhs too short"
     );
-    assert!(b.len() >= (k - 1) * ldb + n, "matmul: rhs too short");
+    assert!(
+        b.len() > (k - 1) * b_strides[0] + (n - 1) * b_strides[1],
+        "matmul: rhs too short"
+    );
     // SAFETY: the asserts bound every element gemm reads, the caller every element it writes;
     // with `read_dst = false` gemm never reads `dst`, which does not alias `a` or `b`.
     unsafe {
@@ -222,8 +240,8 @@ unsafe fn matmul_raw(
             a_strides[1] as isize,
             a_strides[0] as isize,
             b.as_ptr(),
-            1,
-            ldb as isize,
+            b_strides[1] as isize,
+            b_strides[0] as isize,
             0.0,
             1.0,
             false,
@@ -322,6 +340,7 @@ macro_rules! multiversion {
         })*
     };
 }
+pub(crate) use multiversion;
 
 #[inline(always)]
 fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
@@ -437,28 +456,6 @@ multiversion! {
             });
     }
 
-    /// A 3x3 depthwise convolution's outputs as one loop: `rows[ky][kx]` holds tap (ky, kx)'s
-    /// input for each output (each at least `out.len()` long), then bias and activation.
-    fn depthwise_row(out: &mut [f32], rows: [[&[f32]; 3]; 3], k: &[f32], bias: f32, relu: bool) {
-        let n = out.len();
-        let [[a0, a1, a2], [b0, b1, b2], [c0, c1, c2]] =
-            rows.map(|r| r.map(|s| &s[..n]));
-        let k: &[f32; 9] = k.try_into().expect("nine taps");
-        for i in 0..n {
-            let v = bias
-                + k[0] * a0[i]
-                + k[1] * a1[i]
-                + k[2] * a2[i]
-                + k[3] * b0[i]
-                + k[4] * b1[i]
-                + k[5] * b2[i]
-                + k[6] * c0[i]
-                + k[7] * c1[i]
-                + k[8] * c2[i];
-            out[i] = if relu { self::relu(v) } else { v };
-        }
-    }
-
     /// `v[i] += bias[i mod n]`, then the activation (`n = bias.len()`).
     fn bias_act(v: &mut [f32], bias: &[f32], act: Act) {
         for chunk in v.chunks_exact_mut(bias.len()) {
@@ -474,6 +471,11 @@ multiversion! {
                     .for_each(|(x, b)| *x = 1.0 / (1.0 + (-(*x + b)).exp())),
             }
         }
+    }
+
+    /// `out += a`
+    fn add_assign(out: &mut [f32], a: &[f32]) {
+        out.iter_mut().zip(a).for_each(|(o, a)| *o += a);
     }
 
     /// `out += k · a`
@@ -517,212 +519,6 @@ impl Conv1x1 {
         };
         for (c, v) in out.data.chunks_exact_mut(hw).enumerate() {
             epilogue(v, self.b[c], self.act, skip.map(|s| s.plane(c)));
-        }
-        out
-    }
-}
-
-/// Depthwise 3x3 convolution with TensorFlow 'SAME' padding, stride 1 or 2, fused bias + ReLU.
-#[derive(Debug, Clone)]
-pub struct Depthwise3x3 {
-    stride: usize,
-    /// `[c, 3, 3]`
-    w: Vec<f32>,
-    b: Vec<f32>,
-    act: Act,
-}
-
-impl Depthwise3x3 {
-    pub fn new(w: Vec<f32>, b: Vec<f32>, stride: usize, act: Act) -> Self {
-        assert_eq!(w.len(), 9 * b.len(), "depthwise weights");
-        assert!(stride == 1 || stride == 2, "depthwise stride");
-        Depthwise3x3 { stride, w, b, act }
-    }
-
-    pub fn forward(&self, x: &Fmap) -> Fmap {
-        assert_eq!(x.c, self.b.len(), "depthwise channels");
-        let s = self.stride;
-        let [pt, pl, _, _] = same_padding(x.h, x.w, 3, s);
-        let (h, w) = (x.h, x.w);
-        let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
-        let relu = match self.act {
-            Act::None => false,
-            Act::Relu => true,
-            Act::Sigmoid => unreachable!("depthwise layers end in ReLU or nothing"),
-        };
-        let mut out = Fmap::scratch(x.c, oh, ow);
-        // Stride 2: each input row's even and odd columns (of the row padded on the left by
-        // `pl`), one extra zero at the end for the last tap; rows outside the image are zero.
-        let half = ow + 1;
-        let mut even = scratch(if s == 2 { h * half } else { 0 });
-        let mut odd = scratch(even.len());
-        let zeros = vec![0.0; w.max(half) + 2];
-        for c in 0..x.c {
-            let src = x.plane(c);
-            let k = &self.w[9 * c..9 * c + 9];
-            let bias = self.b[c];
-            let o = &mut out.data[c * oh * ow..(c + 1) * oh * ow];
-            // One output by the definition (zero padding), for the borders.
-            let one = |oy: usize, ox: usize| {
-                let mut v = bias;
-                for ky in 0..3 {
-                    let y = (oy * s + ky) as isize - pt as isize;
-                    if y < 0 || y >= h as isize {
-                        continue;
-                    }
-                    for kx in 0..3 {
-                        let xx = (ox * s + kx) as isize - pl as isize;
-                        if xx >= 0 && xx < w as isize {
-                            v += k[3 * ky + kx] * src[y as usize * w + xx as usize];
-                        }
-                    }
-                }
-                if relu { self::relu(v) } else { v }
-            };
-            if s == 1 && h >= 3 && w >= 3 {
-                // Interior: the plane read as one long row, tap (ky, kx) at offset
-                // (ky−1)·w + kx−1 from the output; the first and last column of each row wrap
-                // around and are redone below with the first and last row.
-                let (i0, i1) = (w + 1, (h - 1) * w - 1);
-                let t = |ky: usize, kx: usize| &src[i0 + ky * w + kx - w - 1..];
-                let rows = [0, 1, 2].map(|ky| [t(ky, 0), t(ky, 1), t(ky, 2)]);
-                depthwise_row(&mut o[i0..i1], rows, k, bias, relu);
-                // First and last rows: from zero-padded copies of the rows they read.
-                let mut pad = [vec![0.0; w + 2], vec![0.0; w + 2], vec![0.0; w + 2]];
-                for (oy, ys) in [
-                    (0, [None, Some(0), Some(1)]),
-                    (h - 1, [Some(h - 2), Some(h - 1), None]),
-                ] {
-                    for (p, y) in pad.iter_mut().zip(ys) {
-                        match y {
-                            Some(y) => p[1..w + 1].copy_from_slice(&src[y * w..(y + 1) * w]),
-                            None => p.fill(0.0),
-                        }
-                    }
-                    let rows = [0, 1, 2].map(|ky| [&pad[ky][0..], &pad[ky][1..], &pad[ky][2..]]);
-                    depthwise_row(&mut o[oy * w..(oy + 1) * w], rows, k, bias, relu);
-                }
-                // First and last columns of the other rows: the six taps inside the image.
-                let act = |v: f32| if relu { self::relu(v) } else { v };
-                for oy in 1..h - 1 {
-                    let r = |ky: usize| &src[(oy + ky - 1) * w..(oy + ky) * w];
-                    let (a, b, c) = (r(0), r(1), r(2));
-                    o[oy * w] = act(bias
-                        + k[1] * a[0]
-                        + k[2] * a[1]
-                        + k[4] * b[0]
-                        + k[5] * b[1]
-                        + k[7] * c[0]
-                        + k[8] * c[1]);
-                    let l = w - 1;
-                    o[oy * w + l] = act(bias
-                        + k[0] * a[l - 1]
-                        + k[1] * a[l]
-                        + k[3] * b[l - 1]
-                        + k[4] * b[l]
-                        + k[6] * c[l - 1]
-                        + k[7] * c[l]);
-                }
-            } else if s == 2 {
-                let mut row = vec![0.0; 2 * half];
-                for y in 0..h {
-                    row.fill(0.0);
-                    row[pl..pl + w].copy_from_slice(&src[y * w..(y + 1) * w]);
-                    deinterleave(
-                        &row,
-                        &mut even[y * half..(y + 1) * half],
-                        &mut odd[y * half..(y + 1) * half],
-                    );
-                }
-                for (oy, orow) in o.chunks_exact_mut(ow).enumerate() {
-                    let r = |ky: usize| -> [&[f32]; 3] {
-                        let y = (2 * oy + ky) as isize - pt as isize;
-                        if y < 0 || y >= h as isize {
-                            return [&zeros[..], &zeros[..], &zeros[1..]];
-                        }
-                        let y = y as usize;
-                        let e = &even[y * half..(y + 1) * half];
-                        [e, &odd[y * half..(y + 1) * half], &e[1..]]
-                    };
-                    depthwise_row(orow, [r(0), r(1), r(2)], k, bias, relu);
-                }
-            } else {
-                for oy in 0..oh {
-                    for ox in 0..ow {
-                        o[oy * ow + ox] = one(oy, ox);
-                    }
-                }
-            }
-        }
-        recycle(even);
-        recycle(odd);
-        out
-    }
-}
-
-/// A dense k×k convolution by im2col and one matrix product, TensorFlow 'SAME' padding (the
-/// encoder's 3-channel stem, where Winograd's transforms would cost more than they save).
-#[derive(Debug, Clone)]
-pub struct ConvIm2col {
-    cout: usize,
-    cin: usize,
-    k: usize,
-    stride: usize,
-    /// `[cout, cin, k, k]`
-    w: Vec<f32>,
-    b: Vec<f32>,
-    act: Act,
-}
-
-impl ConvIm2col {
-    pub fn new(w: Vec<f32>, b: Vec<f32>, cin: usize, k: usize, stride: usize, act: Act) -> Self {
-        let cout = b.len();
-        assert_eq!(w.len(), cout * cin * k * k, "conv weights");
-        ConvIm2col {
-            cout,
-            cin,
-            k,
-            stride,
-            w,
-            b,
-            act,
-        }
-    }
-
-    pub fn forward(&self, x: &Fmap) -> Fmap {
-        assert_eq!(x.c, self.cin, "conv input channels");
-        let (k, s) = (self.k, self.stride);
-        let pads = same_padding(x.h, x.w, k, s);
-        let (hp, wp) = (x.h + pads[0] + pads[2], x.w + pads[1] + pads[3]);
-        let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
-        let n = oh * ow;
-        let kk = self.cin * k * k;
-        let mut col = scratch(kk * n);
-        let mut padded = scratch(hp * wp);
-        for c in 0..self.cin {
-            pad_plane(x.plane(c), x.h, x.w, pads, Pad::Zero, &mut padded);
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row = &mut col[((c * k + ky) * k + kx) * n..][..n];
-                    for (oy, r) in row.chunks_exact_mut(ow).enumerate() {
-                        let src = &padded[(oy * s + ky) * wp + kx..];
-                        for (ox, v) in r.iter_mut().enumerate() {
-                            *v = src[ox * s];
-                        }
-                    }
-                }
-            }
-        }
-        let mut out = Fmap {
-            c: self.cout,
-            h: oh,
-            w: ow,
-            data: matmul_new(self.cout, n, kk, &self.w, kk, &col, n),
-        };
-        recycle(col);
-        recycle(padded);
-        for (c, v) in out.data.chunks_exact_mut(n).enumerate() {
-            epilogue(v, self.b[c], self.act, None);
         }
         out
     }
@@ -1019,14 +815,6 @@ pub fn max_pool2(x: &Fmap) -> Fmap {
     out
 }
 
-/// Global average pooling: one value per channel.
-pub fn mean_pool(x: &Fmap) -> Vec<f32> {
-    let n = (x.h * x.w) as f32;
-    (0..x.c)
-        .map(|c| x.plane(c).iter().sum::<f32>() / n)
-        .collect()
-}
-
 /// `y = x · W + b` with burn's `[d_in, d_out]` weight layout.
 #[derive(Debug, Clone)]
 pub struct Dense {
@@ -1064,7 +852,7 @@ mod tests {
 
     /// Direct convolution, the definition: `x` zero- or reflect-padded by `pads`.
     #[allow(clippy::too_many_arguments)]
-    fn reference_conv(
+    pub(crate) fn reference_conv(
         x: &Fmap,
         w: &[f32],
         b: &[f32],
@@ -1113,7 +901,7 @@ mod tests {
         out
     }
 
-    fn rand(n: usize, seed: u64) -> Vec<f32> {
+    pub(crate) fn rand(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed;
         (0..n)
             .map(|_| {
@@ -1125,7 +913,7 @@ mod tests {
             .collect()
     }
 
-    fn fmap(c: usize, h: usize, w: usize, seed: u64) -> Fmap {
+    pub(crate) fn fmap(c: usize, h: usize, w: usize, seed: u64) -> Fmap {
         Fmap {
             c,
             h,
@@ -1134,7 +922,7 @@ mod tests {
         }
     }
 
-    fn assert_close(a: &Fmap, b: &Fmap, tol: f32) {
+    pub(crate) fn assert_close(a: &Fmap, b: &Fmap, tol: f32) {
         assert_eq!((a.c, a.h, a.w), (b.c, b.h, b.w));
         let worst = a
             .data
@@ -1145,7 +933,7 @@ mod tests {
         assert!(worst <= tol, "worst difference {worst}");
     }
 
-    fn relu(mut f: Fmap) -> Fmap {
+    pub(crate) fn relu(mut f: Fmap) -> Fmap {
         f.data.iter_mut().for_each(|v| *v = v.max(0.0));
         f
     }
@@ -1183,46 +971,6 @@ mod tests {
             .iter_mut()
             .zip(&skip.data)
             .for_each(|(a, s)| *a += s);
-        assert_close(&got, &want, 1e-5);
-    }
-
-    #[test]
-    fn depthwise_matches_the_definition_for_both_strides_and_odd_sizes() {
-        for (h, w, s) in [
-            (8, 8, 1),
-            (8, 8, 2),
-            (7, 9, 2),
-            (5, 6, 1),
-            (2, 5, 1),
-            (3, 3, 1),
-            (1, 1, 2),
-        ] {
-            let x = fmap(3, h, w, 5);
-            let k = rand(27, 6);
-            let b = rand(3, 7);
-            let got = Depthwise3x3::new(k.clone(), b.clone(), s, Act::Relu).forward(&x);
-            let pads = same_padding(h, w, 3, s);
-            let want = relu(reference_conv(&x, &k, &b, 3, s, pads, Pad::Zero, 3));
-            assert_close(&got, &want, 1e-5);
-        }
-    }
-
-    #[test]
-    fn im2col_stem_matches_the_definition() {
-        let x = fmap(3, 10, 12, 8);
-        let w = rand(4 * 3 * 9, 9);
-        let b = rand(4, 10);
-        let got = ConvIm2col::new(w.clone(), b.clone(), 3, 3, 2, Act::Relu).forward(&x);
-        let want = relu(reference_conv(
-            &x,
-            &w,
-            &b,
-            3,
-            2,
-            same_padding(10, 12, 3, 2),
-            Pad::Zero,
-            1,
-        ));
         assert_close(&got, &want, 1e-5);
     }
 
@@ -1280,7 +1028,7 @@ mod tests {
     }
 
     #[test]
-    fn max_pool_and_mean_pool_and_dense() {
+    fn max_pool_and_dense() {
         let x = Fmap {
             c: 1,
             h: 2,
@@ -1288,7 +1036,6 @@ mod tests {
             data: vec![1.0, 5.0, 2.0, 0.0, 3.0, 4.0, -1.0, 7.0],
         };
         assert_eq!(max_pool2(&x).data, vec![5.0, 7.0]);
-        assert_eq!(mean_pool(&x), vec![21.0 / 8.0]);
         let d = Dense::new(vec![1.0, 2.0, 3.0, 4.0], vec![0.5, -0.5]);
         assert_eq!(d.forward(&[1.0, 1.0]), vec![4.5, 5.5]);
     }

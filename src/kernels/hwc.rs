@@ -1,0 +1,667 @@
+//! The encoder's kernels in channels-last layout (`[h, w, c]`): MobileNet's maps get small and
+//! deep (7x7 by 960 channels at the end), where a per-channel plane loop spends its time on
+//! borders and set-up; channels-last, a depthwise convolution is one vector loop over the
+//! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
+//! is the same matrix product as in CHW with the operands' strides swapped.
+
+use super::{Act, Fmap, bias_act, matmul, matmul_raw, recycle, relu, same_padding, scratch};
+
+/// One image's feature map, `[h, w, c]` row-major (channels-last).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hwc {
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub data: Vec<f32>,
+}
+
+impl Hwc {
+    /// A map whose every value the caller writes (contents unspecified until then).
+    fn scratch(h: usize, w: usize, c: usize) -> Self {
+        Hwc {
+            h,
+            w,
+            c,
+            data: scratch(h * w * c),
+        }
+    }
+
+    pub fn from_chw(x: &Fmap) -> Hwc {
+        let n = x.h * x.w;
+        let mut out = Hwc::scratch(x.h, x.w, x.c);
+        for (p, px) in out.data.chunks_exact_mut(x.c.max(1)).enumerate() {
+            for (c, v) in px.iter_mut().enumerate() {
+                *v = x.data[c * n + p];
+            }
+        }
+        out
+    }
+
+    pub fn to_chw(&self) -> Fmap {
+        let n = self.h * self.w;
+        let mut data = vec![0.0; self.data.len()];
+        for (p, px) in self.data.chunks_exact(self.c.max(1)).enumerate() {
+            for (c, v) in px.iter().enumerate() {
+                data[c * n + p] = *v;
+            }
+        }
+        Fmap {
+            c: self.c,
+            h: self.h,
+            w: self.w,
+            data,
+        }
+    }
+
+    /// Global average pooling: one value per channel.
+    pub fn mean_pool(&self) -> Vec<f32> {
+        let mut sum = vec![0.0f32; self.c];
+        for px in self.data.chunks_exact(self.c.max(1)) {
+            super::add_assign(&mut sum, px);
+        }
+        let n = (self.h * self.w) as f32;
+        sum.iter_mut().for_each(|v| *v /= n);
+        sum
+    }
+}
+
+impl Drop for Hwc {
+    fn drop(&mut self) {
+        recycle(std::mem::take(&mut self.data));
+    }
+}
+
+/// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
+/// `out[pixels×cout] = x[pixels×cin] · wᵀ` (a register-blocked AVX-512 kernel reading both in
+/// place was tried: no faster than the `gemm` crate here), then bias, activation and skip.
+#[derive(Debug, Clone)]
+pub struct PointwiseHwc {
+    cout: usize,
+    cin: usize,
+    /// `wᵀ`, `[cin, cout]`: gemm's row-major right-hand side.
+    wt: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+}
+
+impl PointwiseHwc {
+    /// `w` as PyTorch stores it, `[cout, cin]`.
+    pub fn new(w: &[f32], b: Vec<f32>, act: Act) -> Self {
+        let cout = b.len();
+        assert!(cout > 0 && w.len().is_multiple_of(cout), "1x1 weights");
+        let cin = w.len() / cout;
+        let mut wt = vec![0.0; w.len()];
+        for co in 0..cout {
+            for ci in 0..cin {
+                wt[ci * cout + co] = w[co * cin + ci];
+            }
+        }
+        PointwiseHwc {
+            cout,
+            cin,
+            wt,
+            b,
+            act,
+        }
+    }
+
+    pub fn forward(&self, x: &Hwc, skip: Option<&Hwc>) -> Hwc {
+        assert_eq!(x.c, self.cin, "1x1 conv input channels");
+        let px = x.h * x.w;
+        let mut out = Hwc::scratch(x.h, x.w, self.cout);
+        let skip = skip.map(|s| &s.data[..]);
+        if let Some(s) = skip {
+            assert_eq!(s.len(), out.data.len(), "skip shape");
+        }
+        matmul(
+            px,
+            self.cout,
+            self.cin,
+            &mut out.data,
+            self.cout,
+            &x.data,
+            self.cin,
+            &self.wt,
+            self.cout,
+        );
+        bias_act_skip(&mut out.data, &self.b, self.act, skip);
+        out
+    }
+}
+
+/// Depthwise 3x3 convolution, TensorFlow 'SAME' padding, stride 1 or 2, fused bias + ReLU, on
+/// channels-last maps.
+#[derive(Debug, Clone)]
+pub struct DepthwiseHwc {
+    stride: usize,
+    /// `[9, c]`: tap-major, so that one tap's weights for a run of channels are contiguous.
+    w: Vec<f32>,
+    b: Vec<f32>,
+    relu: bool,
+}
+
+impl DepthwiseHwc {
+    /// `w` as PyTorch stores it, `[c, 1, 3, 3]`.
+    pub fn new(w: &[f32], b: Vec<f32>, stride: usize, act: Act) -> Self {
+        let c = b.len();
+        assert_eq!(w.len(), 9 * c, "depthwise weights");
+        assert!(stride == 1 || stride == 2, "depthwise stride");
+        let relu = match act {
+            Act::None => false,
+            Act::Relu => true,
+            Act::Sigmoid => panic!("depthwise layers end in ReLU or nothing"),
+        };
+        let mut tw = vec![0.0; 9 * c];
+        for ch in 0..c {
+            for t in 0..9 {
+                tw[t * c + ch] = w[ch * 9 + t];
+            }
+        }
+        DepthwiseHwc {
+            stride,
+            w: tw,
+            b,
+            relu,
+        }
+    }
+
+    pub fn forward(&self, x: &Hwc) -> Hwc {
+        let c = self.b.len();
+        assert_eq!(x.c, c, "depthwise channels");
+        let s = self.stride;
+        let (h, w) = (x.h, x.w);
+        let [pt, pl, _, _] = same_padding(h, w, 3, s);
+        let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
+        let mut out = Hwc::scratch(oh, ow, c);
+        // Output columns whose three taps all lie inside the row: ox·s ≥ pl and
+        // ox·s − pl + 2 ≤ w − 1.
+        let lo = pl.div_ceil(s).min(ow);
+        let hi = if w + pl >= 3 {
+            ((w + pl - 3) / s + 1).min(ow)
+        } else {
+            0
+        };
+        let hi = hi.max(lo);
+        for oy in 0..oh {
+            let y0 = (oy * s) as isize - pt as isize;
+            let orow = &mut out.data[oy * ow * c..(oy + 1) * ow * c];
+            if y0 >= 0 && y0 as usize + 3 <= h && hi > lo {
+                // All nine taps inside: fixed offsets from each pixel's first tap.
+                let mut offs = [0usize; 9];
+                for (t, o) in offs.iter_mut().enumerate() {
+                    *o = ((t / 3) * w + t % 3) * c;
+                }
+                let start = (y0 as usize * w + lo * s - pl) * c;
+                depthwise_run(
+                    &mut orow[lo * c..hi * c],
+                    &x.data[start..],
+                    offs,
+                    s * c,
+                    &self.w,
+                    &self.b,
+                    self.relu,
+                );
+            }
+            let interior = |ox: usize| y0 >= 0 && y0 as usize + 3 <= h && ox >= lo && ox < hi;
+            for ox in (0..ow).filter(|&ox| !interior(ox)) {
+                // A border pixel: the taps inside the image (zero padding).
+                let mut taps: [(&[f32], &[f32]); 9] = [(&[], &[]); 9];
+                let mut n = 0;
+                for ky in 0..3 {
+                    let y = y0 + ky as isize;
+                    if y < 0 || y >= h as isize {
+                        continue;
+                    }
+                    for kx in 0..3 {
+                        let xx = (ox * s + kx) as isize - pl as isize;
+                        if xx < 0 || xx >= w as isize {
+                            continue;
+                        }
+                        let p = (y as usize * w + xx as usize) * c;
+                        let t = 3 * ky + kx;
+                        taps[n] = (&x.data[p..p + c], &self.w[t * c..(t + 1) * c]);
+                        n += 1;
+                    }
+                }
+                depthwise_pixel(
+                    &mut orow[ox * c..(ox + 1) * c],
+                    &taps[..n],
+                    &self.b,
+                    self.relu,
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Interior outputs of one depthwise row: output pixel p reads tap t at `x[p·step + offs[t] ..]`,
+/// for `c = bias.len()` channels (`w` is `[9, c]`). The channels go in vector steps with the
+/// nine taps' weights held in registers across the row (explicit SIMD: LLVM's auto-vectoriser
+/// split this loop into 2-wide pieces with spills); the channels left over one at a time.
+fn depthwise_run(
+    out: &mut [f32],
+    x: &[f32],
+    offs: [usize; 9],
+    step: usize,
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+) {
+    let c = bias.len();
+    let n = out.len() / c;
+    if n == 0 {
+        return;
+    }
+    assert!(offs.iter().all(|&o| o <= offs[8]), "tap offsets");
+    assert!(
+        x.len() >= (n - 1) * step + offs[8] + c,
+        "depthwise input too short"
+    );
+    assert!(
+        w.len() >= 9 * c && out.len() >= n * c,
+        "depthwise weights / output"
+    );
+    #[cfg(target_arch = "x86_64")]
+    let done = {
+        let mut done = 0;
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F; the asserts above bound every load and store.
+            done = unsafe { simd::depthwise_run_avx512(out, x, offs, step, w, bias, relu) };
+        }
+        if done + 8 <= c && std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2; the asserts above bound every load and store.
+            done += unsafe {
+                simd::depthwise_run_avx2(
+                    &mut out[done..],
+                    &x[done..],
+                    offs,
+                    step,
+                    &w[done..],
+                    c,
+                    &bias[done..],
+                    relu,
+                )
+            };
+        }
+        done
+    };
+    // SAFETY: the asserts above bound every load and store.
+    #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+    let done = unsafe { simd::depthwise_run_simd128(out, x, offs, step, w, bias, relu) };
+    #[cfg(not(any(
+        target_arch = "x86_64",
+        all(target_arch = "wasm32", target_feature = "simd128")
+    )))]
+    let done = 0;
+    for ch in done..c {
+        for p in 0..n {
+            let base = p * step + ch;
+            let mut v = bias[ch];
+            for t in 0..9 {
+                v += w[t * c + ch] * x[base + offs[t]];
+            }
+            out[p * c + ch] = if relu { super::relu(v) } else { v };
+        }
+    }
+}
+
+/// The vector steps of [`depthwise_run`]: each returns how many leading channels it wrote.
+/// Callers bound the slices (pixel p, tap t, channel ch read at `p·step + offs[t] + ch`).
+mod simd {
+    /// 16 channels at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn depthwise_run_avx512(
+        out: &mut [f32],
+        x: &[f32],
+        offs: [usize; 9],
+        step: usize,
+        w: &[f32],
+        bias: &[f32],
+        relu: bool,
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let c = bias.len();
+        let n = out.len() / c;
+        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+        let done = c / 16 * 16;
+        let zero = _mm512_setzero_ps();
+        for ch in (0..done).step_by(16) {
+            // SAFETY (all pointer offsets): t·c + ch + 16 ≤ 9c; p·step + offs[t] + ch + 16 ≤
+            // (n−1)·step + offs[8] + c ≤ x.len(); p·c + ch + 16 ≤ n·c ≤ out.len().
+            unsafe {
+                let wk: [__m512; 9] = std::array::from_fn(|t| _mm512_loadu_ps(wp.add(t * c + ch)));
+                let b = _mm512_loadu_ps(bias.as_ptr().add(ch));
+                for p in 0..n {
+                    let base = xp.add(p * step + ch);
+                    let mut acc = b;
+                    for t in 0..9 {
+                        let v = _mm512_loadu_ps(base.add(offs[t]));
+                        acc = _mm512_add_ps(acc, _mm512_mul_ps(wk[t], v));
+                    }
+                    if relu {
+                        // max(acc, 0) returns 0 for NaN and −0, as `relu` does.
+                        acc = _mm512_max_ps(acc, zero);
+                    }
+                    _mm512_storeu_ps(op.add(p * c + ch), acc);
+                }
+            }
+        }
+        done
+    }
+
+    /// 8 channels at a time, the first `bias.len()` of pixels `c` apart (the slices start at
+    /// the first channel to do).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn depthwise_run_avx2(
+        out: &mut [f32],
+        x: &[f32],
+        offs: [usize; 9],
+        step: usize,
+        w: &[f32],
+        c: usize,
+        bias: &[f32],
+        relu: bool,
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let n = (out.len() + c - bias.len()) / c;
+        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+        let done = bias.len() / 8 * 8;
+        let zero = _mm256_setzero_ps();
+        for ch in (0..done).step_by(8) {
+            // SAFETY: as in the AVX-512 version, with 8 lanes, relative to the slices' start.
+            unsafe {
+                let wk: [__m256; 9] = std::array::from_fn(|t| _mm256_loadu_ps(wp.add(t * c + ch)));
+                let b = _mm256_loadu_ps(bias.as_ptr().add(ch));
+                for p in 0..n {
+                    let base = xp.add(p * step + ch);
+                    let mut acc = b;
+                    for t in 0..9 {
+                        let v = _mm256_loadu_ps(base.add(offs[t]));
+                        acc = _mm256_add_ps(acc, _mm256_mul_ps(wk[t], v));
+                    }
+                    if relu {
+                        acc = _mm256_max_ps(acc, zero);
+                    }
+                    _mm256_storeu_ps(op.add(p * c + ch), acc);
+                }
+            }
+        }
+        done
+    }
+
+    #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+    pub unsafe fn depthwise_run_simd128(
+        out: &mut [f32],
+        x: &[f32],
+        offs: [usize; 9],
+        step: usize,
+        w: &[f32],
+        bias: &[f32],
+        relu: bool,
+    ) -> usize {
+        use core::arch::wasm32::*;
+        let c = bias.len();
+        let n = out.len() / c;
+        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+        let done = c / 4 * 4;
+        let zero = f32x4_splat(0.0);
+        for ch in (0..done).step_by(4) {
+            // SAFETY: as in the AVX2 version, with 4 lanes.
+            unsafe {
+                let wk: [v128; 9] =
+                    std::array::from_fn(|t| v128_load(wp.add(t * c + ch) as *const v128));
+                let b = v128_load(bias.as_ptr().add(ch) as *const v128);
+                for p in 0..n {
+                    let base = xp.add(p * step + ch);
+                    let mut acc = b;
+                    for t in 0..9 {
+                        let v = v128_load(base.add(offs[t]) as *const v128);
+                        acc = f32x4_add(acc, f32x4_mul(wk[t], v));
+                    }
+                    if relu {
+                        // pmax(0, acc) = acc > 0 ? acc : 0, as `relu` does.
+                        acc = f32x4_pmax(zero, acc);
+                    }
+                    v128_store(op.add(p * c + ch) as *mut v128, acc);
+                }
+            }
+        }
+        done
+    }
+}
+
+super::multiversion! {
+    /// One output pixel from the taps inside the image: `(input pixel, tap weights)` pairs.
+    fn depthwise_pixel(out: &mut [f32], taps: &[(&[f32], &[f32])], bias: &[f32], relu: bool) {
+        out.copy_from_slice(bias);
+        for (x, w) in taps {
+            out.iter_mut().zip(x.iter().zip(w.iter())).for_each(|(o, (x, w))| *o += w * x);
+        }
+        if relu {
+            out.iter_mut().for_each(|v| *v = super::relu(*v));
+        }
+    }
+
+    /// `v = act(v + b) (+ skip)`, element by element.
+    fn bias_act_run(v: &mut [f32], b: &[f32], relu: bool, skip: Option<&[f32]>) {
+        match (relu, skip) {
+            (false, None) => v.iter_mut().zip(b).for_each(|(x, b)| *x += b),
+            (true, None) => v.iter_mut().zip(b).for_each(|(x, b)| *x = super::relu(*x + b)),
+            (false, Some(s)) => v
+                .iter_mut()
+                .zip(b.iter().zip(s))
+                .for_each(|(x, (b, s))| *x += b + s),
+            (true, Some(s)) => v
+                .iter_mut()
+                .zip(b.iter().zip(s))
+                .for_each(|(x, (b, s))| *x = super::relu(*x + b) + s),
+        }
+    }
+}
+
+/// Per pixel `v += bias`, then the activation, then the skip, over a channels-last buffer: the
+/// bias repeated to a run of at least 256 values, so that the vector loop stays long where a
+/// pixel has only 16 channels.
+fn bias_act_skip(v: &mut [f32], bias: &[f32], act: Act, skip: Option<&[f32]>) {
+    let relu = match act {
+        Act::None => false,
+        Act::Relu => true,
+        Act::Sigmoid => return bias_act(v, bias, act),
+    };
+    let c = bias.len();
+    let run_len = 256usize.div_ceil(c) * c;
+    let run: Vec<f32> = bias.iter().cycle().take(run_len).copied().collect();
+    for (i, chunk) in v.chunks_mut(run_len).enumerate() {
+        let s = skip.map(|s| &s[i * run_len..i * run_len + chunk.len()]);
+        bias_act_run(chunk, &run[..chunk.len()], relu, s);
+    }
+}
+
+/// A dense k×k convolution by im2col and one matrix product, TensorFlow 'SAME' padding, from a
+/// CHW image to a channels-last map (the encoder's 3-channel stem, where Winograd's transforms
+/// would cost more than they save).
+#[derive(Debug, Clone)]
+pub struct StemIm2col {
+    cout: usize,
+    cin: usize,
+    k: usize,
+    stride: usize,
+    /// `[cout, cin, k, k]`
+    w: Vec<f32>,
+    b: Vec<f32>,
+    act: Act,
+}
+
+impl StemIm2col {
+    pub fn new(w: Vec<f32>, b: Vec<f32>, cin: usize, k: usize, stride: usize, act: Act) -> Self {
+        let cout = b.len();
+        assert_eq!(w.len(), cout * cin * k * k, "conv weights");
+        StemIm2col {
+            cout,
+            cin,
+            k,
+            stride,
+            w,
+            b,
+            act,
+        }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Hwc {
+        assert_eq!(x.c, self.cin, "conv input channels");
+        let (k, s) = (self.k, self.stride);
+        let pads = same_padding(x.h, x.w, k, s);
+        let (hp, wp) = (x.h + pads[0] + pads[2], x.w + pads[1] + pads[3]);
+        let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
+        let n = oh * ow;
+        let kk = self.cin * k * k;
+        // col(k = (ci, ky, kx), pixel), row-major [kk × n]
+        let mut col = scratch(kk * n);
+        let mut padded = scratch(hp * wp);
+        for c in 0..self.cin {
+            super::pad_plane(x.plane(c), x.h, x.w, pads, super::Pad::Zero, &mut padded);
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &mut col[((c * k + ky) * k + kx) * n..][..n];
+                    for (oy, r) in row.chunks_exact_mut(ow).enumerate() {
+                        let src = &padded[(oy * s + ky) * wp + kx..];
+                        for (ox, v) in r.iter_mut().enumerate() {
+                            *v = src[ox * s];
+                        }
+                    }
+                }
+            }
+        }
+        let mut out = Hwc::scratch(oh, ow, self.cout);
+        if n > 0 {
+            // SAFETY: out(i=pixel, j=co) at i·cout + j, inside its n·cout values.
+            unsafe {
+                matmul_raw(
+                    n,
+                    self.cout,
+                    kk,
+                    out.data.as_mut_ptr(),
+                    [self.cout, 1],
+                    &col,
+                    [1, n],
+                    &self.w,
+                    [1, kk],
+                )
+            }
+        }
+        recycle(col);
+        recycle(padded);
+        bias_act_skip(&mut out.data, &self.b, self.act, None);
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{assert_close, fmap, rand, reference_conv, relu as relu_map};
+    use super::super::{Pad, same_padding};
+    use super::*;
+
+    #[test]
+    fn layout_round_trip_and_mean_pool() {
+        let x = fmap(5, 3, 4, 11);
+        let y = Hwc::from_chw(&x);
+        assert_eq!(y.data[(4 + 1) * 5 + 2], x.data[2 * 12 + 4 + 1]);
+        assert_eq!(y.to_chw(), x);
+        let want: Vec<f32> = (0..5)
+            .map(|c| x.data[c * 12..(c + 1) * 12].iter().sum::<f32>() / 12.0)
+            .collect();
+        let got = y.mean_pool();
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-6, "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn pointwise_with_and_without_relu_and_skip_matches_the_definition() {
+        for (cin, cout, h, wd) in [
+            (5, 4, 6, 7),
+            (16, 24, 6, 7),
+            (3, 17, 5, 7),
+            (24, 72, 5, 7),
+            (40, 40, 1, 1),
+        ] {
+            let x = fmap(cin, h, wd, 1);
+            let w = rand(cout * cin, 2);
+            let b = rand(cout, 3);
+            let skip = fmap(cout, h, wd, 4);
+            for act in [Act::Relu, Act::None] {
+                for with_skip in [false, true] {
+                    let s = with_skip.then(|| Hwc::from_chw(&skip));
+                    let got = PointwiseHwc::new(&w, b.clone(), act)
+                        .forward(&Hwc::from_chw(&x), s.as_ref());
+                    let mut want = reference_conv(&x, &w, &b, 1, 1, [0; 4], Pad::Zero, 1);
+                    if act == Act::Relu {
+                        want = relu_map(want);
+                    }
+                    if with_skip {
+                        want.data
+                            .iter_mut()
+                            .zip(&skip.data)
+                            .for_each(|(a, s)| *a += s);
+                    }
+                    assert_close(&got.to_chw(), &want, 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn depthwise_matches_the_definition_for_both_strides_odd_sizes_and_channel_counts() {
+        for (c, h, w, s) in [
+            (3, 8, 8, 1),
+            (16, 8, 8, 2),
+            (19, 7, 9, 2),
+            (8, 5, 6, 1),
+            (24, 2, 5, 1),
+            (9, 3, 3, 1),
+            (5, 1, 1, 2),
+            (16, 1, 7, 1),
+            (17, 14, 14, 2),
+            (8, 7, 7, 1),
+        ] {
+            let x = fmap(c, h, w, 5);
+            let k = rand(9 * c, 6);
+            let b = rand(c, 7);
+            for act in [Act::Relu, Act::None] {
+                let got = DepthwiseHwc::new(&k, b.clone(), s, act).forward(&Hwc::from_chw(&x));
+                let pads = same_padding(h, w, 3, s);
+                let mut want = reference_conv(&x, &k, &b, 3, s, pads, Pad::Zero, c);
+                if act == Act::Relu {
+                    want = relu_map(want);
+                }
+                assert_close(&got.to_chw(), &want, 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn im2col_stem_matches_the_definition() {
+        for (h, w) in [(10, 12), (9, 7)] {
+            let x = fmap(3, h, w, 8);
+            let wt = rand(4 * 3 * 9, 9);
+            let b = rand(4, 10);
+            let got = StemIm2col::new(wt.clone(), b.clone(), 3, 3, 2, Act::Relu).forward(&x);
+            let want = relu_map(reference_conv(
+                &x,
+                &wt,
+                &b,
+                3,
+                2,
+                same_padding(h, w, 3, 2),
+                Pad::Zero,
+                1,
+            ));
+            assert_close(&got.to_chw(), &want, 1e-5);
+        }
+    }
+}
