@@ -45,18 +45,6 @@ impl Fmap {
         let n = self.h * self.w;
         &self.data[c * n..(c + 1) * n]
     }
-
-    /// Channel concatenation (`torch.cat(dim=1)`): CHW planes simply follow each other.
-    pub fn concat(mut self, other: &Fmap) -> Fmap {
-        assert_eq!(
-            (self.h, self.w),
-            (other.h, other.w),
-            "concat of unequal maps"
-        );
-        self.data.extend_from_slice(&other.data);
-        self.c += other.c;
-        self
-    }
 }
 
 impl Drop for Fmap {
@@ -767,24 +755,42 @@ impl ConvTranspose2x2 {
     }
 
     pub fn forward(&self, x: &Fmap) -> Fmap {
+        let mut out = Fmap::scratch(self.cout, 2 * x.h, 2 * x.w);
+        self.forward_into(x, &mut out.data);
+        out
+    }
+
+    /// `torch.cat([self(x), skip], dim=1)` without a copy of the result: it is written
+    /// straight into the concatenation (the U-Net's decoder inputs).
+    pub fn forward_concat(&self, x: &Fmap, skip: &Fmap) -> Fmap {
+        let (oh, ow) = (2 * x.h, 2 * x.w);
+        assert_eq!((skip.h, skip.w), (oh, ow), "concat of unequal maps");
+        let mut out = Fmap::scratch(self.cout + skip.c, oh, ow);
+        let (up, rest) = out.data.split_at_mut(self.cout * oh * ow);
+        self.forward_into(x, up);
+        rest.copy_from_slice(&skip.data);
+        out
+    }
+
+    fn forward_into(&self, x: &Fmap, out: &mut [f32]) {
         assert_eq!(x.c, self.cin, "transposed conv input channels");
         let (hw, cout) = (x.h * x.w, self.cout);
         // The four phases stacked as one [4·cout, cin] · [cin, hw] product.
         let phases = matmul_new(4 * cout, hw, self.cin, &self.w, self.cin, &x.data, hw);
         let (oh, ow) = (2 * x.h, 2 * x.w);
-        let mut out = Fmap::scratch(cout, oh, ow);
+        assert_eq!(out.len(), cout * oh * ow, "transposed conv output");
         for co in 0..cout {
             let bias = self.b[co];
             for y in 0..x.h {
                 for dy in 0..2 {
                     let a = &phases[((2 * dy) * cout + co) * hw + y * x.w..][..x.w];
                     let b = &phases[((2 * dy + 1) * cout + co) * hw + y * x.w..][..x.w];
-                    let row = &mut out.data[(co * oh + 2 * y + dy) * ow..][..ow];
+                    let row = &mut out[(co * oh + 2 * y + dy) * ow..][..ow];
                     interleave(row, a, b, bias);
                 }
             }
         }
-        out
+        recycle(phases);
     }
 }
 
@@ -1010,7 +1016,13 @@ mod tests {
         let x = fmap(cin, h, w, 17);
         let k = rand(cin * cout * 4, 18);
         let b = rand(cout, 19);
-        let got = ConvTranspose2x2::new(&k, b.clone(), cin).forward(&x);
+        let conv = ConvTranspose2x2::new(&k, b.clone(), cin);
+        let got = conv.forward(&x);
+        // Written into a concatenation: the same values, then the skip's planes.
+        let skip = fmap(2, 2 * h, 2 * w, 20);
+        let cat = conv.forward_concat(&x, &skip);
+        assert_eq!(cat.c, cout + 2);
+        assert_eq!(cat.data, [&got.data[..], &skip.data[..]].concat());
         let mut want = Fmap::zeros(cout, 2 * h, 2 * w);
         for co in 0..cout {
             for y in 0..2 * h {

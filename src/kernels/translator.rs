@@ -135,10 +135,10 @@ impl CpuGenerator {
         }
         let [up4, up3, up2, up1] = &self.upconvs;
         let [dec4, dec3, dec2, dec1] = &self.decoders;
-        let d4 = dec4.forward(&up4.forward(&b).concat(&e4));
-        let d3 = dec3.forward(&up3.forward(&d4).concat(&e3));
-        let d2 = dec2.forward(&up2.forward(&d3).concat(&e2));
-        let d1 = dec1.forward(&up1.forward(&d2).concat(&e1));
+        let d4 = dec4.forward(&up4.forward_concat(&b, &e4));
+        let d3 = dec3.forward(&up3.forward_concat(&d4, &e3));
+        let d2 = dec2.forward(&up2.forward_concat(&d3, &e2));
+        let d1 = dec1.forward(&up1.forward_concat(&d2, &e1));
         self.conv.forward(&d1, None)
     }
 
