@@ -71,15 +71,21 @@ impl Drop for Hwc {
     }
 }
 
+/// Whether the pointwise products run on [`super::tiled`] (wasm with SIMD128) rather than gemm.
+const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature = "simd128"));
+
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
-/// `out[pixels×cout] = x[pixels×cin] · wᵀ` (a register-blocked AVX-512 kernel reading both in
-/// place was tried: no faster than the `gemm` crate here), then bias, activation and skip.
+/// `out[pixels×cout] = x[pixels×cin] · wᵀ`. Natively by the `gemm` crate, then bias, activation
+/// and skip in one pass (a register-blocked AVX-512 kernel reading both operands in place was
+/// tried: no faster); in wasm by [`super::tiled`], which is faster there than gemm's SIMD128.
 #[derive(Debug, Clone)]
 pub struct PointwiseHwc {
     cout: usize,
     cin: usize,
-    /// `wᵀ`, `[cin, cout]`: gemm's row-major right-hand side.
+    /// gemm: `wᵀ`, `[cin, cout]` (its row-major right-hand side); tiled: `w` packed by
+    /// [`super::tiled::pack`].
     wt: Vec<f32>,
+    /// `[cout]`; tiled: zero-padded to whole tiles.
     b: Vec<f32>,
     act: Act,
 }
@@ -89,13 +95,26 @@ impl PointwiseHwc {
     pub fn new(w: &[f32], b: Vec<f32>, act: Act) -> Self {
         let cout = b.len();
         assert!(cout > 0 && w.len().is_multiple_of(cout), "1x1 weights");
+        assert!(
+            act != Act::Sigmoid,
+            "pointwise layers end in ReLU or nothing"
+        );
         let cin = w.len() / cout;
-        let mut wt = vec![0.0; w.len()];
-        for co in 0..cout {
-            for ci in 0..cin {
-                wt[ci * cout + co] = w[co * cin + ci];
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let (wt, b) = (
+            super::tiled::pack(cout, cin, |co, ci| w[co * cin + ci]),
+            super::tiled::pack_bias(&b),
+        );
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
+        let wt = {
+            let mut wt = vec![0.0; w.len()];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    wt[ci * cout + co] = w[co * cin + ci];
+                }
             }
-        }
+            wt
+        };
         PointwiseHwc {
             cout,
             cin,
@@ -112,6 +131,21 @@ impl PointwiseHwc {
         let skip = skip.map(|s| &s.data[..]);
         if let Some(s) = skip {
             assert_eq!(s.len(), out.data.len(), "skip shape");
+        }
+        if TILED {
+            #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+            super::tiled::matmul_tiled::<super::tiled::Simd128>(super::tiled::Operands {
+                out: &mut out.data,
+                x: &x.data,
+                w: &self.wt,
+                bias: &self.b,
+                skip,
+                px,
+                cin: self.cin,
+                cout: self.cout,
+                relu: self.act == Act::Relu,
+            });
+            return out;
         }
         matmul(
             px,

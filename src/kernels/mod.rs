@@ -10,6 +10,8 @@
 
 pub mod encoder;
 pub mod hwc;
+#[cfg(any(test, all(target_arch = "wasm32", target_feature = "simd128")))]
+pub mod tiled;
 pub mod translator;
 
 /// One image's feature map, `[c, h, w]` row-major.
