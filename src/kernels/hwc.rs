@@ -72,7 +72,7 @@ impl Drop for Hwc {
 }
 
 /// Whether the pointwise products run on [`super::tiled`] (wasm with SIMD128) rather than gemm.
-const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature = "simd128"));
+pub(super) const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature = "simd128"));
 
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
 /// `out[pixels×cout] = x[pixels×cin] · wᵀ`. Natively by the `gemm` crate, then bias, activation
@@ -136,7 +136,9 @@ impl PointwiseHwc {
             #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
             super::tiled::matmul_tiled::<super::tiled::Simd128>(super::tiled::Operands {
                 out: &mut out.data,
+                out_ld: None,
                 x: &x.data,
+                xs: [self.cin, 1],
                 w: &self.wt,
                 bias: &self.b,
                 skip,

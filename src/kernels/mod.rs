@@ -559,8 +559,8 @@ impl Winograd3x3 {
                         r[2],
                     ];
                     for (j, v) in t.into_iter().enumerate() {
-                        // Column-major per ξ where the products are tile-major.
-                        let at = if cout.is_multiple_of(64) {
+                        // Column-major per ξ where gemm's products are tile-major.
+                        let at = if !hwc::TILED && cout.is_multiple_of(64) {
                             ((4 * i + j) * cin + ci) * cout + co
                         } else {
                             ((4 * i + j) * cout + co) * cin + ci
@@ -570,6 +570,14 @@ impl Winograd3x3 {
                 }
             }
         }
+        // wasm: each ξ's [cout, cin] packed for the tiled products.
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let u: Vec<f32> = (0..16)
+            .flat_map(|xi| {
+                let ux = &u[xi * cout * cin..(xi + 1) * cout * cin];
+                tiled::pack(cout, cin, |co, ci| ux[co * cin + ci])
+            })
+            .collect();
         Winograd3x3 {
             cout,
             cin,
@@ -623,6 +631,8 @@ impl Winograd3x3 {
         let mut y = vec![0.0; 4 * tw];
         let mut mt = vec![0.0; 8 * cout];
         let mut yt = vec![0.0; 4 * cout];
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let zero_bias = vec![0.0; cout.div_ceil(tiled::COLS) * tiled::COLS];
         let mut ty0 = 0;
         while ty0 < th {
             let ty1 = (ty0 + rows_per_block).min(th);
@@ -640,14 +650,34 @@ impl Winograd3x3 {
                 );
             }
             // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
-            // micro-tile: few tiles per block (the deep levels) then waste no lanes.
-            let tile_major = cout.is_multiple_of(64);
+            // micro-tile: few tiles per block (the deep levels) then waste no lanes. (wasm's
+            // tiled products write channel-major.)
+            let tile_major = !hwc::TILED && cout.is_multiple_of(64);
             for xi in 0..16 {
-                let (dst, u, vv) = (
+                let (dst, vv) = (
                     &mut m[xi * cout * nt..(xi + 1) * cout * nt],
-                    &self.u[xi * cout * cin..(xi + 1) * cout * cin],
                     &v[xi * cin * nt..(xi + 1) * cin * nt],
                 );
+                #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+                {
+                    let plen = self.u.len() / 16;
+                    tiled::matmul_tiled::<tiled::Simd128>(tiled::Operands {
+                        out: dst,
+                        out_ld: Some(nt),
+                        x: vv,
+                        xs: [1, nt],
+                        w: &self.u[xi * plen..(xi + 1) * plen],
+                        bias: &zero_bias,
+                        skip: None,
+                        px: nt,
+                        cin,
+                        cout,
+                        relu: false,
+                    });
+                    continue;
+                }
+                #[allow(unreachable_code)]
+                let u = &self.u[xi * cout * cin..(xi + 1) * cout * cin];
                 if tile_major {
                     matmul_cm(cout, nt, cin, dst, u, vv, nt);
                 } else {

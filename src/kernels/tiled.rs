@@ -1,5 +1,5 @@
 //! A register-tiled matrix product `out[pixels×cout] = x[pixels×cin] · w[cout×cin]ᵀ` for the
-//! encoder's pointwise convolutions in WebAssembly: tiles of up to 4 pixels by 8 outputs
+//! encoder's pointwise convolutions and the translator's Winograd products in WebAssembly: tiles of up to 4 pixels by 8 outputs
 //! (8 accumulators, within the 16 vector registers a wasm engine maps SIMD128 onto), the input
 //! read in place, the weights packed per 8-column tile, bias, ReLU and skip in the store. The
 //! `gemm` crate packs both operands on every call, which in wasm costs as much as the products
@@ -22,6 +22,8 @@ pub trait Lanes: Copy {
     fn mul(self, o: Self) -> Self;
     /// `v > 0 ? v : 0` per lane (0 for NaN and −0, as [`super::relu`]).
     fn relu(self) -> Self;
+    /// The 4x4 transpose: lane j of result i is lane i of `rows[j]`.
+    fn transpose4(rows: [Self; 4]) -> [Self; 4];
 }
 
 /// Plain arrays: what the native tests run the kernel on.
@@ -50,6 +52,9 @@ impl Lanes for Portable {
     }
     fn relu(self) -> Self {
         Portable(self.0.map(super::relu))
+    }
+    fn transpose4(rows: [Self; 4]) -> [Self; 4] {
+        std::array::from_fn(|i| Portable(std::array::from_fn(|j| rows[j].0[i])))
     }
 }
 
@@ -90,6 +95,25 @@ impl Lanes for Simd128 {
         // pmax(0, v) = 0 < v ? v : 0.
         Simd128(f32x4_pmax(f32x4_splat(0.0), self.0))
     }
+    #[inline(always)]
+    fn transpose4(rows: [Self; 4]) -> [Self; 4] {
+        use core::arch::wasm32::*;
+        let [a, b, c, d] = rows.map(|r| r.0);
+        let (ab_lo, cd_lo) = (
+            i32x4_shuffle::<0, 4, 1, 5>(a, b),
+            i32x4_shuffle::<0, 4, 1, 5>(c, d),
+        );
+        let (ab_hi, cd_hi) = (
+            i32x4_shuffle::<2, 6, 3, 7>(a, b),
+            i32x4_shuffle::<2, 6, 3, 7>(c, d),
+        );
+        [
+            Simd128(i32x4_shuffle::<0, 1, 4, 5>(ab_lo, cd_lo)),
+            Simd128(i32x4_shuffle::<2, 3, 6, 7>(ab_lo, cd_lo)),
+            Simd128(i32x4_shuffle::<0, 1, 4, 5>(ab_hi, cd_hi)),
+            Simd128(i32x4_shuffle::<2, 3, 6, 7>(ab_hi, cd_hi)),
+        ]
+    }
 }
 
 /// `w(co, ci)` packed for [`matmul_tiled`]: `[⌈cout/8⌉][cin][8]`, zero past `cout`.
@@ -113,10 +137,13 @@ pub fn pack_bias(bias: &[f32]) -> Vec<f32> {
 
 /// What one product reads and writes (checked once by [`matmul_tiled`]).
 pub struct Operands<'a> {
-    /// `[px, cout]`, row-major.
+    /// `[px, cout]` row-major, or with `out_ld` = Some(ld) column-major, element (p, co) at
+    /// `co·ld + p` (what Winograd's output transform reads).
     pub out: &'a mut [f32],
-    /// `[px, cin]`, row-major.
+    pub out_ld: Option<usize>,
+    /// Element (pixel p, channel ci) at `p·xs[0] + ci·xs[1]`.
     pub x: &'a [f32],
+    pub xs: [usize; 2],
     /// From [`pack`].
     pub w: &'a [f32],
     /// From [`pack_bias`].
@@ -134,7 +161,9 @@ pub struct Operands<'a> {
 pub fn matmul_tiled<V: Lanes>(o: Operands) {
     let Operands {
         out,
+        out_ld,
         x,
+        xs,
         w,
         bias,
         skip,
@@ -144,15 +173,32 @@ pub fn matmul_tiled<V: Lanes>(o: Operands) {
         relu,
     } = o;
     let tiles = cout.div_ceil(COLS);
-    assert_eq!(out.len(), px * cout, "pointwise output");
-    assert_eq!(x.len(), px * cin, "pointwise input");
+    match out_ld {
+        None => assert_eq!(out.len(), px * cout, "pointwise output"),
+        Some(ld) => {
+            assert!(
+                ld >= px && out.len() >= (cout - 1) * ld + px,
+                "column-major output"
+            );
+            assert!(skip.is_none(), "no skip with a column-major output");
+        }
+    }
+    if px == 0 {
+        return;
+    }
+    assert!(
+        cin == 0 || x.len() > (px - 1) * xs[0] + (cin - 1) * xs[1],
+        "pointwise input"
+    );
     assert_eq!(w.len(), tiles * cin * COLS, "packed pointwise weights");
     assert_eq!(bias.len(), tiles * COLS, "packed bias");
     assert!(skip.is_none_or(|s| s.len() == px * cout), "skip shape");
     for t in 0..tiles {
         let co = t * COLS;
         let tile = Tile {
+            out_ld,
             x,
+            xs,
             w: &w[t * cin * COLS..(t + 1) * cin * COLS],
             bias: &bias[co..co + COLS],
             skip,
@@ -176,7 +222,9 @@ pub fn matmul_tiled<V: Lanes>(o: Operands) {
 
 /// One column tile of [`matmul_tiled`] (slices checked there).
 struct Tile<'a> {
+    out_ld: Option<usize>,
     x: &'a [f32],
+    xs: [usize; 2],
     /// This tile's packed weights, `[cin][8]`.
     w: &'a [f32],
     /// This tile's 8 bias values.
@@ -193,33 +241,56 @@ impl Tile<'_> {
     /// Pixels `p..p + R` (`p + R ≤ px`): returns R.
     #[inline(always)]
     fn run<V: Lanes, const R: usize>(&self, out: &mut [f32], p: usize) -> usize {
-        let (cin, cout, co) = (self.cin, self.cout, self.co);
-        assert!((p + R) * cin <= self.x.len() && (p + R) * cout <= out.len());
-        // SAFETY: bias and each packed weight row hold 8 floats; pixel rows p..p+R lie inside
-        // x (cin each) and out (cout each), as asserted; full-width stores write co..co+8 ≤
-        // cout, narrower tiles go through `lanes`.
+        let (cin, cout, co, [xs0, xs1]) = (self.cin, self.cout, self.co, self.xs);
+        match self.out_ld {
+            None => assert!((p + R) * cout <= out.len()),
+            Some(ld) => assert!(p + R <= ld && (cout - 1) * ld + p + R <= out.len()),
+        }
+        // SAFETY: bias and each packed weight row hold 8 floats; pixels p..p+R ≤ px and
+        // channels < cin lie inside x (checked by matmul_tiled) and out (asserted); full-width
+        // stores write co..co+8 ≤ cout, narrower tiles go through `lanes`.
         unsafe {
             let b0 = V::load(self.bias.as_ptr());
             let b1 = V::load(self.bias.as_ptr().add(4));
             let mut a0 = [b0; R];
             let mut a1 = [b1; R];
-            let xp = self.x.as_ptr().add(p * cin);
+            let xp = self.x.as_ptr().add(p * xs0);
             let wp = self.w.as_ptr();
             for ci in 0..cin {
                 let w0 = V::load(wp.add(ci * COLS));
                 let w1 = V::load(wp.add(ci * COLS + 4));
                 for r in 0..R {
-                    let xv = V::splat(*xp.add(r * cin + ci));
+                    let xv = V::splat(*xp.add(r * xs0 + ci * xs1));
                     a0[r] = a0[r].add(xv.mul(w0));
                     a1[r] = a1[r].add(xv.mul(w1));
                 }
             }
+            if self.relu {
+                a0 = a0.map(V::relu);
+                a1 = a1.map(V::relu);
+            }
+            if let Some(ld) = self.out_ld {
+                // Column-major: four pixels of one column per store where the tile is full.
+                if R == 4 {
+                    let rows = |a: &[V; R]| std::array::from_fn(|r| a[r]);
+                    let cols = [V::transpose4(rows(&a0)), V::transpose4(rows(&a1))];
+                    for j in 0..self.width {
+                        cols[j / 4][j % 4].store(out.as_mut_ptr().add((co + j) * ld + p));
+                    }
+                } else {
+                    for r in 0..R {
+                        let mut lanes = [0.0f32; COLS];
+                        a0[r].store(lanes.as_mut_ptr());
+                        a1[r].store(lanes.as_mut_ptr().add(4));
+                        for (j, v) in lanes[..self.width].iter().enumerate() {
+                            out[(co + j) * ld + p + r] = *v;
+                        }
+                    }
+                }
+                return R;
+            }
             for r in 0..R {
                 let (mut v0, mut v1) = (a0[r], a1[r]);
-                if self.relu {
-                    v0 = v0.relu();
-                    v1 = v1.relu();
-                }
                 let o = (p + r) * cout + co;
                 if self.width == COLS {
                     if let Some(s) = self.skip {
@@ -250,24 +321,42 @@ mod tests {
     fn tiled_products_with_bias_relu_and_skip_match_the_definition() {
         let rand = super::super::tests::rand;
         // Row tails 1..3 and column tails (< 8) included.
-        for (px, cin, cout) in [
-            (13, 5, 7),
-            (9, 16, 40),
-            (27, 3, 64),
-            (1, 33, 17),
-            (6, 24, 72),
+        for (px, cin, cout, pixel_major) in [
+            (13, 5, 7, true),
+            (9, 16, 40, false),
+            (27, 3, 64, true),
+            (1, 33, 17, false),
+            (6, 24, 72, true),
         ] {
             let x = rand(px * cin, 1);
+            let xs = if pixel_major { [cin, 1] } else { [1, px] };
             let w = rand(cout * cin, 2);
             let b = rand(cout, 3);
             let skip = rand(px * cout, 4);
             let wp = pack(cout, cin, |co, ci| w[co * cin + ci]);
             let bp = pack_bias(&b);
-            for (relu, with_skip) in [(true, true), (false, false), (true, false)] {
-                let mut out = vec![f32::NAN; px * cout];
+            for (relu, with_skip, col_major) in [
+                (true, true, false),
+                (false, false, false),
+                (true, false, false),
+                (true, false, true),
+                (false, false, true),
+            ] {
+                // Column-major with a leading dimension past px, as Winograd's blocks have.
+                let ld = px + 3;
+                let at = |p: usize, co: usize| {
+                    if col_major {
+                        co * ld + p
+                    } else {
+                        p * cout + co
+                    }
+                };
+                let mut out = vec![f32::NAN; if col_major { cout * ld } else { px * cout }];
                 matmul_tiled::<Portable>(Operands {
                     out: &mut out,
+                    out_ld: col_major.then_some(ld),
                     x: &x,
+                    xs,
                     w: &wp,
                     bias: &bp,
                     skip: with_skip.then_some(&skip[..]),
@@ -280,13 +369,13 @@ mod tests {
                     for co in 0..cout {
                         let mut acc = b[co] as f64;
                         for ci in 0..cin {
-                            acc += (x[p * cin + ci] * w[co * cin + ci]) as f64;
+                            acc += (x[p * xs[0] + ci * xs[1]] * w[co * cin + ci]) as f64;
                         }
                         if relu {
                             acc = acc.max(0.0);
                         }
                         let want = acc as f32 + if with_skip { skip[p * cout + co] } else { 0.0 };
-                        let got = out[p * cout + co];
+                        let got = out[at(p, co)];
                         assert!(
                             (got - want).abs() <= 1e-5,
                             "{px}x{cin}x{cout} ({p}, {co}): {got} vs {want}"
