@@ -159,9 +159,16 @@ impl CpuEncoder {
                 w,
                 data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
             };
-            let fp = self.pose.pooled_features(&x);
-            let fs = self.shape.pooled_features(&x);
-            let fe = self.expression.pooled_features(&x);
+            // The three branches side by side with the `threads` feature.
+            let (fp, (fs, fe)) = super::join(
+                || self.pose.pooled_features(&x),
+                || {
+                    super::join(
+                        || self.shape.pooled_features(&x),
+                        || self.expression.pooled_features(&x),
+                    )
+                },
+            );
             cols[0].extend(self.pose_cam.forward(&fp));
             cols[1].extend(self.shape_head.forward(&fs));
             cols[2].extend(self.expression_head.forward(&fe));

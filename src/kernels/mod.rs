@@ -116,10 +116,73 @@ pub enum Pad {
     Reflect,
 }
 
-#[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
-const PARALLELISM: gemm::Parallelism = gemm::Parallelism::Rayon(0);
-#[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+// gemm always runs on the calling thread: with the `threads` feature the kernels split their
+// work coarser (Winograd's blocks of tile rows, the encoder's three branches), which gemm's own
+// splitting of these small products only slowed down.
 const PARALLELISM: gemm::Parallelism = gemm::Parallelism::None;
+
+/// Runs `f(i)` for every `i < n`: on rayon's pool with the `threads` feature (natively), in
+/// order otherwise.
+fn for_each_index(n: usize, f: impl Fn(usize) + Send + Sync) {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    {
+        use rayon::prelude::*;
+        (0..n).into_par_iter().for_each(f);
+    }
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    (0..n).for_each(f);
+}
+
+/// `(a(), b())`, side by side on rayon's pool with the `threads` feature.
+pub(crate) fn join<RA: Send, RB: Send>(
+    a: impl FnOnce() -> RA + Send,
+    b: impl FnOnce() -> RB + Send,
+) -> (RA, RB) {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    return rayon::join(a, b);
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    (a(), b())
+}
+
+/// How many threads [`for_each_index`] spreads over.
+fn workers() -> usize {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    return rayon::current_num_threads();
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    1
+}
+
+/// A buffer that parallel tasks write disjoint parts of (Winograd's blocks of tile rows own
+/// disjoint output rows; channels own disjoint planes).
+#[derive(Clone, Copy)]
+struct Shared {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: tasks only touch disjoint elements (each user says which).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    fn new(v: &mut [f32]) -> Self {
+        Shared {
+            ptr: v.as_mut_ptr(),
+            len: v.len(),
+        }
+    }
+
+    /// `len` floats from `at`.
+    ///
+    /// # Safety
+    /// No other task touches them while the slice lives, and the buffer outlives it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
+        assert!(at + len <= self.len, "shared buffer: out of bounds");
+        // SAFETY: in bounds (asserted); exclusive by the caller's promise.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(at), len) }
+    }
+}
 
 /// `dst[m×n] = a[m×k] · b[k×n]`, all row-major with the given row strides (leading dimensions).
 #[allow(clippy::too_many_arguments)]
@@ -599,12 +662,22 @@ impl Winograd3x3 {
         let mut even = scratch(cin * hp * half);
         let mut odd = scratch(cin * hp * half);
         {
-            let mut padded = scratch((h + 2) * (w + 2));
-            for c in 0..cin {
+            let (se, so) = (Shared::new(&mut even), Shared::new(&mut odd));
+            for_each_index(cin, |c| {
+                // SAFETY: channel c's planes, touched by this task only.
+                let (even, odd) = unsafe {
+                    (
+                        se.slice(c * hp * half, hp * half),
+                        so.slice(c * hp * half, hp * half),
+                    )
+                };
+                let mut padded = scratch((h + 2) * (w + 2));
                 pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, &mut padded);
                 for y in 0..hp {
-                    let o = (c * hp + y) * half;
-                    let (e, d) = (&mut even[o..o + half], &mut odd[o..o + half]);
+                    let (e, d) = (
+                        &mut even[y * half..(y + 1) * half],
+                        &mut odd[y * half..(y + 1) * half],
+                    );
                     if y < h + 2 {
                         // A row one short of `wp` (odd w) ends in the zero deinterleave adds.
                         deinterleave(&padded[y * (w + 2)..(y + 1) * (w + 2)], e, d);
@@ -613,137 +686,29 @@ impl Winograd3x3 {
                         d.fill(0.0);
                     }
                 }
-            }
-            recycle(padded);
+                recycle(padded);
+            });
         }
-        let rows_per_block = (WINOGRAD_BLOCK_BYTES / (4 * 16 * (cin + cout) * tw)).clamp(1, th);
+        // Blocks of tile rows sized for the cache, and at least one per thread.
+        let rows_per_block = (WINOGRAD_BLOCK_BYTES / (4 * 16 * (cin + cout) * tw))
+            .min(th.div_ceil(workers()))
+            .clamp(1, th);
         let (oh2, ow2) = (2 * th, 2 * tw);
         let mut out_full = if (oh2, ow2) == (h, w) {
             Fmap::scratch(cout, h, w)
         } else {
             Fmap::scratch(cout, oh2, ow2)
         };
-        let max_t = rows_per_block * tw;
-        let mut v = scratch(16 * cin * max_t);
-        let mut m = scratch(16 * cout * max_t);
-        let mut e = vec![0.0; 16 * tw];
-        let mut mm = vec![0.0; 8 * tw];
-        let mut y = vec![0.0; 4 * tw];
-        let mut mt = vec![0.0; 8 * cout];
-        let mut yt = vec![0.0; 4 * cout];
-        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-        let zero_bias = vec![0.0; cout.div_ceil(tiled::COLS) * tiled::COLS];
-        let mut ty0 = 0;
-        while ty0 < th {
+        let out = Shared::new(&mut out_full.data);
+        let inputs = [&even[..], &odd[..]];
+        for_each_index(th.div_ceil(rows_per_block), |b| {
+            let ty0 = b * rows_per_block;
             let ty1 = (ty0 + rows_per_block).min(th);
-            let nt = (ty1 - ty0) * tw;
-            // Input transform V = Bᵀ d B, Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],[0,1,0,−1]].
-            for ci in 0..cin {
-                let plane = ci * hp * half;
-                winograd_input(
-                    &even[plane..plane + hp * half],
-                    &odd[plane..plane + hp * half],
-                    [half, tw, ty0, ty1],
-                    &mut e,
-                    &mut v[ci * nt..],
-                    cin * nt,
-                );
-            }
-            // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
-            // micro-tile: few tiles per block (the deep levels) then waste no lanes. (wasm's
-            // tiled products write channel-major.)
-            let tile_major = !hwc::TILED && cout.is_multiple_of(64);
-            for xi in 0..16 {
-                let (dst, vv) = (
-                    &mut m[xi * cout * nt..(xi + 1) * cout * nt],
-                    &v[xi * cin * nt..(xi + 1) * cin * nt],
-                );
-                #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-                {
-                    let plen = self.u.len() / 16;
-                    tiled::matmul_tiled::<tiled::Simd128>(tiled::Operands {
-                        out: dst,
-                        out_ld: Some(nt),
-                        x: vv,
-                        xs: [1, nt],
-                        w: &self.u[xi * plen..(xi + 1) * plen],
-                        bias: &zero_bias,
-                        skip: None,
-                        px: nt,
-                        cin,
-                        cout,
-                        relu: false,
-                    });
-                    continue;
-                }
-                #[allow(unreachable_code)]
-                let u = &self.u[xi * cout * cin..(xi + 1) * cout * cin];
-                if tile_major {
-                    matmul_cm(cout, nt, cin, dst, u, vv, nt);
-                } else {
-                    matmul(cout, nt, cin, dst, nt, u, cin, vv, nt);
-                }
-            }
-            // Output transform Y = Aᵀ M A, Aᵀ = [[1,1,1,0],[0,1,−1,−1]], then bias/activation.
-            let (ow_full, plane) = (out_full.w, out_full.h * out_full.w);
-            if tile_major {
-                for ty in ty0..ty1 {
-                    for tx in 0..tw {
-                        let t = (ty - ty0) * tw + tx;
-                        let ms = |xi: usize| &m[(xi * nt + t) * cout..(xi * nt + t + 1) * cout];
-                        for j in 0..4 {
-                            let (a, rest) = mt[j * 2 * cout..(j * 2 + 2) * cout].split_at_mut(cout);
-                            sum3(a, ms(j), ms(4 + j), ms(8 + j));
-                            diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
-                        }
-                        for i in 0..2 {
-                            let col = |j: usize| &mt[(j * 2 + i) * cout..(j * 2 + i + 1) * cout];
-                            let (y0, y1) = yt[2 * i * cout..(2 * i + 2) * cout].split_at_mut(cout);
-                            sum3(y0, col(0), col(1), col(2));
-                            diff3(y1, col(1), col(2), col(3));
-                        }
-                        bias_act(&mut yt, &self.b, self.act);
-                        let o = (2 * ty) * ow_full + 2 * tx;
-                        for co in 0..cout {
-                            let p = co * plane + o;
-                            out_full.data[p] = yt[co];
-                            out_full.data[p + 1] = yt[cout + co];
-                            out_full.data[p + ow_full] = yt[2 * cout + co];
-                            out_full.data[p + ow_full + 1] = yt[3 * cout + co];
-                        }
-                    }
-                }
-            } else {
-                for co in 0..cout {
-                    let bias = self.b[co];
-                    for ty in ty0..ty1 {
-                        let t0 = (ty - ty0) * tw;
-                        let ms = |xi: usize| {
-                            let o = (xi * cout + co) * nt + t0;
-                            &m[o..o + tw]
-                        };
-                        for j in 0..4 {
-                            let (a, rest) = mm[j * 2 * tw..(j * 2 + 2) * tw].split_at_mut(tw);
-                            // rows: m'0 = M0 + M1 + M2, m'1 = M1 − M2 − M3 (column j).
-                            sum3(a, ms(j), ms(4 + j), ms(8 + j));
-                            diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
-                        }
-                        for i in 0..2 {
-                            let col = |j: usize| &mm[(j * 2 + i) * tw..(j * 2 + i + 1) * tw];
-                            let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at_mut(tw);
-                            sum3(y0, col(0), col(1), col(2));
-                            diff3(y1, col(1), col(2), col(3));
-                            epilogue(&mut y[2 * i * tw..(2 * i + 2) * tw], bias, self.act, None);
-                            let row = co * plane + (2 * ty + i) * ow_full;
-                            let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at(tw);
-                            interleave(&mut out_full.data[row..row + 2 * tw], y0, y1, 0.0);
-                        }
-                    }
-                }
-            }
-            ty0 = ty1;
-        }
-        for b in [even, odd, v, m] {
+            // SAFETY: this block writes output rows 2·ty0..2·ty1 of each plane, no other block
+            // does, and out_full outlives the tasks.
+            unsafe { self.block(inputs, [hp, half, th, tw], [ty0, ty1], out, [oh2, ow2]) };
+        });
+        for b in [even, odd] {
             recycle(b);
         }
         if (out_full.h, out_full.w) == (h, w) {
@@ -757,6 +722,138 @@ impl Winograd3x3 {
             }
         }
         out
+    }
+
+    /// Tile rows `ty0..ty1` of [`Self::forward`]: input transform, the 16 products, output
+    /// transform into rows `2·ty0..2·ty1` of `out` (`[cout, oh2, ow2]`).
+    ///
+    /// # Safety
+    /// No other task writes those rows of `out` meanwhile.
+    unsafe fn block(
+        &self,
+        [even, odd]: [&[f32]; 2],
+        [hp, half, _th, tw]: [usize; 4],
+        [ty0, ty1]: [usize; 2],
+        out: Shared,
+        [oh2, ow2]: [usize; 2],
+    ) {
+        let (cin, cout) = (self.cin, self.cout);
+        let nt = (ty1 - ty0) * tw;
+        let mut v = scratch(16 * cin * nt);
+        let mut m = scratch(16 * cout * nt);
+        let mut e = vec![0.0; 16 * tw];
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let zero_bias = vec![0.0; cout.div_ceil(tiled::COLS) * tiled::COLS];
+        // Input transform V = Bᵀ d B, Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],[0,1,0,−1]].
+        for ci in 0..cin {
+            let plane = ci * hp * half;
+            winograd_input(
+                &even[plane..plane + hp * half],
+                &odd[plane..plane + hp * half],
+                [half, tw, ty0, ty1],
+                &mut e,
+                &mut v[ci * nt..],
+                cin * nt,
+            );
+        }
+        // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
+        // micro-tile: few tiles per block (the deep levels) then waste no lanes. (wasm's
+        // tiled products write channel-major.)
+        let tile_major = !hwc::TILED && cout.is_multiple_of(64);
+        for xi in 0..16 {
+            let (dst, vv) = (
+                &mut m[xi * cout * nt..(xi + 1) * cout * nt],
+                &v[xi * cin * nt..(xi + 1) * cin * nt],
+            );
+            #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+            {
+                let plen = self.u.len() / 16;
+                tiled::matmul_tiled::<tiled::Simd128>(tiled::Operands {
+                    out: dst,
+                    out_ld: Some(nt),
+                    x: vv,
+                    xs: [1, nt],
+                    w: &self.u[xi * plen..(xi + 1) * plen],
+                    bias: &zero_bias,
+                    skip: None,
+                    px: nt,
+                    cin,
+                    cout,
+                    relu: false,
+                });
+                continue;
+            }
+            #[allow(unreachable_code)]
+            let u = &self.u[xi * cout * cin..(xi + 1) * cout * cin];
+            if tile_major {
+                matmul_cm(cout, nt, cin, dst, u, vv, nt);
+            } else {
+                matmul(cout, nt, cin, dst, nt, u, cin, vv, nt);
+            }
+        }
+        // Output transform Y = Aᵀ M A, Aᵀ = [[1,1,1,0],[0,1,−1,−1]], then bias/activation.
+        // SAFETY (every `out.slice`): rows 2·ty0..2·ty1 are this block's (the caller's promise).
+        let plane = oh2 * ow2;
+        if tile_major {
+            let mut mt = vec![0.0; 8 * cout];
+            let mut yt = vec![0.0; 4 * cout];
+            for ty in ty0..ty1 {
+                for tx in 0..tw {
+                    let t = (ty - ty0) * tw + tx;
+                    let ms = |xi: usize| &m[(xi * nt + t) * cout..(xi * nt + t + 1) * cout];
+                    for j in 0..4 {
+                        let (a, rest) = mt[j * 2 * cout..(j * 2 + 2) * cout].split_at_mut(cout);
+                        sum3(a, ms(j), ms(4 + j), ms(8 + j));
+                        diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
+                    }
+                    for i in 0..2 {
+                        let col = |j: usize| &mt[(j * 2 + i) * cout..(j * 2 + i + 1) * cout];
+                        let (y0, y1) = yt[2 * i * cout..(2 * i + 2) * cout].split_at_mut(cout);
+                        sum3(y0, col(0), col(1), col(2));
+                        diff3(y1, col(1), col(2), col(3));
+                    }
+                    bias_act(&mut yt, &self.b, self.act);
+                    let o = (2 * ty) * ow2 + 2 * tx;
+                    for co in 0..cout {
+                        let top = unsafe { out.slice(co * plane + o, 2) };
+                        top.copy_from_slice(&[yt[co], yt[cout + co]]);
+                        let bottom = unsafe { out.slice(co * plane + o + ow2, 2) };
+                        bottom.copy_from_slice(&[yt[2 * cout + co], yt[3 * cout + co]]);
+                    }
+                }
+            }
+        } else {
+            let mut mm = vec![0.0; 8 * tw];
+            let mut y = vec![0.0; 4 * tw];
+            for co in 0..cout {
+                let bias = self.b[co];
+                for ty in ty0..ty1 {
+                    let t0 = (ty - ty0) * tw;
+                    let ms = |xi: usize| {
+                        let o = (xi * cout + co) * nt + t0;
+                        &m[o..o + tw]
+                    };
+                    for j in 0..4 {
+                        let (a, rest) = mm[j * 2 * tw..(j * 2 + 2) * tw].split_at_mut(tw);
+                        // rows: m'0 = M0 + M1 + M2, m'1 = M1 − M2 − M3 (column j).
+                        sum3(a, ms(j), ms(4 + j), ms(8 + j));
+                        diff3(rest, ms(4 + j), ms(8 + j), ms(12 + j));
+                    }
+                    for i in 0..2 {
+                        let col = |j: usize| &mm[(j * 2 + i) * tw..(j * 2 + i + 1) * tw];
+                        let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at_mut(tw);
+                        sum3(y0, col(0), col(1), col(2));
+                        diff3(y1, col(1), col(2), col(3));
+                        epilogue(&mut y[2 * i * tw..(2 * i + 2) * tw], bias, self.act, None);
+                        let row = unsafe { out.slice(co * plane + (2 * ty + i) * ow2, 2 * tw) };
+                        let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at(tw);
+                        interleave(row, y0, y1, 0.0);
+                    }
+                }
+            }
+        }
+        recycle(v);
+        recycle(m);
     }
 }
 
