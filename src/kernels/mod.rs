@@ -121,16 +121,55 @@ pub enum Pad {
 // splitting of these small products only slowed down.
 const PARALLELISM: gemm::Parallelism = gemm::Parallelism::None;
 
-/// Runs `f(i)` for every `i < n`: on rayon's pool with the `threads` feature (natively), in
-/// order otherwise.
-fn for_each_index(n: usize, f: impl Fn(usize) + Send + Sync) {
+/// Runs `f(state, i)` for every `i < n` with a `state` from `init` per worker: on rayon's pool
+/// with the `threads` feature (natively), in order with one state otherwise.
+fn for_each_index_with<T>(
+    n: usize,
+    init: impl Fn() -> T + Send + Sync,
+    f: impl Fn(&mut T, usize) + Send + Sync,
+) {
     #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
     {
         use rayon::prelude::*;
-        (0..n).into_par_iter().for_each(f);
+        (0..n).into_par_iter().for_each_init(init, f);
     }
     #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
-    (0..n).for_each(f);
+    {
+        let mut state = init();
+        (0..n).for_each(|i| f(&mut state, i));
+    }
+}
+
+/// One Winograd worker's small buffers (transform rows, a zero bias for wasm's products).
+struct Small {
+    e: Vec<f32>,
+    mm: Vec<f32>,
+    y: Vec<f32>,
+    mt: Vec<f32>,
+    yt: Vec<f32>,
+    zero_bias: Vec<f32>,
+}
+
+impl Small {
+    fn new(tw: usize, cout: usize) -> Self {
+        Small {
+            e: vec![0.0; 16 * tw],
+            mm: vec![0.0; 8 * tw],
+            y: vec![0.0; 4 * tw],
+            mt: vec![0.0; 8 * cout],
+            yt: vec![0.0; 4 * cout],
+            zero_bias: vec![0.0; cout.div_ceil(8) * 8],
+        }
+    }
+}
+
+/// A scratch buffer handed back to the pool when dropped.
+struct Buf(Vec<f32>);
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        recycle(std::mem::take(&mut self.0));
+    }
 }
 
 /// `(a(), b())`, side by side on rayon's pool with the `threads` feature.
@@ -229,6 +268,7 @@ fn matmul_cm(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], b: &[f32]
 }
 
 /// [`matmul`] into a new `m×n` matrix.
+#[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
 fn matmul_new(
     m: usize,
     n: usize,
@@ -375,7 +415,12 @@ macro_rules! multiversion {
         mod baseline {
             #[allow(unused_imports)]
             use super::*;
-            $(#[inline] pub fn $name($($arg: $ty),*) $body)*
+            // Not inlined in wasm: as functions their slice arguments keep their no-alias
+            // guarantee and the loops vectorise; inlined into Winograd's blocks, which reach
+            // their buffers through shared pointers, they did not (a third slower).
+            $(#[cfg_attr(target_arch = "wasm32", inline(never))]
+            #[cfg_attr(not(target_arch = "wasm32"), inline)]
+            pub fn $name($($arg: $ty),*) $body)*
         }
         #[cfg(target_arch = "x86_64")]
         mod avx2 {
@@ -537,13 +582,57 @@ multiversion! {
     }
 }
 
+/// A fixed left operand `a[m×k]` of products `a · b[k×n]` over a map's planes (`b` CHW, n =
+/// pixels): gemm natively; in wasm the tiled product ([`tiled`]) with `a` packed once.
+#[derive(Debug, Clone)]
+struct Weights {
+    m: usize,
+    k: usize,
+    /// Row-major `[m, k]` (gemm) or packed by [`tiled::pack`] (wasm).
+    a: Vec<f32>,
+}
+
+impl Weights {
+    fn new(m: usize, k: usize, a: Vec<f32>) -> Self {
+        assert_eq!(a.len(), m * k, "weights");
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let a = tiled::pack(m, k, |i, j| a[i * k + j]);
+        Weights { m, k, a }
+    }
+
+    /// `a · b` as a new row-major `[m, n]` (CHW planes when `b` is one).
+    fn product(&self, b: &[f32], n: usize) -> Vec<f32> {
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        {
+            let mut out = scratch(self.m * n);
+            let zero = vec![0.0; self.m.div_ceil(tiled::COLS) * tiled::COLS];
+            tiled::matmul_tiled::<tiled::Simd128>(tiled::Operands {
+                out: &mut out,
+                out_ld: Some(n),
+                x: b,
+                xs: [1, n],
+                w: &self.a,
+                bias: &zero,
+                skip: None,
+                px: n,
+                cin: self.k,
+                cout: self.m,
+                relu: false,
+            });
+            out
+        }
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
+        matmul_new(self.m, n, self.k, &self.a, self.k, b, n)
+    }
+}
+
 /// Pointwise convolution (+ bias, activation, skip): a matrix product over the plane.
 #[derive(Debug, Clone)]
 pub struct Conv1x1 {
     cout: usize,
     cin: usize,
     /// `[cout, cin]`
-    w: Vec<f32>,
+    w: Weights,
     b: Vec<f32>,
     act: Act,
 }
@@ -552,10 +641,11 @@ impl Conv1x1 {
     pub fn new(w: Vec<f32>, b: Vec<f32>, act: Act) -> Self {
         let cout = b.len();
         assert!(cout > 0 && w.len().is_multiple_of(cout), "1x1 weights");
+        let cin = w.len() / cout;
         Conv1x1 {
             cout,
-            cin: w.len() / cout,
-            w,
+            cin,
+            w: Weights::new(cout, cin, w),
             b,
             act,
         }
@@ -568,7 +658,7 @@ impl Conv1x1 {
             c: self.cout,
             h: x.h,
             w: x.w,
-            data: matmul_new(self.cout, hw, self.cin, &self.w, self.cin, &x.data, hw),
+            data: self.w.product(&x.data, hw),
         };
         for (c, v) in out.data.chunks_exact_mut(hw).enumerate() {
             epilogue(v, self.b[c], self.act, skip.map(|s| s.plane(c)));
@@ -663,31 +753,35 @@ impl Winograd3x3 {
         let mut odd = scratch(cin * hp * half);
         {
             let (se, so) = (Shared::new(&mut even), Shared::new(&mut odd));
-            for_each_index(cin, |c| {
-                // SAFETY: channel c's planes, touched by this task only.
-                let (even, odd) = unsafe {
-                    (
-                        se.slice(c * hp * half, hp * half),
-                        so.slice(c * hp * half, hp * half),
-                    )
-                };
-                let mut padded = scratch((h + 2) * (w + 2));
-                pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, &mut padded);
-                for y in 0..hp {
-                    let (e, d) = (
-                        &mut even[y * half..(y + 1) * half],
-                        &mut odd[y * half..(y + 1) * half],
-                    );
-                    if y < h + 2 {
-                        // A row one short of `wp` (odd w) ends in the zero deinterleave adds.
-                        deinterleave(&padded[y * (w + 2)..(y + 1) * (w + 2)], e, d);
-                    } else {
-                        e.fill(0.0);
-                        d.fill(0.0);
+            let padded_len = (h + 2) * (w + 2);
+            for_each_index_with(
+                cin,
+                || Buf(scratch(padded_len)),
+                |padded, c| {
+                    // SAFETY: channel c's planes, touched by this task only.
+                    let (even, odd) = unsafe {
+                        (
+                            se.slice(c * hp * half, hp * half),
+                            so.slice(c * hp * half, hp * half),
+                        )
+                    };
+                    let padded = &mut padded.0;
+                    pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, padded);
+                    for y in 0..hp {
+                        let (e, d) = (
+                            &mut even[y * half..(y + 1) * half],
+                            &mut odd[y * half..(y + 1) * half],
+                        );
+                        if y < h + 2 {
+                            // A row one short of `wp` (odd w) ends in the zero deinterleave adds.
+                            deinterleave(&padded[y * (w + 2)..(y + 1) * (w + 2)], e, d);
+                        } else {
+                            e.fill(0.0);
+                            d.fill(0.0);
+                        }
                     }
-                }
-                recycle(padded);
-            });
+                },
+            );
         }
         // Blocks of tile rows sized for the cache, and at least one per thread.
         let rows_per_block = (WINOGRAD_BLOCK_BYTES / (4 * 16 * (cin + cout) * tw))
@@ -701,12 +795,34 @@ impl Winograd3x3 {
         };
         let out = Shared::new(&mut out_full.data);
         let inputs = [&even[..], &odd[..]];
-        for_each_index(th.div_ceil(rows_per_block), |b| {
+        let max_t = rows_per_block * tw;
+        // Per worker: V and M for one block (allocated once, not per block: in wasm a fresh
+        // zero-filled buffer per block cost a third of the layer).
+        let bufs = || {
+            (
+                [
+                    Buf(scratch(16 * cin * max_t)),
+                    Buf(scratch(16 * cout * max_t)),
+                ],
+                Small::new(tw, cout),
+            )
+        };
+        for_each_index_with(th.div_ceil(rows_per_block), bufs, |([v, m], small), b| {
             let ty0 = b * rows_per_block;
             let ty1 = (ty0 + rows_per_block).min(th);
             // SAFETY: this block writes output rows 2·ty0..2·ty1 of each plane, no other block
             // does, and out_full outlives the tasks.
-            unsafe { self.block(inputs, [hp, half, th, tw], [ty0, ty1], out, [oh2, ow2]) };
+            unsafe {
+                self.block(
+                    inputs,
+                    [&mut v.0, &mut m.0],
+                    small,
+                    [hp, half, th, tw],
+                    [ty0, ty1],
+                    out,
+                    [oh2, ow2],
+                )
+            };
         });
         for b in [even, odd] {
             recycle(b);
@@ -729,9 +845,12 @@ impl Winograd3x3 {
     ///
     /// # Safety
     /// No other task writes those rows of `out` meanwhile.
+    #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         &self,
         [even, odd]: [&[f32]; 2],
+        [v, m]: [&mut [f32]; 2],
+        small: &mut Small,
         [hp, half, _th, tw]: [usize; 4],
         [ty0, ty1]: [usize; 2],
         out: Shared,
@@ -739,11 +858,16 @@ impl Winograd3x3 {
     ) {
         let (cin, cout) = (self.cin, self.cout);
         let nt = (ty1 - ty0) * tw;
-        let mut v = scratch(16 * cin * nt);
-        let mut m = scratch(16 * cout * nt);
-        let mut e = vec![0.0; 16 * tw];
-        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-        let zero_bias = vec![0.0; cout.div_ceil(tiled::COLS) * tiled::COLS];
+        let (v, m) = (&mut v[..16 * cin * nt], &mut m[..16 * cout * nt]);
+        let Small {
+            e,
+            mm,
+            y,
+            mt,
+            yt,
+            zero_bias,
+        } = small;
+        let _ = &zero_bias;
         // Input transform V = Bᵀ d B, Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],[0,1,0,−1]].
         for ci in 0..cin {
             let plane = ci * hp * half;
@@ -751,7 +875,7 @@ impl Winograd3x3 {
                 &even[plane..plane + hp * half],
                 &odd[plane..plane + hp * half],
                 [half, tw, ty0, ty1],
-                &mut e,
+                e,
                 &mut v[ci * nt..],
                 cin * nt,
             );
@@ -774,7 +898,7 @@ impl Winograd3x3 {
                     x: vv,
                     xs: [1, nt],
                     w: &self.u[xi * plen..(xi + 1) * plen],
-                    bias: &zero_bias,
+                    bias: zero_bias,
                     skip: None,
                     px: nt,
                     cin,
@@ -795,8 +919,6 @@ impl Winograd3x3 {
         // SAFETY (every `out.slice`): rows 2·ty0..2·ty1 are this block's (the caller's promise).
         let plane = oh2 * ow2;
         if tile_major {
-            let mut mt = vec![0.0; 8 * cout];
-            let mut yt = vec![0.0; 4 * cout];
             for ty in ty0..ty1 {
                 for tx in 0..tw {
                     let t = (ty - ty0) * tw + tx;
@@ -812,7 +934,7 @@ impl Winograd3x3 {
                         sum3(y0, col(0), col(1), col(2));
                         diff3(y1, col(1), col(2), col(3));
                     }
-                    bias_act(&mut yt, &self.b, self.act);
+                    bias_act(yt, &self.b, self.act);
                     let o = (2 * ty) * ow2 + 2 * tx;
                     for co in 0..cout {
                         let top = unsafe { out.slice(co * plane + o, 2) };
@@ -823,8 +945,6 @@ impl Winograd3x3 {
                 }
             }
         } else {
-            let mut mm = vec![0.0; 8 * tw];
-            let mut y = vec![0.0; 4 * tw];
             for co in 0..cout {
                 let bias = self.b[co];
                 for ty in ty0..ty1 {
@@ -852,8 +972,6 @@ impl Winograd3x3 {
                 }
             }
         }
-        recycle(v);
-        recycle(m);
     }
 }
 
@@ -863,7 +981,7 @@ pub struct ConvTranspose2x2 {
     cout: usize,
     cin: usize,
     /// `[4 (dy·2+dx), cout, cin]`
-    w: Vec<f32>,
+    w: Weights,
     b: Vec<f32>,
 }
 
@@ -880,7 +998,12 @@ impl ConvTranspose2x2 {
                 }
             }
         }
-        ConvTranspose2x2 { cout, cin, w: t, b }
+        ConvTranspose2x2 {
+            cout,
+            cin,
+            w: Weights::new(4 * cout, cin, t),
+            b,
+        }
     }
 
     pub fn forward(&self, x: &Fmap) -> Fmap {
@@ -905,7 +1028,7 @@ impl ConvTranspose2x2 {
         assert_eq!(x.c, self.cin, "transposed conv input channels");
         let (hw, cout) = (x.h * x.w, self.cout);
         // The four phases stacked as one [4·cout, cin] · [cin, hw] product.
-        let phases = matmul_new(4 * cout, hw, self.cin, &self.w, self.cin, &x.data, hw);
+        let phases = self.w.product(&x.data, hw);
         let (oh, ow) = (2 * x.h, 2 * x.w);
         assert_eq!(out.len(), cout * oh * ow, "transposed conv output");
         for co in 0..cout {
