@@ -303,7 +303,7 @@ fn depthwise_run(
         let mut done = 0;
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F; the asserts above bound every load and store.
-            done = unsafe { simd::depthwise_run_avx512(out, x, offs, step, w, bias, relu) };
+            done = unsafe { simd::depthwise_run_avx512(out, x, offs, step, w, c, bias, relu) };
         }
         if done + 8 <= c && std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2; the asserts above bound every load and store.
@@ -324,7 +324,7 @@ fn depthwise_run(
     };
     // SAFETY: the asserts above bound every load and store.
     #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-    let done = unsafe { simd::depthwise_run_simd128(out, x, offs, step, w, bias, relu) };
+    let done = unsafe { simd::depthwise_run_simd128(out, x, offs, step, w, c, bias, relu) };
     #[cfg(not(any(
         target_arch = "x86_64",
         all(target_arch = "wasm32", target_feature = "simd128")
@@ -342,132 +342,109 @@ fn depthwise_run(
     }
 }
 
-/// The vector steps of [`depthwise_run`]: each returns how many leading channels it wrote.
-/// Callers bound the slices (pixel p, tap t, channel ch read at `p·step + offs[t] + ch`).
+/// The vector steps of [`depthwise_run`], one per instruction set, from one template: each
+/// does the leading whole vectors of `bias.len()` channels of pixels `c` apart (the slices
+/// start at the first channel to do) and returns how many channels it wrote. Callers bound the
+/// slices (pixel p, tap t, channel ch read at `p·step + offs[t] + ch`).
 mod simd {
-    /// 16 channels at a time.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn depthwise_run_avx512(
-        out: &mut [f32],
-        x: &[f32],
-        offs: [usize; 9],
-        step: usize,
-        w: &[f32],
-        bias: &[f32],
-        relu: bool,
-    ) -> usize {
-        use std::arch::x86_64::*;
-        let c = bias.len();
-        let n = out.len() / c;
-        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
-        let done = c / 16 * 16;
-        let zero = _mm512_setzero_ps();
-        for ch in (0..done).step_by(16) {
-            // SAFETY (all pointer offsets): t·c + ch + 16 ≤ 9c; p·step + offs[t] + ch + 16 ≤
-            // (n−1)·step + offs[8] + c ≤ x.len(); p·c + ch + 16 ≤ n·c ≤ out.len().
-            unsafe {
-                let wk: [__m512; 9] = std::array::from_fn(|t| _mm512_loadu_ps(wp.add(t * c + ch)));
-                let b = _mm512_loadu_ps(bias.as_ptr().add(ch));
-                for p in 0..n {
-                    let base = xp.add(p * step + ch);
-                    let mut acc = b;
-                    for t in 0..9 {
-                        let v = _mm512_loadu_ps(base.add(offs[t]));
-                        acc = _mm512_add_ps(acc, _mm512_mul_ps(wk[t], v));
+    /// `$load`, `$store`, `$add`, `$mul`, `$relu` are the instruction set's operations written
+    /// over the names the caller gives (pure substitution, so each intrinsic is called from
+    /// inside the function that enables it).
+    macro_rules! depthwise_vector {
+        ($(#[$attr:meta])* $name:ident, $lanes:literal, $v:ty,
+         load: |$lp:ident| $load:expr, store: |$sp:ident, $sv:ident| $store:expr,
+         add: |$a0:ident, $a1:ident| $add:expr, mul: |$m0:ident, $m1:ident| $mul:expr,
+         relu: |$rv:ident| $relu:expr) => {
+            $(#[$attr])*
+            #[allow(clippy::too_many_arguments)]
+            pub unsafe fn $name(
+                out: &mut [f32],
+                x: &[f32],
+                offs: [usize; 9],
+                step: usize,
+                w: &[f32],
+                c: usize,
+                bias: &[f32],
+                relu: bool,
+            ) -> usize {
+                let n = (out.len() + c - bias.len()) / c;
+                let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+                let done = bias.len() / $lanes * $lanes;
+                for ch in (0..done).step_by($lanes) {
+                    // SAFETY (all pointer offsets, from the slices' start): t·c + ch + lanes ≤
+                    // w.len(); p·step + offs[t] + ch + lanes ≤ x.len(); p·c + ch + lanes ≤
+                    // out.len(), as the caller bounds them.
+                    unsafe {
+                        let wk: [$v; 9] = std::array::from_fn(|t| {
+                            let $lp = wp.add(t * c + ch);
+                            $load
+                        });
+                        let b = {
+                            let $lp = bias.as_ptr().add(ch);
+                            $load
+                        };
+                        for p in 0..n {
+                            let base = xp.add(p * step + ch);
+                            let mut acc = b;
+                            for t in 0..9 {
+                                let v = {
+                                    let $lp = base.add(offs[t]);
+                                    $load
+                                };
+                                let prod = {
+                                    let ($m0, $m1) = (wk[t], v);
+                                    $mul
+                                };
+                                acc = {
+                                    let ($a0, $a1) = (acc, prod);
+                                    $add
+                                };
+                            }
+                            if relu {
+                                acc = {
+                                    let $rv = acc;
+                                    $relu
+                                };
+                            }
+                            let ($sp, $sv) = (op.add(p * c + ch), acc);
+                            $store;
+                        }
                     }
-                    if relu {
-                        // max(acc, 0) returns 0 for NaN and −0, as `relu` does.
-                        acc = _mm512_max_ps(acc, zero);
-                    }
-                    _mm512_storeu_ps(op.add(p * c + ch), acc);
                 }
+                done
             }
-        }
-        done
-    }
-
-    /// 8 channels at a time, the first `bias.len()` of pixels `c` apart (the slices start at
-    /// the first channel to do).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn depthwise_run_avx2(
-        out: &mut [f32],
-        x: &[f32],
-        offs: [usize; 9],
-        step: usize,
-        w: &[f32],
-        c: usize,
-        bias: &[f32],
-        relu: bool,
-    ) -> usize {
-        use std::arch::x86_64::*;
-        let n = (out.len() + c - bias.len()) / c;
-        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
-        let done = bias.len() / 8 * 8;
-        let zero = _mm256_setzero_ps();
-        for ch in (0..done).step_by(8) {
-            // SAFETY: as in the AVX-512 version, with 8 lanes, relative to the slices' start.
-            unsafe {
-                let wk: [__m256; 9] = std::array::from_fn(|t| _mm256_loadu_ps(wp.add(t * c + ch)));
-                let b = _mm256_loadu_ps(bias.as_ptr().add(ch));
-                for p in 0..n {
-                    let base = xp.add(p * step + ch);
-                    let mut acc = b;
-                    for t in 0..9 {
-                        let v = _mm256_loadu_ps(base.add(offs[t]));
-                        acc = _mm256_add_ps(acc, _mm256_mul_ps(wk[t], v));
-                    }
-                    if relu {
-                        acc = _mm256_max_ps(acc, zero);
-                    }
-                    _mm256_storeu_ps(op.add(p * c + ch), acc);
-                }
-            }
-        }
-        done
+        };
     }
 
     #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-    pub unsafe fn depthwise_run_simd128(
-        out: &mut [f32],
-        x: &[f32],
-        offs: [usize; 9],
-        step: usize,
-        w: &[f32],
-        bias: &[f32],
-        relu: bool,
-    ) -> usize {
-        use core::arch::wasm32::*;
-        let c = bias.len();
-        let n = out.len() / c;
-        let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
-        let done = c / 4 * 4;
-        let zero = f32x4_splat(0.0);
-        for ch in (0..done).step_by(4) {
-            // SAFETY: as in the AVX2 version, with 4 lanes.
-            unsafe {
-                let wk: [v128; 9] =
-                    std::array::from_fn(|t| v128_load(wp.add(t * c + ch) as *const v128));
-                let b = v128_load(bias.as_ptr().add(ch) as *const v128);
-                for p in 0..n {
-                    let base = xp.add(p * step + ch);
-                    let mut acc = b;
-                    for t in 0..9 {
-                        let v = v128_load(base.add(offs[t]) as *const v128);
-                        acc = f32x4_add(acc, f32x4_mul(wk[t], v));
-                    }
-                    if relu {
-                        // pmax(0, acc) = acc > 0 ? acc : 0, as `relu` does.
-                        acc = f32x4_pmax(zero, acc);
-                    }
-                    v128_store(op.add(p * c + ch) as *mut v128, acc);
-                }
-            }
-        }
-        done
-    }
+    use core::arch::wasm32::*;
+    #[cfg(target_arch = "x86_64")]
+    use std::arch::x86_64::*;
+
+    // max(v, 0) and pmax(0, v) return 0 for NaN and −0, as `relu` does.
+    depthwise_vector!(
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        depthwise_run_avx512, 16, __m512,
+        load: |p| _mm512_loadu_ps(p), store: |p, v| _mm512_storeu_ps(p, v),
+        add: |a, b| _mm512_add_ps(a, b), mul: |a, b| _mm512_mul_ps(a, b),
+        relu: |v| _mm512_max_ps(v, _mm512_setzero_ps())
+    );
+    depthwise_vector!(
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        depthwise_run_avx2, 8, __m256,
+        load: |p| _mm256_loadu_ps(p), store: |p, v| _mm256_storeu_ps(p, v),
+        add: |a, b| _mm256_add_ps(a, b), mul: |a, b| _mm256_mul_ps(a, b),
+        relu: |v| _mm256_max_ps(v, _mm256_setzero_ps())
+    );
+    depthwise_vector!(
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        depthwise_run_simd128, 4, v128,
+        load: |p| v128_load(p as *const v128), store: |p, v| v128_store(p as *mut v128, v),
+        add: |a, b| f32x4_add(a, b), mul: |a, b| f32x4_mul(a, b),
+        relu: |v| f32x4_pmax(f32x4_splat(0.0), v)
+    );
 }
 
 super::multiversion! {
