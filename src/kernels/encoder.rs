@@ -1,7 +1,7 @@
 //! The encoder on [`crate::kernels`]: each folded MobileNetV3 block as its depthwise and
 //! pointwise kernels (skip fused into the last one) on channels-last maps ([`super::hwc`]),
-//! global pooling and the three heads, one image at a time. Built from the burn-module form ([`FoldedEncoder`]), so the weights and
-//! the block structure come from one place.
+//! global pooling and the three heads, one image at a time. Built from the burn-module form
+//! ([`FoldedEncoder`]), so the weights and the block structure come from one place.
 
 use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
