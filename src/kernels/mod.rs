@@ -1,12 +1,13 @@
 //! CPU kernels for inference: the convolutions the encoder (depthwise 3x3, pointwise 1x1) and
 //! the translator (dense 3x3 by Winograd F(2x2, 3x3), 2x2 transposed) spend their time in, on
-//! one image at a time in CHW layout, with bias, activation and skip fused into each
-//! convolution's output pass. Hand-written because burn flex's convolutions are general
-//! purpose (an NHWC copy per call, separate bias and activation passes, no Winograd); these are
-//! the specialised kernels issue 6 asks for. Matrix products go to the `gemm` crate (AVX-512 /
-//! AVX2+FMA on x86 picked at run time, SIMD128 on wasm). The element-wise loops are written as
-//! slice zips so that they vectorise. [`encoder`] and [`translator`] build the networks from
-//! their folded burn modules; the pipeline runs them when the device is burn's CPU backend.
+//! one image at a time, with bias, activation and skip fused into each convolution's output
+//! pass: the translator's in CHW here, the encoder's channels-last in [`hwc`]. Hand-written
+//! because burn flex's convolutions are general purpose (an NHWC copy per call, separate bias
+//! and activation passes, no Winograd); these are the specialised kernels issue 6 asks for.
+//! Matrix products go to the `gemm` crate natively (AVX-512 / AVX2+FMA picked at run time) and
+//! to [`tiled`] in wasm. The element-wise loops are written as slice zips so that they
+//! vectorise. [`encoder`] and [`translator`] build the networks from their folded burn
+//! modules; the pipeline runs them when the device is burn's CPU backend.
 
 pub mod encoder;
 pub mod hwc;
