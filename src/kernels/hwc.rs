@@ -71,19 +71,19 @@ impl Drop for Hwc {
     }
 }
 
-/// Whether the pointwise products run on [`super::tiled`] (wasm with SIMD128) rather than gemm.
+/// Whether the pointwise products run on `kernels::tiled` (wasm only) (wasm with SIMD128) rather than gemm.
 pub(super) const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature = "simd128"));
 
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
 /// `out[pixels×cout] = x[pixels×cin] · wᵀ`. Natively by the `gemm` crate, then bias, activation
 /// and skip in one pass (a register-blocked AVX-512 kernel reading both operands in place was
-/// tried: no faster); in wasm by [`super::tiled`], which is faster there than gemm's SIMD128.
+/// tried: no faster); in wasm by `kernels::tiled` (wasm only), which is faster there than gemm's SIMD128.
 #[derive(Debug, Clone)]
 pub struct PointwiseHwc {
     cout: usize,
     cin: usize,
     /// gemm: `wᵀ`, `[cin, cout]` (its row-major right-hand side); tiled: `w` packed by
-    /// [`super::tiled::pack`].
+    /// `tiled::pack`.
     wt: Vec<f32>,
     /// `[cout]`; tiled: zero-padded to whole tiles.
     b: Vec<f32>,

@@ -5,7 +5,7 @@
 //! because burn flex's convolutions are general purpose (an NHWC copy per call, separate bias
 //! and activation passes, no Winograd); these are the specialised kernels issue 6 asks for.
 //! Matrix products go to the `gemm` crate natively (AVX-512 / AVX2+FMA picked at run time) and
-//! to [`tiled`] in wasm. The element-wise loops are written as slice zips so that they
+//! to `tiled` in wasm (compiled there only). The element-wise loops are written as slice zips so that they
 //! vectorise. [`encoder`] and [`translator`] build the networks from their folded burn
 //! modules; the pipeline runs them when the device is burn's CPU backend.
 
@@ -584,12 +584,12 @@ multiversion! {
 }
 
 /// A fixed left operand `a[m×k]` of products `a · b[k×n]` over a map's planes (`b` CHW, n =
-/// pixels): gemm natively; in wasm the tiled product ([`tiled`]) with `a` packed once.
+/// pixels): gemm natively; in wasm the tiled product (`tiled`, wasm only) with `a` packed once.
 #[derive(Debug, Clone)]
 struct Weights {
     m: usize,
     k: usize,
-    /// Row-major `[m, k]` (gemm) or packed by [`tiled::pack`] (wasm).
+    /// Row-major `[m, k]` (gemm) or packed by `tiled::pack` (wasm).
     a: Vec<f32>,
 }
 
