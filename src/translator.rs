@@ -131,7 +131,7 @@ impl Stage for UNetBlock {
     }
 }
 
-/// x + [reflect-pad → conv3x3 → BN → ReLU → reflect-pad → conv3x3 → BN](x).
+/// `x + [reflect-pad → conv3x3 → BN → ReLU → reflect-pad → conv3x3 → BN](x)`.
 #[derive(Module, Debug)]
 pub struct ResBlock {
     pub conv1: Conv2d,
