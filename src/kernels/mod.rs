@@ -754,11 +754,10 @@ impl Winograd3x3 {
         let mut odd = scratch(cin * hp * half);
         {
             let (se, so) = (Shared::new(&mut even), Shared::new(&mut odd));
-            let padded_len = (h + 2) * (w + 2);
             for_each_index_with(
                 cin,
-                || Buf(scratch(padded_len)),
-                |padded, c| {
+                || (),
+                |_, c| {
                     // SAFETY: channel c's planes, touched by this task only.
                     let (even, odd) = unsafe {
                         (
@@ -766,19 +765,38 @@ impl Winograd3x3 {
                             so.slice(c * hp * half, hp * half),
                         )
                     };
-                    let padded = &mut padded.0;
-                    pad_plane(x.plane(c), h, w, [1, 1, 1, 1], self.pad, padded);
+                    let plane = x.plane(c);
+                    let row = |r: usize| &plane[r * w..(r + 1) * w];
                     for y in 0..hp {
                         let (e, d) = (
                             &mut even[y * half..(y + 1) * half],
                             &mut odd[y * half..(y + 1) * half],
                         );
-                        if y < h + 2 {
-                            // A row one short of `wp` (odd w) ends in the zero deinterleave adds.
-                            deinterleave(&padded[y * (w + 2)..(y + 1) * (w + 2)], e, d);
-                        } else {
+                        // Padded row y is source row y − 1, reflected or zero at the borders.
+                        let src = match (y, self.pad) {
+                            (1.., _) if y <= h => Some(row(y - 1)),
+                            (0, Pad::Reflect) => Some(row(1)),
+                            (_, Pad::Reflect) if y == h + 1 => Some(row(h - 2)),
+                            _ => None,
+                        };
+                        let Some(s) = src else {
                             e.fill(0.0);
                             d.fill(0.0);
+                            continue;
+                        };
+                        // padded[1 + i] = s[i], split by column parity straight from the
+                        // source: odd[j] = s[2j], even[j + 1] = s[2j + 1]; then the two pads.
+                        deinterleave(s, d, &mut e[1..]);
+                        let (left, right) = match self.pad {
+                            Pad::Zero => (0.0, 0.0),
+                            Pad::Reflect => (s[1], s[w - 2]),
+                        };
+                        e[0] = left;
+                        // padded[w + 1]
+                        if w % 2 == 1 {
+                            e[w.div_ceil(2)] = right;
+                        } else {
+                            d[w / 2] = right;
                         }
                     }
                 },
