@@ -7,7 +7,7 @@ use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Tensor, TensorData};
 
-use super::hwc::{DepthwiseHwc, Hwc, PointwiseHwc, StemIm2col};
+use super::hwc::{DepthwiseHwc, Hwc, PointwiseHwc, StemConv};
 use super::{Act, Dense, Fmap};
 use crate::device::to_host as host;
 use crate::encoder::inference::{FoldedEncoder, FoldedMobileNetV3};
@@ -29,7 +29,7 @@ struct CpuBlock {
 /// One backbone: stem, blocks, pooled features.
 #[derive(Debug, Clone)]
 struct CpuMobileNet {
-    stem: StemIm2col,
+    stem: StemConv,
     blocks: Vec<CpuBlock>,
 }
 
@@ -90,7 +90,7 @@ impl CpuMobileNet {
             })
             .collect::<Result<_>>()?;
         Ok(CpuMobileNet {
-            stem: StemIm2col::new(w, b, cin, k, net.stem.stride[0], Act::Relu),
+            stem: StemConv::new(w, b, cin, k, net.stem.stride[0], Act::Relu),
             blocks,
         })
     }

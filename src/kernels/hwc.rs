@@ -4,7 +4,9 @@
 //! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
 //! is the same matrix product as in CHW with the operands' strides swapped.
 
-use super::{Act, Fmap, bias_act, matmul, matmul_raw, recycle, relu, same_padding, scratch};
+use super::{Act, Fmap, bias_act, recycle, relu, same_padding, scratch};
+#[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
+use super::{matmul_raw, scratch_written};
 
 /// One image's feature map, `[h, w, c]` row-major (channels-last).
 #[derive(Debug, Clone, PartialEq)]
@@ -127,13 +129,13 @@ impl PointwiseHwc {
     pub fn forward(&self, x: &Hwc, skip: Option<&Hwc>) -> Hwc {
         assert_eq!(x.c, self.cin, "1x1 conv input channels");
         let px = x.h * x.w;
-        let mut out = Hwc::scratch(x.h, x.w, self.cout);
         let skip = skip.map(|s| &s.data[..]);
         if let Some(s) = skip {
-            assert_eq!(s.len(), out.data.len(), "skip shape");
+            assert_eq!(s.len(), px * self.cout, "skip shape");
         }
-        if TILED {
-            #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let out = {
+            let mut out = Hwc::scratch(x.h, x.w, self.cout);
             super::tiled::matmul_tiled::<super::tiled::Simd128>(super::tiled::Operands {
                 out: &mut out.data,
                 out_ld: None,
@@ -147,20 +149,40 @@ impl PointwiseHwc {
                 cout: self.cout,
                 relu: self.act == Act::Relu,
             });
-            return out;
-        }
-        matmul(
-            px,
-            self.cout,
-            self.cin,
-            &mut out.data,
-            self.cout,
-            &x.data,
-            self.cin,
-            &self.wt,
-            self.cout,
-        );
-        bias_act_skip(&mut out.data, &self.b, self.act, skip);
+            out
+        };
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
+        let out = {
+            let n = px * self.cout;
+            assert!(x.data.len() >= px * self.cin && self.wt.len() >= self.cin * self.cout);
+            // SAFETY: the product writes all px·cout outputs (row-major, row stride cout) and
+            // reads only `x` and the weights, whose lengths the assert checks.
+            let data = unsafe {
+                scratch_written(n, |dst| {
+                    if n > 0 {
+                        matmul_raw(
+                            px,
+                            self.cout,
+                            self.cin,
+                            dst,
+                            [self.cout, 1],
+                            &x.data,
+                            [self.cin, 1],
+                            &self.wt,
+                            [self.cout, 1],
+                        )
+                    }
+                })
+            };
+            let mut out = Hwc {
+                h: x.h,
+                w: x.w,
+                c: self.cout,
+                data,
+            };
+            bias_act_skip(&mut out.data, &self.b, self.act, skip);
+            out
+        };
         out
     }
 }
@@ -448,6 +470,32 @@ mod simd {
 }
 
 super::multiversion! {
+    /// One output row of [`StemConv`]: pixel `ox` reads tap `t` at `base + ox·s + offs[t]`.
+    #[allow(clippy::too_many_arguments)]
+    fn stem_row(
+        row: &mut [f32],
+        padded: &[f32],
+        base: usize,
+        s: usize,
+        offs: &[usize],
+        wt: &[f32],
+        b: &[f32],
+        relu: bool,
+    ) {
+        let cout = b.len();
+        for (ox, px) in row.chunks_exact_mut(cout).enumerate() {
+            px.copy_from_slice(b);
+            let p = base + ox * s;
+            for (t, &o) in offs.iter().enumerate() {
+                let v = padded[p + o];
+                px.iter_mut().zip(&wt[t * cout..(t + 1) * cout]).for_each(|(a, w)| *a += v * w);
+            }
+            if relu {
+                px.iter_mut().for_each(|v| *v = super::relu(*v));
+            }
+        }
+    }
+
     /// One output pixel from the taps inside the image: `(input pixel, tap weights)` pairs.
     fn depthwise_pixel(out: &mut [f32], taps: &[(&[f32], &[f32])], bias: &[f32], relu: bool) {
         out.copy_from_slice(bias);
@@ -460,6 +508,7 @@ super::multiversion! {
     }
 
     /// `v = act(v + b) (+ skip)`, element by element.
+    #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
     fn bias_act_run(v: &mut [f32], b: &[f32], relu: bool, skip: Option<&[f32]>) {
         match (relu, skip) {
             (false, None) => v.iter_mut().zip(b).for_each(|(x, b)| *x += b),
@@ -476,6 +525,7 @@ super::multiversion! {
     }
 }
 
+#[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
 /// Per pixel `v += bias`, then the activation, then the skip, over a channels-last buffer: the
 /// bias repeated to a run of at least 256 values, so that the vector loop stays long where a
 /// pixel has only 16 channels.
@@ -494,31 +544,39 @@ fn bias_act_skip(v: &mut [f32], bias: &[f32], act: Act, skip: Option<&[f32]>) {
     }
 }
 
-/// A dense k×k convolution by im2col and one matrix product, TensorFlow 'SAME' padding, from a
-/// CHW image to a channels-last map (the encoder's 3-channel stem, where Winograd's transforms
-/// would cost more than they save).
+/// A dense k×k convolution computed directly, tap by tap, from the zero-padded CHW image into a
+/// channels-last map, TensorFlow 'SAME' padding: the encoder's 3-channel stem, whose 27-long
+/// products are too short for a matrix product (its im2col cost more than the arithmetic).
 #[derive(Debug, Clone)]
-pub struct StemIm2col {
+pub struct StemConv {
     cout: usize,
     cin: usize,
     k: usize,
     stride: usize,
-    /// `[cout, cin, k, k]`
-    w: Vec<f32>,
+    /// Tap-major `[(ci, ky, kx)][cout]`.
+    wt: Vec<f32>,
     b: Vec<f32>,
     act: Act,
 }
 
-impl StemIm2col {
+impl StemConv {
+    /// From PyTorch's `[cout, cin, k, k]` weights.
     pub fn new(w: Vec<f32>, b: Vec<f32>, cin: usize, k: usize, stride: usize, act: Act) -> Self {
         let cout = b.len();
-        assert_eq!(w.len(), cout * cin * k * k, "conv weights");
-        StemIm2col {
+        let taps = cin * k * k;
+        assert_eq!(w.len(), cout * taps, "conv weights");
+        let mut wt = vec![0.0; w.len()];
+        for co in 0..cout {
+            for t in 0..taps {
+                wt[t * cout + co] = w[co * taps + t];
+            }
+        }
+        StemConv {
             cout,
             cin,
             k,
             stride,
-            w,
+            wt,
             b,
             act,
         }
@@ -526,50 +584,95 @@ impl StemIm2col {
 
     pub fn forward(&self, x: &Fmap) -> Hwc {
         assert_eq!(x.c, self.cin, "conv input channels");
-        let (k, s) = (self.k, self.stride);
+        let (k, s, cout) = (self.k, self.stride, self.cout);
         let pads = same_padding(x.h, x.w, k, s);
         let (hp, wp) = (x.h + pads[0] + pads[2], x.w + pads[1] + pads[3]);
         let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
-        let n = oh * ow;
-        let kk = self.cin * k * k;
-        // col(k = (ci, ky, kx), pixel), row-major [kk × n]
-        let mut col = scratch(kk * n);
-        let mut padded = scratch(hp * wp);
-        for c in 0..self.cin {
-            super::pad_plane(x.plane(c), x.h, x.w, pads, super::Pad::Zero, &mut padded);
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row = &mut col[((c * k + ky) * k + kx) * n..][..n];
-                    for (oy, r) in row.chunks_exact_mut(ow).enumerate() {
-                        let src = &padded[(oy * s + ky) * wp + kx..];
-                        for (ox, v) in r.iter_mut().enumerate() {
-                            *v = src[ox * s];
-                        }
-                    }
+        let mut padded = scratch(self.cin * hp * wp);
+        for (c, plane) in padded.chunks_exact_mut(hp * wp).enumerate() {
+            super::pad_plane(x.plane(c), x.h, x.w, pads, super::Pad::Zero, plane);
+        }
+        // Where each tap of an output pixel sits, from the pixel's top-left input.
+        let offs: Vec<usize> = (0..self.cin)
+            .flat_map(|c| (0..k).flat_map(move |ky| (0..k).map(move |kx| (c * hp + ky) * wp + kx)))
+            .collect();
+        let mut out = Hwc::scratch(oh, ow, cout);
+        let relu = self.act == Act::Relu;
+        if oh * ow > 0 {
+            // Every tap of every output pixel lies inside the padded image.
+            let last = ((oh - 1) * wp + ow - 1) * s + offs.last().copied().unwrap_or(0);
+            assert!(last < padded.len() && self.wt.len() == offs.len() * cout);
+            #[cfg(target_arch = "x86_64")]
+            let fast = cout == 16 && std::is_x86_feature_detected!("avx512f");
+            #[cfg(not(target_arch = "x86_64"))]
+            let fast = false;
+            for (oy, row) in out.data.chunks_exact_mut(ow * cout).enumerate() {
+                let base = oy * s * wp;
+                #[cfg(target_arch = "x86_64")]
+                if fast {
+                    // SAFETY: AVX-512F is present, cout is 16 and the assert above bounds
+                    // every tap of every pixel of the row.
+                    unsafe {
+                        stem_row16_avx512(row, &padded, base, s, &offs, &self.wt, &self.b, relu)
+                    };
+                    continue;
+                }
+                let _ = fast;
+                stem_row(row, &padded, base, s, &offs, &self.wt, &self.b, relu);
+            }
+        }
+        recycle(padded);
+        if self.act == Act::Sigmoid {
+            let zero = vec![0.0; cout];
+            bias_act(&mut out.data, &zero, Act::Sigmoid);
+        }
+        out
+    }
+}
+
+/// [`stem_row`] for 16 output channels with AVX-512: four pixels at a time, each tap's weights
+/// loaded once for the four.
+///
+/// # Safety
+/// The CPU has AVX-512F; `b` has 16 values, `wt` 16 per tap, and every
+/// `base + ox·s + offs[t]` of the row's pixels is inside `padded`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn stem_row16_avx512(
+    row: &mut [f32],
+    padded: &[f32],
+    base: usize,
+    s: usize,
+    offs: &[usize],
+    wt: &[f32],
+    b: &[f32],
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let ow = row.len() / 16;
+    let (xp, wp, op) = (padded.as_ptr(), wt.as_ptr(), row.as_mut_ptr());
+    // SAFETY: as the function's contract bounds them.
+    unsafe {
+        let bv = _mm512_loadu_ps(b.as_ptr());
+        let zero = _mm512_setzero_ps();
+        let mut ox = 0;
+        while ox < ow {
+            let n = (ow - ox).min(4);
+            let mut acc = [bv; 4];
+            for (t, &o) in offs.iter().enumerate() {
+                let w = _mm512_loadu_ps(wp.add(t * 16));
+                for (j, a) in acc.iter_mut().enumerate().take(n) {
+                    let v = _mm512_set1_ps(*xp.add(base + (ox + j) * s + o));
+                    *a = _mm512_fmadd_ps(v, w, *a);
                 }
             }
-        }
-        let mut out = Hwc::scratch(oh, ow, self.cout);
-        if n > 0 {
-            // SAFETY: out(i=pixel, j=co) at i·cout + j, inside its n·cout values.
-            unsafe {
-                matmul_raw(
-                    n,
-                    self.cout,
-                    kk,
-                    out.data.as_mut_ptr(),
-                    [self.cout, 1],
-                    &col,
-                    [1, n],
-                    &self.w,
-                    [1, kk],
-                )
+            for (j, a) in acc.iter().enumerate().take(n) {
+                let v = if relu { _mm512_max_ps(*a, zero) } else { *a };
+                _mm512_storeu_ps(op.add((ox + j) * 16), v);
             }
+            ox += n;
         }
-        recycle(col);
-        recycle(padded);
-        bias_act_skip(&mut out.data, &self.b, self.act, None);
-        out
     }
 }
 
@@ -658,22 +761,26 @@ mod tests {
     }
 
     #[test]
-    fn im2col_stem_matches_the_definition() {
-        for (h, w) in [(10, 12), (9, 7)] {
+    fn direct_stem_matches_the_definition() {
+        // 16 outputs take the AVX-512 path where the CPU has it (rows of 1-3 pixels left over
+        // after fours included), 4 and 17 the portable one.
+        for (cout, h, w, s, act) in [
+            (4, 10, 12, 2, Act::Relu),
+            (4, 9, 7, 2, Act::None),
+            (16, 10, 13, 2, Act::Relu),
+            (16, 9, 7, 2, Act::None),
+            (16, 5, 6, 1, Act::Relu),
+            (17, 9, 11, 2, Act::Relu),
+        ] {
             let x = fmap(3, h, w, 8);
-            let wt = rand(4 * 3 * 9, 9);
-            let b = rand(4, 10);
-            let got = StemIm2col::new(wt.clone(), b.clone(), 3, 3, 2, Act::Relu).forward(&x);
-            let want = relu_map(reference_conv(
-                &x,
-                &wt,
-                &b,
-                3,
-                2,
-                same_padding(h, w, 3, 2),
-                Pad::Zero,
-                1,
-            ));
+            let wt = rand(cout * 3 * 9, 9);
+            let b = rand(cout, 10);
+            let got = StemConv::new(wt.clone(), b.clone(), 3, 3, s, act).forward(&x);
+            let mut want =
+                reference_conv(&x, &wt, &b, 3, s, same_padding(h, w, 3, s), Pad::Zero, 1);
+            if act == Act::Relu {
+                want = relu_map(want);
+            }
             assert_close(&got.to_chw(), &want, 1e-5);
         }
     }

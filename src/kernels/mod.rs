@@ -66,16 +66,20 @@ const POOL_MAX: usize = 48;
 /// At most this many floats (64 MiB) held: beyond that, freed maps go back to the allocator.
 const POOL_MAX_FLOATS: usize = 16 << 20;
 
-/// `n` floats with unspecified (initialised) contents, for a caller that overwrites them all.
-fn scratch(n: usize) -> Vec<f32> {
-    let reused = POOL.with(|p| {
+/// The pool's smallest buffer of at least `n` floats' capacity, if any.
+fn pooled(n: usize) -> Option<Vec<f32>> {
+    POOL.with(|p| {
         let mut p = p.borrow_mut();
         let best = (0..p.len())
             .filter(|&i| p[i].capacity() >= n)
             .min_by_key(|&i| p[i].capacity());
         best.map(|i| p.swap_remove(i))
-    });
-    match reused {
+    })
+}
+
+/// `n` floats with unspecified (initialised) contents, for a caller that overwrites them all.
+fn scratch(n: usize) -> Vec<f32> {
+    match pooled(n) {
         Some(mut v) => {
             if v.len() >= n {
                 v.truncate(n);
@@ -86,6 +90,22 @@ fn scratch(n: usize) -> Vec<f32> {
         }
         None => vec![0.0; n],
     }
+}
+
+/// `n` floats that `write` fills through a raw pointer before anything reads them: unlike
+/// [`scratch`], a reused buffer's part past its length is not zero-filled first (that fill was
+/// a twentieth of the encoder's time).
+///
+/// # Safety
+/// `write` writes every one of the `n` floats and reads none it has not written.
+#[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
+unsafe fn scratch_written(n: usize, write: impl FnOnce(*mut f32)) -> Vec<f32> {
+    let mut v = pooled(n).unwrap_or_else(|| Vec::with_capacity(n));
+    v.clear();
+    write(v.as_mut_ptr());
+    // SAFETY: capacity ≥ n, and the caller's `write` initialised all n floats.
+    unsafe { v.set_len(n) };
+    v
 }
 
 fn recycle(v: Vec<f32>) {
@@ -409,7 +429,7 @@ fn pad_plane(src: &[f32], h: usize, w: usize, pads: [usize; 4], mode: Pad, dst: 
 
 /// Defines each element-wise loop twice, for the baseline target and with AVX2+FMA enabled,
 /// and a dispatcher that picks the latter where the CPU has it (run-time detection, cached by
-/// std). The loops are plain slice zips; what changes is how wide LLVM vectorises them.
+/// std); each function's attributes (docs, `cfg`, lint levels) go on all three. The loops are plain slice zips; what changes is how wide LLVM vectorises them.
 /// Numerics are identical: no FMA contraction either way.
 macro_rules! multiversion {
     ($($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block)*) => {
@@ -419,7 +439,8 @@ macro_rules! multiversion {
             // Not inlined in wasm: as functions their slice arguments keep their no-alias
             // guarantee and the loops vectorise; inlined into Winograd's blocks, which reach
             // their buffers through shared pointers, they did not (a third slower).
-            $(#[cfg_attr(target_arch = "wasm32", inline(never))]
+            $($(#[$m])*
+            #[cfg_attr(target_arch = "wasm32", inline(never))]
             #[cfg_attr(not(target_arch = "wasm32"), inline)]
             pub fn $name($($arg: $ty),*) $body)*
         }
@@ -427,7 +448,7 @@ macro_rules! multiversion {
         mod avx2 {
             #[allow(unused_imports)]
             use super::*;
-            $(#[target_feature(enable = "avx2,fma")] pub fn $name($($arg: $ty),*) $body)*
+            $($(#[$m])* #[target_feature(enable = "avx2,fma")] pub fn $name($($arg: $ty),*) $body)*
         }
         $($(#[$m])* fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
