@@ -9,6 +9,11 @@ use crate::pipeline::Reconstruction;
 pub const OUTER_EYE_CORNERS: [usize; 2] = [33, 263];
 /// MediaPipe's inner-lip midpoints (upper, lower): the mouth opening.
 pub const INNER_LIP_MIDPOINTS: [usize; 2] = [13, 14];
+/// MediaPipe's nose base (under the tip, above the philtrum) and lower inner-lip midpoint: the
+/// jaw's opening. The lower lip rides on the jaw and the nose base does not, so this follows
+/// how far the jaw drops (what `jawOpen` scores) and not a smile's lifted upper lip, which
+/// parts the lips with the jaw shut.
+pub const JAW_POINTS: [usize; 2] = [2, 14];
 /// MediaPipe's eyelid midpoints (upper, lower) and eye corners of the subject's right eye
 /// (`FACEMESH_RIGHT_EYE`) and left eye (`FACEMESH_LEFT_EYE`): the eyes' closure.
 pub const EYES: [([usize; 2], [usize; 2]); 2] = [([159, 145], [33, 133]), ([386, 374], [362, 263])];
@@ -81,6 +86,18 @@ pub fn mouth_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
         &rec.posed.landmarks_mp_crop,
         indices,
         INNER_LIP_MIDPOINTS,
+        OUTER_EYE_CORNERS,
+    )
+}
+
+/// The reconstruction's jaw opening: the projected nose-base to lower-lip distance
+/// ([`JAW_POINTS`]) over the projected outer-eye-corner distance. Needs MediaPipe points 2, 14,
+/// 33 and 263 among the model's landmarks (SMIRK's 105 and the open model's have them).
+pub fn jaw_opening(rec: &Reconstruction, indices: &[u32]) -> Result<f32> {
+    landmark_ratio(
+        &rec.posed.landmarks_mp_crop,
+        indices,
+        JAW_POINTS,
         OUTER_EYE_CORNERS,
     )
 }

@@ -562,8 +562,8 @@ fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32
 
 fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     use smirk::evaluate::{
-        EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, eye_closure, landmark_ratio, masked_l1,
-        mouth_opening, nme, spearman,
+        EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, eye_closure, jaw_opening,
+        landmark_ratio, masked_l1, mouth_opening, nme, spearman,
     };
     let (names, shape, lm) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
     if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
@@ -615,10 +615,10 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     }
     let idx = &b.assets.mediapipe_indices;
     let mut csv = String::from(
-        "name,nme,mouth_opening,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
+        "name,nme,mouth_opening,jaw_opening,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
     );
     let (mut nmes, mut l1s) = (vec![], vec![]);
-    let (mut ours, mut theirs): (Vec<[f64; 8]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    let (mut ours, mut theirs): (Vec<[f64; 10]>, Vec<[f64; 3]>) = (vec![], vec![]);
     // The same measures on the detected landmarks: how far landmark geometry alone can go.
     let all: Vec<u32> = (0..478).collect();
     let t0 = Instant::now();
@@ -636,6 +636,8 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         let rec = smirk.reconstruct(&photo, &hint, MaskOptions::default())?;
         let e = nme(&rec.landmarks_mp_image, &pts, idx)?;
         let mouth = mouth_opening(&rec, idx)?;
+        // NaN where the model lacks the nose base (then that correlation is n/a).
+        let jaw = jaw_opening(&rec, idx).unwrap_or(f32::NAN);
         let l1 = rec
             .synth
             .as_ref()
@@ -649,6 +651,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
             detected(INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS),
             1.0 - detected(EYES[0].0, EYES[0].1),
             1.0 - detected(EYES[1].0, EYES[1].1),
+            detected(JAW_POINTS, OUTER_EYE_CORNERS),
         ];
         nmes.push(e as f64);
         if let Some(l) = l1 {
@@ -665,12 +668,14 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
                 det[0],
                 det[1],
                 det[2],
+                jaw as f64,
+                det[3],
             ]);
             theirs.push(s.map(|x| x as f64));
         }
         let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
         csv.push_str(&format!(
-            "{name},{e:.5},{mouth:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
+            "{name},{e:.5},{mouth:.5},{jaw:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
             lids[0],
             lids[1],
             closure[0],
@@ -711,6 +716,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "nme_mean": mean(&nmes),
         "nme_median": sorted[sorted.len() / 2],
         "mouth_vs_jawOpen_spearman": rho(0, 0),
+        "jaw_opening_vs_jawOpen_spearman": rho(8, 0),
         "eyelid_left_vs_eyeBlinkLeft_spearman": rho(1, 1),
         "eyelid_right_vs_eyeBlinkRight_spearman": rho(2, 2),
         "eyelid_left_vs_eyeBlinkRight_spearman": rho(1, 2),
@@ -721,6 +727,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "eye_closure_left_vs_eyeBlinkRight_spearman": rho(4, 2),
         "detected_landmarks": {
             "mouth_vs_jawOpen_spearman": rho(5, 0),
+            "jaw_opening_vs_jawOpen_spearman": rho(9, 0),
             "eye_closure_right_vs_eyeBlinkRight_spearman": rho(6, 2),
             "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(7, 1),
         },
@@ -732,18 +739,20 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         None => "n/a".into(),
     };
     eprintln!(
-        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening vs jawOpen (Spearman): {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
+        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
         keep.len(),
         args.data.display(),
         show(&report["nme_mean"]),
         show(&report["nme_median"]),
         show(&report["mouth_vs_jawOpen_spearman"]),
+        show(&report["jaw_opening_vs_jawOpen_spearman"]),
         show(&report["eyelid_left_vs_eyeBlinkLeft_spearman"]),
         show(&report["eyelid_right_vs_eyeBlinkRight_spearman"]),
         ours.len(),
         show(&report["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
         show(&report["eye_closure_right_vs_eyeBlinkRight_spearman"]),
         show(&report["detected_landmarks"]["mouth_vs_jawOpen_spearman"]),
+        show(&report["detected_landmarks"]["jaw_opening_vs_jawOpen_spearman"]),
         show(&report["detected_landmarks"]["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
         show(&report["detected_landmarks"]["eye_closure_right_vs_eyeBlinkRight_spearman"]),
         show(&report["rerender_l1_face"]),
