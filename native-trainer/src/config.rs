@@ -31,6 +31,10 @@ pub struct DataConfig {
     pub test_scale: f64,
     /// The official photometric + affine augmentations.
     pub augment: bool,
+    /// How much training draws favour rare expressions (closed eyes, open mouths) by their
+    /// detected landmarks: 0 (the paper) draws items uniformly, 1 each expression bin equally
+    /// often (`data::expression_weights`).
+    pub expression_balance: f64,
 }
 
 impl Default for DataConfig {
@@ -43,6 +47,7 @@ impl Default for DataConfig {
             train_scale_max: 1.8,
             test_scale: 1.6,
             augment: true,
+            expression_balance: 0.0,
         }
     }
 }

@@ -352,6 +352,84 @@ impl Dataset {
     pub fn warnings(&self) -> &[String] {
         &self.warnings
     }
+
+    /// Each item's detected expression, `[eye closure, mouth opening]` ([`expression_measure`]),
+    /// or `None` where its landmarks cannot be read or lack the points.
+    pub fn expression_measures(&self) -> Vec<Option<[f32; 2]>> {
+        self.items
+            .iter()
+            .map(|it| match &it.mediapipe {
+                Points::Loaded(p) => expression_measure(p),
+                Points::File(f) => read_points_npy(f, None)
+                    .ok()
+                    .and_then(|p| expression_measure(&p)),
+            })
+            .collect()
+    }
+}
+
+/// Detected expression of MediaPipe's 478 points, measured as `smirk evaluate` measures a
+/// reconstruction: `[mean eye closure of both eyes, inner-lip gap / inter-ocular distance]`.
+pub fn expression_measure(points: &[[f32; 2]]) -> Option<[f32; 2]> {
+    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS};
+    let p = |i: usize| points.get(i).copied();
+    let d = |a: usize, b: usize| {
+        let (a, b) = (p(a)?, p(b)?);
+        Some(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
+    };
+    let ratio = |g: [usize; 2], n: [usize; 2]| {
+        let n = d(n[0], n[1])?;
+        (n > 0.0).then_some(d(g[0], g[1])? / n)
+    };
+    let eyes = EYES
+        .iter()
+        .map(|&(gap, norm)| ratio(gap, norm).map(|r| 1.0 - r))
+        .sum::<Option<f32>>()?
+        / EYES.len() as f32;
+    let mouth = ratio(INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS)?;
+    (eyes.is_finite() && mouth.is_finite()).then_some([eyes, mouth])
+}
+
+/// Bins of each measure in [`expression_weights`].
+pub const BALANCE_BINS: usize = 10;
+
+/// Draw weights that favour rare expressions (closed eyes, wide-open mouths are a few percent
+/// of face photos, so a uniform draw hardly teaches them): each measure is cut into
+/// [`BALANCE_BINS`] equal-width bins over its range, an item's weight per measure is
+/// `(mean bin count / its bin's count)^strength`, and the two multiply. `strength` 0 is
+/// uniform, 1 draws each occupied bin equally often; items without a measure get weight 1.
+pub fn expression_weights(measures: &[Option<[f32; 2]>], strength: f64) -> Vec<f64> {
+    let mut w = vec![1.0f64; measures.len()];
+    if strength <= 0.0 {
+        return w;
+    }
+    for m in 0..2 {
+        let vals: Vec<(usize, f32)> = measures
+            .iter()
+            .enumerate()
+            .filter_map(|(i, x)| x.map(|x| (i, x[m])))
+            .collect();
+        let (lo, hi) = vals
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &(_, v)| {
+                (lo.min(v), hi.max(v))
+            });
+        if vals.is_empty() || hi <= lo {
+            continue;
+        }
+        let bin =
+            |v: f32| (((v - lo) / (hi - lo) * BALANCE_BINS as f32) as usize).min(BALANCE_BINS - 1);
+        let mut count = [0usize; BALANCE_BINS];
+        for &(_, v) in &vals {
+            count[bin(v)] += 1;
+        }
+        let occupied = count.iter().filter(|&&c| c > 0).count();
+        let mean = vals.len() as f64 / occupied as f64;
+        for &(i, v) in &vals {
+            w[i] *= (mean / count[bin(v)] as f64).powf(strength);
+        }
+    }
+    w
 }
 
 /// `dir/<name without extension>.npy`.
@@ -492,6 +570,9 @@ pub struct LoaderConfig {
     /// Indices into the 478 MediaPipe points of the ones SMIRK's landmark loss uses, in order
     /// (`SmirkAssets::mediapipe_indices`, 105 of them).
     pub mediapipe_indices: Vec<u32>,
+    /// How much training draws favour rare expressions (0: items uniformly; see
+    /// [`expression_weights`]).
+    pub expression_balance: f64,
 }
 
 impl LoaderConfig {
@@ -506,6 +587,7 @@ impl LoaderConfig {
             seed: 0,
             threads: 2,
             mediapipe_indices,
+            expression_balance: 0.0,
         }
     }
 
@@ -529,6 +611,13 @@ impl LoaderConfig {
         }
         if self.mediapipe_indices.is_empty() {
             return bad("no MediaPipe landmark indices".into());
+        }
+        if !(self.expression_balance.is_finite() && (0.0..=1.0).contains(&self.expression_balance))
+        {
+            return bad(format!(
+                "expression balance {} must be in [0, 1]",
+                self.expression_balance
+            ));
         }
         self.augment.validate()
     }
@@ -570,6 +659,9 @@ pub struct Loader {
     datasets: Vec<Dataset>,
     /// Cumulative normalised percentages.
     cdf: Vec<f64>,
+    /// Per dataset, the cumulative normalised item weights ([`expression_weights`]); `None`:
+    /// items uniformly.
+    item_cdf: Vec<Option<Vec<f64>>>,
     cfg: LoaderConfig,
     skipped: AtomicU64,
     warnings: Mutex<Vec<String>>,
@@ -602,9 +694,26 @@ impl Loader {
                 acc
             })
             .collect();
+        let item_cdf = datasets
+            .iter()
+            .map(|d| {
+                (cfg.expression_balance > 0.0).then(|| {
+                    let w = expression_weights(&d.expression_measures(), cfg.expression_balance);
+                    let total: f64 = w.iter().sum();
+                    let mut acc = 0.0;
+                    w.iter()
+                        .map(|x| {
+                            acc += x / total;
+                            acc
+                        })
+                        .collect()
+                })
+            })
+            .collect();
         let loader = Loader {
             datasets,
             cdf,
+            item_cdf,
             cfg,
             skipped: AtomicU64::new(0),
             warnings: Mutex::new(Vec::new()),
@@ -664,16 +773,43 @@ impl Loader {
         ChaCha8Rng::from_seed(key)
     }
 
-    /// One (dataset, item) draw: dataset by percentage, then an item uniformly.
+    /// One (dataset, item) draw: dataset by percentage, then an item uniformly (or by its
+    /// expression weight, [`LoaderConfig::expression_balance`]).
     fn draw(&self, rng: &mut ChaCha8Rng) -> (usize, usize) {
         let u = uniform(rng);
         let d = self
             .cdf
             .partition_point(|&c| c <= u)
             .min(self.datasets.len() - 1);
-        let n = self.datasets[d].items.len() as u64;
-        let i = ((rng.next_u64() as u128 * n as u128) >> 64) as usize;
+        let n = self.datasets[d].items.len();
+        let i = match &self.item_cdf[d] {
+            Some(cdf) => {
+                let u = uniform(rng);
+                cdf.partition_point(|&c| c <= u).min(n - 1)
+            }
+            None => ((rng.next_u64() as u128 * n as u128) >> 64) as usize,
+        };
         (d, i)
+    }
+
+    /// Each dataset's share of draws per item (uniform `1 / len` without expression balance),
+    /// in item order.
+    pub fn draw_probabilities(&self) -> Vec<Vec<f64>> {
+        self.datasets
+            .iter()
+            .zip(&self.item_cdf)
+            .map(|(d, cdf)| match cdf {
+                Some(c) => c
+                    .iter()
+                    .scan(0.0, |prev, &x| {
+                        let p = x - *prev;
+                        *prev = x;
+                        Some(p)
+                    })
+                    .collect(),
+                None => vec![1.0 / d.len() as f64; d.len()],
+            })
+            .collect()
     }
 
     /// The first (dataset, item) choice of each of a batch's slots, without loading anything

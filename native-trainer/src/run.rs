@@ -65,6 +65,7 @@ impl Run {
         lc.scale_max = d.train_scale_max;
         lc.test_scale = d.test_scale;
         lc.seed = cfg.train.seed;
+        lc.expression_balance = d.expression_balance;
         if !d.augment {
             lc.augment = crate::augment::AugmentConfig::none();
         }

@@ -332,6 +332,87 @@ fn datasets_mix_by_percentage() {
     assert!(e.to_string().contains("sum to 0"), "{e}");
 }
 
+#[test]
+fn expression_balance_draws_rare_expressions_more_often() {
+    let dir = shared("data/utkface");
+    let lm = table(&dir);
+    let ds = Dataset::open(&DatasetConfig::npz(&dir)).unwrap();
+    // Eye closure and mouth opening recomputed here from the raw points (1 − lid gap / eye
+    // width, mean of both eyes; inner-lip gap / outer-eye-corner distance).
+    let d = |p: &[[f32; 2]], a: usize, b: usize| {
+        ((p[a][0] - p[b][0]).powi(2) + (p[a][1] - p[b][1]).powi(2)).sqrt()
+    };
+    let measure: Vec<[f32; 2]> = ds
+        .item_names()
+        .map(|n| {
+            let p = &lm[n];
+            let eyes =
+                (2.0 - d(p, 159, 145) / d(p, 33, 133) - d(p, 386, 374) / d(p, 362, 263)) / 2.0;
+            [eyes, d(p, 13, 14) / d(p, 33, 263)]
+        })
+        .collect();
+    for (a, b) in ds.expression_measures().iter().zip(&measure) {
+        let a = a.unwrap();
+        assert!((a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5);
+    }
+    // Closed eyes: the top fifth of the closure range, a few percent of the photos.
+    let (lo, hi) = measure
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(l, h), m| (l.min(m[0]), h.max(m[0])));
+    let closed: Vec<bool> = measure
+        .iter()
+        .map(|m| m[0] > hi - 0.2 * (hi - lo))
+        .collect();
+    let uniform_share = closed.iter().filter(|&&c| c).count() as f64 / closed.len() as f64;
+    assert!(
+        uniform_share > 0.0 && uniform_share < 0.05,
+        "{uniform_share}"
+    );
+    let share = |balance: f64| {
+        let cfg = LoaderConfig {
+            expression_balance: balance,
+            ..config(64, AugmentConfig::none())
+        };
+        let loader = Loader::new(vec![ds.clone()], cfg).unwrap();
+        let probs = &loader.draw_probabilities()[0];
+        assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        let expected: f64 = probs
+            .iter()
+            .zip(&closed)
+            .filter(|p| *p.1)
+            .map(|p| p.0)
+            .sum();
+        let draws: Vec<usize> = (0..200)
+            .flat_map(|it| loader.plan(it, 50))
+            .map(|p| p.1)
+            .collect();
+        let drawn = draws.iter().filter(|&&i| closed[i]).count() as f64 / draws.len() as f64;
+        // Draws follow the probabilities (10,000 draws: ±3 standard errors).
+        let se = (expected * (1.0 - expected) / draws.len() as f64).sqrt();
+        assert!(
+            (drawn - expected).abs() < 3.0 * se + 1e-3,
+            "{balance}: {drawn} vs {expected}"
+        );
+        expected
+    };
+    assert!((share(0.0) - uniform_share).abs() < 1e-9);
+    let half = share(0.5);
+    let full = share(1.0);
+    assert!(
+        half > 3.0 * uniform_share && full > half,
+        "{uniform_share} {half} {full}"
+    );
+    let e = Loader::new(
+        vec![ds],
+        LoaderConfig {
+            expression_balance: 1.5,
+            ..config(64, AugmentConfig::none())
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("expression balance 1.5"), "{e}");
+}
+
 /// A fresh empty folder under the temp directory.
 fn temp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("smirk-trainer-data-{}-{tag}", std::process::id()));
