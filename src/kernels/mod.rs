@@ -429,8 +429,10 @@ fn pad_plane(src: &[f32], h: usize, w: usize, pads: [usize; 4], mode: Pad, dst: 
 
 /// Defines each element-wise loop twice, for the baseline target and with AVX2+FMA enabled,
 /// and a dispatcher that picks the latter where the CPU has it (run-time detection, cached by
-/// std); each function's attributes (docs, `cfg`, lint levels) go on all three. The loops are plain slice zips; what changes is how wide LLVM vectorises them.
-/// Numerics are identical: no FMA contraction either way.
+/// std); each function's attributes (docs, `cfg`, lint levels) go on all three. The loops are
+/// plain slice zips; what changes is how wide LLVM vectorises them. Numerics are identical: no
+/// FMA contraction either way. (An AVX-512 third copy measured no faster: the encoder 2%
+/// faster, the released-size translator 4% slower.)
 macro_rules! multiversion {
     ($($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block)*) => {
         mod baseline {
