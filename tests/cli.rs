@@ -394,3 +394,109 @@ fn reconstruct_from_mediapipe_landmarks() {
     ]);
     assert!(e.contains("478"), "{e}");
 }
+
+/// `smirk evaluate` on London photos with stand-in blendshape scores: scores that are the
+/// detected landmarks' own lip gap / jaw opening / eye closure (recomputed here) must rank
+/// exactly like them (ceiling ρ = 1), the report names every measure, and the CSV has a row
+/// per photo.
+#[test]
+fn evaluate_reports_each_measure_and_its_ceiling() {
+    use smirk::io::{ArrayData, NdArray, write_npz};
+    let data = shared("data/london");
+    let a = read_npz(&fs::read(&data.join("landmarks.npz")).unwrap()).unwrap();
+    let names = a["names"].to_strings().unwrap();
+    let lm = a["landmarks"].to_f32().unwrap();
+    let p = a["landmarks"].shape[1];
+    let keep: Vec<usize> = (0..names.len())
+        .filter(|&i| names[i].starts_with("smiling_front_00"))
+        .take(8)
+        .collect();
+    assert!(keep.len() >= 5);
+    let pt = |i: usize, k: usize| [lm[(i * p + k) * 2], lm[(i * p + k) * 2 + 1]];
+    let d = |i: usize, a: usize, b: usize| {
+        let (a, b) = (pt(i, a), pt(i, b));
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+    };
+    // Columns: jawOpen = jaw opening (2-14 over 33-263), eyeBlinkLeft = the subject's left eye
+    // closure (386/374 over 362-263), eyeBlinkRight = the right one (159/145 over 33-133).
+    let cats = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"];
+    let mut scores = Vec::new();
+    for &i in &keep {
+        scores.push(d(i, 2, 14) / d(i, 33, 263));
+        scores.push(1.0 - d(i, 386, 374) / d(i, 362, 263));
+        scores.push(1.0 - d(i, 159, 145) / d(i, 33, 133));
+    }
+    let strs = |v: Vec<String>| NdArray {
+        shape: vec![v.len()],
+        data: ArrayData::Str(v),
+    };
+    let npz = write_npz(&[
+        (
+            "names",
+            &strs(keep.iter().map(|&i| names[i].clone()).collect()),
+        ),
+        (
+            "categories",
+            &strs(cats.iter().map(|c| c.to_string()).collect()),
+        ),
+        (
+            "scores",
+            &NdArray {
+                shape: vec![keep.len(), 3],
+                data: ArrayData::F32(scores),
+            },
+        ),
+    ])
+    .unwrap();
+    let bs = tmp("blendshapes.npz");
+    fs::write(&bs, &npz).unwrap();
+    let csv = tmp("evaluate.csv");
+    let o = smirk(&[
+        "evaluate",
+        "--data",
+        s(&data),
+        "--include",
+        "smiling_front_00",
+        "--limit",
+        "8",
+        "--blendshapes",
+        s(&bs),
+        "--csv",
+        s(&csv),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["photos"], keep.len());
+    assert_eq!(r["blendshape_photos"], keep.len());
+    let det = &r["detected_landmarks"];
+    let one = |v: &serde_json::Value| (v.as_f64().unwrap() - 1.0).abs() < 1e-9;
+    assert!(one(&det["jaw_opening_vs_jawOpen_spearman"]), "{det}");
+    assert!(
+        one(&det["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
+        "{det}"
+    );
+    assert!(
+        one(&det["eye_closure_right_vs_eyeBlinkRight_spearman"]),
+        "{det}"
+    );
+    for k in [
+        "nme_mean",
+        "mouth_vs_jawOpen_spearman",
+        "jaw_opening_vs_jawOpen_spearman",
+        "eye_closure_left_vs_eyeBlinkLeft_spearman",
+        "rerender_l1_face",
+    ] {
+        let v = r[k].as_f64().unwrap_or(f64::NAN);
+        assert!(v.is_finite(), "{k}: {}", r[k]);
+    }
+    let nme = r["nme_mean"].as_f64().unwrap();
+    assert!(nme > 0.0 && nme < 0.2, "open default NME {nme}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(
+        &header[..4],
+        &["name", "nme", "mouth_opening", "jaw_opening"]
+    );
+    assert_eq!(lines.count(), keep.len());
+}
