@@ -397,7 +397,8 @@ pub const BALANCE_BINS: usize = 10;
 /// of face photos, so a uniform draw hardly teaches them): each measure is cut into
 /// [`BALANCE_BINS`] equal-width bins over its range, an item's weight per measure is
 /// `(mean bin count / its bin's count)^strength`, and the two multiply. `strength` 0 is
-/// uniform, 1 draws each occupied bin equally often; items without a measure get weight 1.
+/// uniform; at 1 each occupied bin of one measure alone would be drawn equally often. Items
+/// without a measure get weight 1. (Per-image datasets read every landmark file once for it.)
 pub fn expression_weights(measures: &[Option<[f32; 2]>], strength: f64) -> Vec<f64> {
     let mut w = vec![1.0f64; measures.len()];
     if strength <= 0.0 {
