@@ -7,8 +7,12 @@
 #      from stage 1's encoder;
 #   3. a short core stage with the eye-closure and lip-gap terms, from stage 2's bundle;
 #   4. a longer one with those terms weighted up, from stage 3's bundle;
+#   5. the same again from stage 4's bundle with rare expressions drawn more often
+#      (data.expression_balance: closed eyes, open mouths);
+#   6. a shorter one from stage 5's bundle with the encoder at the translator's learning rate;
 #   then export as f16 into assets/, with the loss logs and the last grids in open-model/results/.
-# About 3 hours on this 2-core CPU (96 px; 3,600 pretraining + 800 + 450 + 1,500 core iterations). For a GPU build: --device wgpu after building
+# About 4 hours on this 2-core CPU (96 px; 3,600 pretraining + 800 + 450 + 1,500 + 1,500 +
+# 1,000 core iterations). For a GPU build: --device wgpu after building
 # smirk-trainer with `--features wgpu`, and raise data.image_size / translator width with --set.
 #   DEVICE=cpu open-model/train.sh [extra --set overrides for both stages]
 set -euo pipefail
@@ -23,6 +27,7 @@ T="$CARGO_TARGET_DIR/release/smirk-trainer"
 [ -f "$WORK/open-face-model.bundle" ] || bash scripts/build-open-model.sh
 SETS=()
 for s in "$@"; do SETS+=(--set "$s"); done
+WEIGHTS_NAME="smirk-rs open default v5: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws, the last 1,000 with the encoder at lr 3e-4"
 
 echo "== stage 1: pretraining the encoders" >&2
 "$T" train --device "$DEVICE" --config open-model/configs/pretrain.toml \
@@ -61,13 +66,40 @@ GAPS4=(--set train.iterations=1500 --set train.save_every=250 --set train.valida
 echo "== stage 4: gap terms 150 / 100" >&2
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-gaps.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps4\"" "${GAPS4[@]}" "${SETS[@]}"
-mkdir -p assets open-model/results
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-gaps.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps4\"" "${GAPS4[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-gaps4" --out assets/smirk-open.bundle --f16 \
-  --weights-name "smirk-rs open default v4: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2; v3 fine-tuned 1,500 core iterations with the eye-closure and lip-gap terms at 150 / 100" \
+  --checkpoint "$WORK/runs/open-gaps4" --out "$WORK/open-gaps4.bundle" --f16 \
+  --weights-name "smirk-rs open default, stage 4 (v4: gap terms 150 / 100, 1,500 iterations)"
+
+# Stage 5: stage 4's settings for 1,500 more iterations from its f16 bundle, drawing rare
+# expressions more often (data.expression_balance = 0.5: on UTKFace closed eyes go from 1.5% to
+# 9% of the draws): a uniform draw hardly shows the networks a closed eye.
+BAL5=("${GAPS4[@]}" --set data.expression_balance=0.5)
+echo "== stage 5: expression-balanced draws" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-gaps4.bundle\"" --set "output_dir=\"$WORK/runs/open-balance5\"" "${BAL5[@]}" "${SETS[@]}"
+"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-gaps4.bundle\"" --set "output_dir=\"$WORK/runs/open-balance5\"" "${BAL5[@]}" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-balance5" --out "$WORK/open-balance5.bundle" --f16 \
+  --weights-name "smirk-rs open default, stage 5 (expression-balanced draws)"
+
+# Stage 6: 1,000 iterations from stage 5's bundle with the expression encoder learning at the
+# translator's rate (encoder_lr_scale 1: 3e-4 instead of 7.5e-5); the encoder underfit (on its
+# own training photos its mouth and eye ranks were as far from the detected ones as held out).
+BAL6=(--set train.iterations=1000 --set train.save_every=250 --set train.validate_every=500
+  --set train.visualize_every=250 --set train.lr=3e-4 --set train.encoder_lr_scale=1.0
+  --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
+  --set data.expression_balance=0.5)
+echo "== stage 6: the encoder at the translator's learning rate" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}"
+mkdir -p assets open-model/results
+"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-balance6" --out assets/smirk-open.bundle --f16 \
+  --weights-name "$WEIGHTS_NAME" \
   --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0): non-commercial research use"
-for stage in pretrain core gaps gaps4; do
+for stage in pretrain core gaps gaps4 balance5 balance6; do
   cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
   grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
   [ -n "$grid" ] && cp "$grid" "open-model/results/$stage-grid.png"
@@ -78,7 +110,7 @@ VENV="${SMIRK_VENV:-$HOME/.cache/smirk-rs/venv}"
 "$VENV/bin/python" open-model/plot_losses.py open-model/results/core-losses.jsonl \
   --keys cycle_loss,total_first_path,reconstruction_loss,perceptual_msssim_loss,landmark_loss_mp \
   --out open-model/results/core-curves.png
-for stage in gaps gaps4; do
+for stage in gaps gaps4 balance5 balance6; do
   "$VENV/bin/python" open-model/plot_losses.py "open-model/results/$stage-losses.jsonl" \
     --keys eye_closure_loss,lip_gap_loss,landmark_loss_mp,cycle_loss --out "open-model/results/$stage-curves.png"
 done
