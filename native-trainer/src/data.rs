@@ -371,16 +371,9 @@ impl Dataset {
 /// Detected expression of MediaPipe's 478 points, measured as `smirk evaluate` measures a
 /// reconstruction: `[mean eye closure of both eyes, inner-lip gap / inter-ocular distance]`.
 pub fn expression_measure(points: &[[f32; 2]]) -> Option<[f32; 2]> {
-    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS};
-    let p = |i: usize| points.get(i).copied();
-    let d = |a: usize, b: usize| {
-        let (a, b) = (p(a)?, p(b)?);
-        Some(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
-    };
-    let ratio = |g: [usize; 2], n: [usize; 2]| {
-        let n = d(n[0], n[1])?;
-        (n > 0.0).then_some(d(g[0], g[1])? / n)
-    };
+    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, landmark_ratio};
+    let all: Vec<u32> = (0..points.len() as u32).collect();
+    let ratio = |g, n| landmark_ratio(points, &all, g, n).ok();
     let eyes = EYES
         .iter()
         .map(|&(gap, norm)| ratio(gap, norm).map(|r| 1.0 - r))
