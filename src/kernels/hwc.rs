@@ -4,9 +4,9 @@
 //! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
 //! is the same matrix product as in CHW with the operands' strides swapped.
 
-use super::{Act, Fmap, bias_act, recycle, relu, same_padding, scratch};
+use super::{Act, Fmap, recycle, relu, same_padding, scratch};
 #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
-use super::{matmul_raw, scratch_written};
+use super::{bias_act, matmul_raw, scratch_written};
 
 /// One image's feature map, `[h, w, c]` row-major (channels-last).
 #[derive(Debug, Clone, PartialEq)]
@@ -565,6 +565,7 @@ impl StemConv {
         let cout = b.len();
         let taps = cin * k * k;
         assert_eq!(w.len(), cout * taps, "conv weights");
+        assert!(act != Act::Sigmoid, "the stem ends in ReLU or nothing");
         let mut wt = vec![0.0; w.len()];
         for co in 0..cout {
             for t in 0..taps {
@@ -604,8 +605,6 @@ impl StemConv {
             assert!(last < padded.len() && self.wt.len() == offs.len() * cout);
             #[cfg(target_arch = "x86_64")]
             let fast = cout == 16 && std::is_x86_feature_detected!("avx512f");
-            #[cfg(not(target_arch = "x86_64"))]
-            let fast = false;
             for (oy, row) in out.data.chunks_exact_mut(ow * cout).enumerate() {
                 let base = oy * s * wp;
                 #[cfg(target_arch = "x86_64")]
@@ -617,15 +616,10 @@ impl StemConv {
                     };
                     continue;
                 }
-                let _ = fast;
                 stem_row(row, &padded, base, s, &offs, &self.wt, &self.b, relu);
             }
         }
         recycle(padded);
-        if self.act == Act::Sigmoid {
-            let zero = vec![0.0; cout];
-            bias_act(&mut out.data, &zero, Act::Sigmoid);
-        }
         out
     }
 }
