@@ -99,6 +99,24 @@ impl CpuMobileNet {
         let mut x = self.stem.forward(x);
         for block in &self.blocks {
             let input = x;
+            #[cfg(target_arch = "x86_64")]
+            {
+                let fused = match &block.layers[..] {
+                    [
+                        Layer::Pointwise(e),
+                        Layer::Depthwise(d),
+                        Layer::Pointwise(p),
+                    ] => super::hwc::fused_block(Some(e), d, p, &input, block.has_skip),
+                    [Layer::Depthwise(d), Layer::Pointwise(p)] => {
+                        super::hwc::fused_block(None, d, p, &input, block.has_skip)
+                    }
+                    _ => None,
+                };
+                if let Some(out) = fused {
+                    x = out;
+                    continue;
+                }
+            }
             let mut h: Option<Hwc> = None;
             let last = block.layers.len() - 1;
             for (i, l) in block.layers.iter().enumerate() {

@@ -78,8 +78,9 @@ pub(super) const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature =
 
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
 /// `out[pixels×cout] = x[pixels×cin] · wᵀ`. Natively by the `gemm` crate, then bias, activation
-/// and skip in one pass (a register-blocked AVX-512 kernel reading both operands in place was
-/// tried: no faster); in wasm by `kernels::tiled` (wasm only), which is faster there than gemm's SIMD128.
+/// and skip in one pass (inside [`fused_block`] by [`pointwise_avx512`], which is slower than
+/// gemm on the small deep maps it is not used for); in wasm by `kernels::tiled`, which is
+/// faster there than gemm's SIMD128.
 #[derive(Debug, Clone)]
 pub struct PointwiseHwc {
     cout: usize,
@@ -123,6 +124,33 @@ impl PointwiseHwc {
             wt,
             b,
             act,
+        }
+    }
+
+    /// [`Self::forward`] on raw channels-last pixels (`x`: `px·cin`, `out` and `skip`:
+    /// `px·cout`) with the AVX-512 kernel: a band of rows inside [`fused_block`].
+    #[cfg(target_arch = "x86_64")]
+    fn forward_band(&self, x: &[f32], out: &mut [f32], skip: Option<&[f32]>) {
+        let px = x.len() / self.cin;
+        assert!(
+            x.len() == px * self.cin
+                && out.len() == px * self.cout
+                && skip.is_none_or(|s| s.len() == out.len())
+                && self.wt.len() >= self.cin * self.cout
+                && std::is_x86_feature_detected!("avx512f"),
+            "1x1 conv band"
+        );
+        // SAFETY: AVX-512F is present and the assert bounds every operand.
+        unsafe {
+            pointwise_avx512(
+                out,
+                x,
+                &self.wt,
+                &self.b,
+                skip,
+                [px, self.cin, self.cout],
+                self.act == Act::Relu,
+            )
         }
     }
 
@@ -187,6 +215,224 @@ impl PointwiseHwc {
     }
 }
 
+/// An inverted-residual block — expansion 1x1 (optional), depthwise 3x3, projection 1x1, the
+/// block's input added when `skip` — over bands of output rows, so that the expanded and
+/// depthwise maps (3 MiB at 112x112x64) only ever exist a band at a time, in L2: at the
+/// encoder's large maps each layer alone is bound by memory traffic. Consecutive bands share
+/// the expanded rows their taps overlap on (kept, not recomputed). `None` where it does not
+/// pay or cannot run (no AVX-512, maps under 28x28): the caller runs the layers one by one.
+#[cfg(target_arch = "x86_64")]
+pub fn fused_block(
+    expand: Option<&PointwiseHwc>,
+    dw: &DepthwiseHwc,
+    project: &PointwiseHwc,
+    x: &Hwc,
+    skip: bool,
+) -> Option<Hwc> {
+    // Bands of 128 KiB of expanded rows: 128 and 256 timed alike here (2 MiB of L2), and
+    // smaller leaves room on CPUs with less.
+    (x.h * x.w >= 784 && std::is_x86_feature_detected!("avx512f"))
+        .then(|| fused_bands(expand, dw, project, x, skip, 128 << 10))
+}
+
+/// [`fused_block`] with bands of about `band_bytes` of expanded rows (at least three rows).
+#[cfg(target_arch = "x86_64")]
+fn fused_bands(
+    expand: Option<&PointwiseHwc>,
+    dw: &DepthwiseHwc,
+    project: &PointwiseHwc,
+    x: &Hwc,
+    skip: bool,
+    band_bytes: usize,
+) -> Hwc {
+    let (h, w, cin) = (x.h, x.w, x.c);
+    let ce = dw.b.len();
+    let s = dw.stride;
+    let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
+    assert!(
+        expand.map_or(cin, |e| {
+            assert_eq!(e.cin, cin, "expansion input channels");
+            e.cout
+        }) == ce
+            && project.cin == ce,
+        "block channels"
+    );
+    if skip {
+        assert!(s == 1 && project.cout == cin, "a skip needs equal shapes");
+    }
+    let [pt, _, _, _] = same_padding(h, w, 3, s);
+    let row = w * ce;
+    let rows_in = (band_bytes / (4 * row)).max(3);
+    let band = (rows_in - 3) / s + 1;
+    let mut out = Hwc::scratch(oh, ow, project.cout);
+    let mut ebuf = match expand {
+        Some(_) => scratch(((band - 1) * s + 3) * row),
+        None => Vec::new(),
+    };
+    let mut dbuf = scratch(band * ow * ce);
+    // Expanded rows [have.0, have.1) of the map, held at the start of `ebuf`.
+    let mut have = (0, 0);
+    let mut oy0 = 0;
+    while oy0 < oh {
+        let oy1 = (oy0 + band).min(oh);
+        let need0 = (oy0 * s).saturating_sub(pt);
+        let need1 = ((oy1 - 1) * s + 3).saturating_sub(pt).min(h);
+        let rows: &[f32] = match expand {
+            Some(e) => {
+                let keep0 = need0.clamp(have.0, have.1);
+                ebuf.copy_within((keep0 - have.0) * row..(have.1 - have.0) * row, 0);
+                let from = have.1.max(need0);
+                e.forward_band(
+                    &x.data[from * w * cin..need1 * w * cin],
+                    &mut ebuf[(from - need0) * row..(need1 - need0) * row],
+                    None,
+                );
+                have = (need0, need1);
+                &ebuf[..(need1 - need0) * row]
+            }
+            None => &x.data[need0 * row..need1 * row],
+        };
+        let d = &mut dbuf[..(oy1 - oy0) * ow * ce];
+        dw.forward_rows(rows, need0, [h, w], oy0..oy1, d);
+        let pc = project.cout;
+        project.forward_band(
+            d,
+            &mut out.data[oy0 * ow * pc..oy1 * ow * pc],
+            skip.then(|| &x.data[oy0 * w * cin..oy1 * w * cin]),
+        );
+        oy0 = oy1;
+    }
+    recycle(ebuf);
+    recycle(dbuf);
+    out
+}
+
+/// `out[p, co] = relu?(b[co] + Σ_k x[p, k]·wt[k, co]) + skip[p, co]` with AVX-512, reading
+/// both operands in place: 64 output channels (four vectors, the last masked) by six pixels
+/// a step, each weight row loaded once for the six and each input broadcast from memory; the
+/// channel block outermost, so its weights stay in L1 across all pixels.
+///
+/// # Safety
+/// The CPU has AVX-512F; `x` has `px·cin` values, `wt` `cin·cout`, `b` `cout`, `out` and
+/// `skip` `px·cout`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pointwise_avx512(
+    out: &mut [f32],
+    x: &[f32],
+    wt: &[f32],
+    b: &[f32],
+    skip: Option<&[f32]>,
+    [px, cin, cout]: [usize; 3],
+    relu: bool,
+) {
+    const NP: usize = 6;
+    let t = PwTile {
+        x: x.as_ptr(),
+        wt: wt.as_ptr(),
+        b: b.as_ptr(),
+        skip: skip.map(|s| s.as_ptr()),
+        out: out.as_mut_ptr(),
+        cin,
+        cout,
+        relu,
+    };
+    let mut c0 = 0;
+    while c0 < cout {
+        let nv = (cout - c0).div_ceil(16).min(4);
+        let full = px / NP * NP;
+        // SAFETY: pixels `p0..p0+P` < px and channels `c0..` < cout (lanes past masked), as
+        // the contract bounds.
+        unsafe {
+            macro_rules! run {
+                ($v:literal) => {{
+                    let mut p0 = 0;
+                    while p0 < full {
+                        t.tile::<NP, $v>(p0, c0);
+                        p0 += NP;
+                    }
+                    while p0 < px {
+                        t.tile::<1, $v>(p0, c0);
+                        p0 += 1;
+                    }
+                }};
+            }
+            match nv {
+                4 => run!(4),
+                3 => run!(3),
+                2 => run!(2),
+                _ => run!(1),
+            }
+        }
+        c0 += 64;
+    }
+}
+
+/// The operands of [`pointwise_avx512`].
+#[cfg(target_arch = "x86_64")]
+struct PwTile {
+    x: *const f32,
+    wt: *const f32,
+    b: *const f32,
+    skip: Option<*const f32>,
+    out: *mut f32,
+    cin: usize,
+    cout: usize,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PwTile {
+    /// Pixels `p0..p0+P`, channels `c0..c0+16·V` (clipped to cout by masks).
+    ///
+    /// # Safety
+    /// As [`pointwise_avx512`], with `p0 + P ≤ px` and `c0 < cout`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn tile<const P: usize, const V: usize>(&self, p0: usize, c0: usize) {
+        use std::arch::x86_64::*;
+        let (cin, cout) = (self.cin, self.cout);
+        // SAFETY: as the caller's contract bounds the offsets.
+        unsafe {
+            let masks: [__mmask16; V] = std::array::from_fn(|v| {
+                let left = cout.saturating_sub(c0 + v * 16).min(16);
+                ((1u32 << left) - 1) as __mmask16
+            });
+            let bias: [__m512; V] =
+                std::array::from_fn(|v| _mm512_maskz_loadu_ps(masks[v], self.b.add(c0 + v * 16)));
+            let mut acc = [bias; P];
+            let xrow: [*const f32; P] = std::array::from_fn(|j| self.x.add((p0 + j) * cin));
+            let mut wrow = self.wt.add(c0);
+            for k in 0..cin {
+                let w: [__m512; V] =
+                    std::array::from_fn(|v| _mm512_maskz_loadu_ps(masks[v], wrow.add(v * 16)));
+                for j in 0..P {
+                    let xv = _mm512_set1_ps(*xrow[j].add(k));
+                    for v in 0..V {
+                        acc[j][v] = _mm512_fmadd_ps(xv, w[v], acc[j][v]);
+                    }
+                }
+                wrow = wrow.add(cout);
+            }
+            let zero = _mm512_setzero_ps();
+            for (j, a) in acc.iter().enumerate() {
+                for v in 0..V {
+                    let o = (p0 + j) * cout + c0 + v * 16;
+                    let mut r = if self.relu {
+                        _mm512_max_ps(a[v], zero)
+                    } else {
+                        a[v]
+                    };
+                    if let Some(sp) = self.skip {
+                        r = _mm512_add_ps(r, _mm512_maskz_loadu_ps(masks[v], sp.add(o)));
+                    }
+                    _mm512_mask_storeu_ps(self.out.add(o), masks[v], r);
+                }
+            }
+        }
+    }
+}
+
 /// Depthwise 3x3 convolution, TensorFlow 'SAME' padding, stride 1 or 2, fused bias + ReLU, on
 /// channels-last maps.
 #[derive(Debug, Clone)]
@@ -227,10 +473,28 @@ impl DepthwiseHwc {
         let c = self.b.len();
         assert_eq!(x.c, c, "depthwise channels");
         let s = self.stride;
-        let (h, w) = (x.h, x.w);
-        let [pt, pl, _, _] = same_padding(h, w, 3, s);
-        let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
+        let (oh, ow) = (x.h.div_ceil(s), x.w.div_ceil(s));
         let mut out = Hwc::scratch(oh, ow, c);
+        self.forward_rows(&x.data, 0, [x.h, x.w], 0..oh, &mut out.data);
+        out
+    }
+
+    /// Output rows `oys` of an `[h, w]` map into `out` (`oys.len()` rows), from `rows`: the
+    /// map's rows from `row0` on, as many as those outputs read (a band of a map that is never
+    /// whole, see [`FusedBlock`]).
+    fn forward_rows(
+        &self,
+        rows: &[f32],
+        row0: usize,
+        [h, w]: [usize; 2],
+        oys: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        let c = self.b.len();
+        let s = self.stride;
+        let [pt, pl, _, _] = same_padding(h, w, 3, s);
+        let ow = w.div_ceil(s);
+        assert_eq!(out.len(), oys.len() * ow * c, "depthwise output rows");
         // Output columns whose three taps all lie inside the row: ox·s ≥ pl and
         // ox·s − pl + 2 ≤ w − 1.
         let lo = pl.div_ceil(s).min(ow);
@@ -240,19 +504,20 @@ impl DepthwiseHwc {
             0
         };
         let hi = hi.max(lo);
-        for oy in 0..oh {
+        let oy0 = oys.start;
+        for oy in oys {
             let y0 = (oy * s) as isize - pt as isize;
-            let orow = &mut out.data[oy * ow * c..(oy + 1) * ow * c];
+            let orow = &mut out[(oy - oy0) * ow * c..(oy - oy0 + 1) * ow * c];
             if y0 >= 0 && y0 as usize + 3 <= h && hi > lo {
                 // All nine taps inside: fixed offsets from each pixel's first tap.
                 let mut offs = [0usize; 9];
                 for (t, o) in offs.iter_mut().enumerate() {
                     *o = ((t / 3) * w + t % 3) * c;
                 }
-                let start = (y0 as usize * w + lo * s - pl) * c;
+                let start = ((y0 as usize - row0) * w + lo * s - pl) * c;
                 depthwise_run(
                     &mut orow[lo * c..hi * c],
-                    &x.data[start..],
+                    &rows[start..],
                     offs,
                     s * c,
                     &self.w,
@@ -275,9 +540,9 @@ impl DepthwiseHwc {
                         if xx < 0 || xx >= w as isize {
                             continue;
                         }
-                        let p = (y as usize * w + xx as usize) * c;
+                        let p = ((y as usize - row0) * w + xx as usize) * c;
                         let t = 3 * ky + kx;
-                        taps[n] = (&x.data[p..p + c], &self.w[t * c..(t + 1) * c]);
+                        taps[n] = (&rows[p..p + c], &self.w[t * c..(t + 1) * c]);
                         n += 1;
                     }
                 }
@@ -289,7 +554,6 @@ impl DepthwiseHwc {
                 );
             }
         }
-        out
     }
 }
 
@@ -752,6 +1016,50 @@ mod tests {
                 assert_close(&got.to_chw(), &want, 1e-5);
             }
         }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn fused_blocks_match_the_layers_one_by_one() {
+        if !std::is_x86_feature_detected!("avx512f") {
+            eprintln!("no AVX-512 on this CPU: the fused blocks never run here");
+            return;
+        }
+        // (cin, expanded, cout, h, w, stride, expand, skip): channel counts off the 16-lane
+        // vectors and the 64-channel blocks, odd sizes, both strides, pixels not a multiple of
+        // six; bands of three rows, a few KiB and the whole map.
+        for (cin, ce, cout, h, w, s, expand, skip) in [
+            (16, 64, 24, 28, 28, 2, true, false),
+            (16, 72, 24, 29, 31, 2, true, false),
+            (24, 72, 24, 30, 28, 1, true, true),
+            (24, 88, 24, 7, 9, 1, true, false),
+            (40, 120, 40, 28, 29, 1, true, true),
+            (16, 16, 16, 28, 30, 1, false, true),
+            (16, 16, 16, 31, 29, 2, false, false),
+            (17, 17, 70, 9, 28, 1, false, false),
+        ] {
+            let x = Hwc::from_chw(&fmap(cin, h, w, 11));
+            let e = PointwiseHwc::new(&rand(ce * cin, 12), rand(ce, 13), Act::Relu);
+            let d = DepthwiseHwc::new(&rand(9 * ce, 14), rand(ce, 15), s, Act::Relu);
+            let p = PointwiseHwc::new(&rand(cout * ce, 16), rand(cout, 17), Act::None);
+            let expanded = expand.then(|| e.forward(&x, None));
+            let want = p.forward(
+                &d.forward(expanded.as_ref().unwrap_or(&x)),
+                skip.then_some(&x),
+            );
+            for band in [1, 4 << 10, 1 << 30] {
+                let got = fused_bands(expand.then_some(&e), &d, &p, &x, skip, band);
+                assert_eq!((got.h, got.w, got.c), (want.h, want.w, want.c));
+                // Summed in another order than gemm's: relative to the outputs' size.
+                let scale = want.data.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                assert_close(&got.to_chw(), &want.to_chw(), 2e-6 * scale);
+            }
+        }
+        // Under 28x28 the caller runs the layers.
+        let x = Hwc::from_chw(&fmap(16, 27, 28, 18));
+        let d = DepthwiseHwc::new(&rand(9 * 16, 19), rand(16, 20), 1, Act::Relu);
+        let p = PointwiseHwc::new(&rand(16 * 16, 21), rand(16, 22), Act::None);
+        assert!(fused_block(None, &d, &p, &x, true).is_none());
     }
 
     #[test]
