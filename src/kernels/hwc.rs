@@ -91,6 +91,10 @@ pub struct PointwiseHwc {
     /// `[cout]`; tiled: zero-padded to whole tiles.
     b: Vec<f32>,
     act: Act,
+    /// [`pointwise_avx512`]'s weights: per block of 64 output channels `[cin][16·vectors]`,
+    /// the last block's lanes past cout zero; and the bias zero-padded to whole vectors.
+    #[cfg(target_arch = "x86_64")]
+    packed: (Vec<f32>, Vec<f32>),
 }
 
 impl PointwiseHwc {
@@ -118,12 +122,29 @@ impl PointwiseHwc {
             }
             wt
         };
+        #[cfg(target_arch = "x86_64")]
+        let packed = {
+            let mut p = vec![0.0; cin * cout.div_ceil(16) * 16];
+            for c0 in (0..cout).step_by(64) {
+                let lanes = (cout - c0).div_ceil(16).min(4) * 16;
+                for ci in 0..cin {
+                    for j in 0..lanes.min(cout - c0) {
+                        p[c0 * cin + ci * lanes + j] = w[(c0 + j) * cin + ci];
+                    }
+                }
+            }
+            let mut bp = b.clone();
+            bp.resize(cout.div_ceil(16) * 16, 0.0);
+            (p, bp)
+        };
         PointwiseHwc {
             cout,
             cin,
             wt,
             b,
             act,
+            #[cfg(target_arch = "x86_64")]
+            packed,
         }
     }
 
@@ -132,11 +153,13 @@ impl PointwiseHwc {
     #[cfg(target_arch = "x86_64")]
     fn forward_band(&self, x: &[f32], out: &mut [f32], skip: Option<&[f32]>) {
         let px = x.len() / self.cin;
+        let (w, b) = &self.packed;
         assert!(
             x.len() == px * self.cin
                 && out.len() == px * self.cout
                 && skip.is_none_or(|s| s.len() == out.len())
-                && self.wt.len() >= self.cin * self.cout
+                && w.len() == self.cin * self.cout.div_ceil(16) * 16
+                && b.len() == self.cout.div_ceil(16) * 16
                 && std::is_x86_feature_detected!("avx512f"),
             "1x1 conv band"
         );
@@ -145,8 +168,8 @@ impl PointwiseHwc {
             pointwise_avx512(
                 out,
                 x,
-                &self.wt,
-                &self.b,
+                w,
+                b,
                 skip,
                 [px, self.cin, self.cout],
                 self.act == Act::Relu,
@@ -307,53 +330,61 @@ fn fused_bands(
     out
 }
 
-/// `out[p, co] = relu?(b[co] + Σ_k x[p, k]·wt[k, co]) + skip[p, co]` with AVX-512, reading
-/// both operands in place: 64 output channels (four vectors, the last masked) by six pixels
-/// a step, each weight row loaded once for the six and each input broadcast from memory; the
-/// channel block outermost, so its weights stay in L1 across all pixels.
+/// `out[p, co] = relu?(b[co] + Σ_k x[p, k]·w[k, co]) + skip[p, co]` with AVX-512, reading
+/// the pixels in place: 64 output channels (four vectors) by six pixels a step, each weight
+/// row loaded once for the six and each input broadcast from memory; the channel block
+/// outermost, so that its weights stay in cache across all pixels.
 ///
 /// # Safety
-/// The CPU has AVX-512F; `x` has `px·cin` values, `wt` `cin·cout`, `b` `cout`, `out` and
-/// `skip` `px·cout`.
+/// The CPU has AVX-512F; `x` has `px·cin` values, `out` and `skip` `px·cout`; `w` and `b`
+/// are [`PointwiseHwc`]'s packed weights and bias for these sizes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pointwise_avx512(
     out: &mut [f32],
     x: &[f32],
-    wt: &[f32],
+    w: &[f32],
     b: &[f32],
     skip: Option<&[f32]>,
     [px, cin, cout]: [usize; 3],
     relu: bool,
 ) {
     const NP: usize = 6;
-    let t = PwTile {
-        x: x.as_ptr(),
-        wt: wt.as_ptr(),
-        b: b.as_ptr(),
-        skip: skip.map(|s| s.as_ptr()),
-        out: out.as_mut_ptr(),
-        cin,
-        cout,
-        relu,
-    };
+    if px == 0 {
+        return;
+    }
     let mut c0 = 0;
     while c0 < cout {
         let nv = (cout - c0).div_ceil(16).min(4);
+        let t = PwTile {
+            x: x.as_ptr(),
+            w: w[c0 * cin..].as_ptr(),
+            b: b[c0..].as_ptr(),
+            skip: skip.map(|s| s[c0..].as_ptr()),
+            out: out[c0..].as_mut_ptr(),
+            cin,
+            cout,
+            lanes_left: cout - c0,
+            relu,
+        };
         let full = px / NP * NP;
-        // SAFETY: pixels `p0..p0+P` < px and channels `c0..` < cout (lanes past masked), as
-        // the contract bounds.
+        // SAFETY: pixels `p0..p0+P` < px, channels `c0..c0 + 16·nv` inside the packed
+        // weights and bias (stores past cout masked off), as the contract bounds.
         unsafe {
             macro_rules! run {
                 ($v:literal) => {{
                     let mut p0 = 0;
                     while p0 < full {
-                        t.tile::<NP, $v>(p0, c0);
+                        t.tile::<NP, $v>(p0);
                         p0 += NP;
                     }
-                    while p0 < px {
-                        t.tile::<1, $v>(p0, c0);
-                        p0 += 1;
+                    match px - full {
+                        1 => t.tile::<1, $v>(p0),
+                        2 => t.tile::<2, $v>(p0),
+                        3 => t.tile::<3, $v>(p0),
+                        4 => t.tile::<4, $v>(p0),
+                        5 => t.tile::<5, $v>(p0),
+                        _ => {}
                     }
                 }};
             }
@@ -368,56 +399,57 @@ unsafe fn pointwise_avx512(
     }
 }
 
-/// The operands of [`pointwise_avx512`].
+/// The operands of [`pointwise_avx512`] for one block of output channels (pointers at its
+/// first channel).
 #[cfg(target_arch = "x86_64")]
 struct PwTile {
     x: *const f32,
-    wt: *const f32,
+    w: *const f32,
     b: *const f32,
     skip: Option<*const f32>,
     out: *mut f32,
     cin: usize,
     cout: usize,
+    /// Output channels from the block's first to cout.
+    lanes_left: usize,
     relu: bool,
 }
 
 #[cfg(target_arch = "x86_64")]
 impl PwTile {
-    /// Pixels `p0..p0+P`, channels `c0..c0+16·V` (clipped to cout by masks).
+    /// Pixels `p0..p0+P`, the block's `16·V` channels (stores clipped to cout).
     ///
     /// # Safety
-    /// As [`pointwise_avx512`], with `p0 + P ≤ px` and `c0 < cout`.
+    /// As [`pointwise_avx512`], with `p0 + P ≤ px`.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn tile<const P: usize, const V: usize>(&self, p0: usize, c0: usize) {
+    unsafe fn tile<const P: usize, const V: usize>(&self, p0: usize) {
         use std::arch::x86_64::*;
         let (cin, cout) = (self.cin, self.cout);
         // SAFETY: as the caller's contract bounds the offsets.
         unsafe {
             let masks: [__mmask16; V] = std::array::from_fn(|v| {
-                let left = cout.saturating_sub(c0 + v * 16).min(16);
+                let left = self.lanes_left.saturating_sub(v * 16).min(16);
                 ((1u32 << left) - 1) as __mmask16
             });
-            let bias: [__m512; V] =
-                std::array::from_fn(|v| _mm512_maskz_loadu_ps(masks[v], self.b.add(c0 + v * 16)));
+            let bias: [__m512; V] = std::array::from_fn(|v| _mm512_loadu_ps(self.b.add(v * 16)));
             let mut acc = [bias; P];
             let xrow: [*const f32; P] = std::array::from_fn(|j| self.x.add((p0 + j) * cin));
-            let mut wrow = self.wt.add(c0);
+            let mut wrow = self.w;
             for k in 0..cin {
-                let w: [__m512; V] =
-                    std::array::from_fn(|v| _mm512_maskz_loadu_ps(masks[v], wrow.add(v * 16)));
+                let w: [__m512; V] = std::array::from_fn(|v| _mm512_loadu_ps(wrow.add(v * 16)));
                 for j in 0..P {
                     let xv = _mm512_set1_ps(*xrow[j].add(k));
                     for v in 0..V {
                         acc[j][v] = _mm512_fmadd_ps(xv, w[v], acc[j][v]);
                     }
                 }
-                wrow = wrow.add(cout);
+                wrow = wrow.add(16 * V);
             }
             let zero = _mm512_setzero_ps();
             for (j, a) in acc.iter().enumerate() {
                 for v in 0..V {
-                    let o = (p0 + j) * cout + c0 + v * 16;
+                    let o = (p0 + j) * cout + v * 16;
                     let mut r = if self.relu {
                         _mm512_max_ps(a[v], zero)
                     } else {
@@ -546,13 +578,51 @@ impl DepthwiseHwc {
                         n += 1;
                     }
                 }
-                depthwise_pixel(
-                    &mut orow[ox * c..(ox + 1) * c],
-                    &taps[..n],
-                    &self.b,
-                    self.relu,
-                );
+                let o = &mut orow[ox * c..(ox + 1) * c];
+                #[cfg(target_arch = "x86_64")]
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: AVX-512F is present; every tap's slices have c values.
+                    unsafe { depthwise_pixel_avx512(o, &taps[..n], &self.b, self.relu) };
+                    continue;
+                }
+                depthwise_pixel(o, &taps[..n], &self.b, self.relu);
             }
+        }
+    }
+}
+
+/// [`depthwise_pixel`] with AVX-512: each vector of channels summed over the taps in a
+/// register (the portable form passes over the output once per tap). Border pixels are a
+/// third to a half of the 14x14 and 7x7 maps.
+///
+/// # Safety
+/// The CPU has AVX-512F; `out`, `bias` and each tap's two slices have the same length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn depthwise_pixel_avx512(
+    out: &mut [f32],
+    taps: &[(&[f32], &[f32])],
+    bias: &[f32],
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let c = out.len();
+    debug_assert!(bias.len() == c && taps.iter().all(|(x, w)| x.len() == c && w.len() == c));
+    // SAFETY: lanes past c masked off, as the contract bounds the slices.
+    unsafe {
+        let zero = _mm512_setzero_ps();
+        for c0 in (0..c).step_by(16) {
+            let m = ((1u32 << (c - c0).min(16)) - 1) as __mmask16;
+            let mut acc = _mm512_maskz_loadu_ps(m, bias.as_ptr().add(c0));
+            for (x, w) in taps {
+                let xv = _mm512_maskz_loadu_ps(m, x.as_ptr().add(c0));
+                let wv = _mm512_maskz_loadu_ps(m, w.as_ptr().add(c0));
+                acc = _mm512_add_ps(acc, _mm512_mul_ps(wv, xv));
+            }
+            if relu {
+                acc = _mm512_max_ps(acc, zero);
+            }
+            _mm512_mask_storeu_ps(out.as_mut_ptr().add(c0), m, acc);
         }
     }
 }
