@@ -2,7 +2,9 @@
 //! deep (7x7 by 960 channels at the end), where a per-channel plane loop spends its time on
 //! borders and set-up; channels-last, a depthwise convolution is one vector loop over the
 //! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
-//! is the same matrix product as in CHW with the operands' strides swapped.
+//! is the same matrix product as in CHW with the operands' strides swapped. Natively with
+//! AVX-512 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]): layer by
+//! layer, those are bound by moving maps of up to 3 MiB, not by arithmetic.
 
 use super::{Act, Fmap, recycle, relu, same_padding, scratch};
 #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
