@@ -95,8 +95,10 @@ pub struct PointwiseHwc {
     act: Act,
     /// [`pointwise_avx512`]'s weights: per block of 64 output channels `[cin][16·vectors]`,
     /// the last block's lanes past cout zero; and the bias zero-padded to whole vectors.
+    /// Packed on first use: layers that never run fused (the small deep maps, CPUs without
+    /// AVX-512) keep one copy of their weights.
     #[cfg(target_arch = "x86_64")]
-    packed: (Vec<f32>, Vec<f32>),
+    packed: std::sync::OnceLock<(Vec<f32>, Vec<f32>)>,
 }
 
 impl PointwiseHwc {
@@ -124,21 +126,6 @@ impl PointwiseHwc {
             }
             wt
         };
-        #[cfg(target_arch = "x86_64")]
-        let packed = {
-            let mut p = vec![0.0; cin * cout.div_ceil(16) * 16];
-            for c0 in (0..cout).step_by(64) {
-                let lanes = (cout - c0).div_ceil(16).min(4) * 16;
-                for ci in 0..cin {
-                    for j in 0..lanes.min(cout - c0) {
-                        p[c0 * cin + ci * lanes + j] = w[(c0 + j) * cin + ci];
-                    }
-                }
-            }
-            let mut bp = b.clone();
-            bp.resize(cout.div_ceil(16) * 16, 0.0);
-            (p, bp)
-        };
         PointwiseHwc {
             cout,
             cin,
@@ -146,8 +133,26 @@ impl PointwiseHwc {
             b,
             act,
             #[cfg(target_arch = "x86_64")]
-            packed,
+            packed: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The weights and bias packed for [`pointwise_avx512`], from gemm's `wᵀ`.
+    #[cfg(target_arch = "x86_64")]
+    fn pack(&self) -> (Vec<f32>, Vec<f32>) {
+        let (cin, cout) = (self.cin, self.cout);
+        let mut p = vec![0.0; cin * cout.div_ceil(16) * 16];
+        for c0 in (0..cout).step_by(64) {
+            let lanes = (cout - c0).div_ceil(16).min(4) * 16;
+            for ci in 0..cin {
+                for j in 0..lanes.min(cout - c0) {
+                    p[c0 * cin + ci * lanes + j] = self.wt[ci * cout + c0 + j];
+                }
+            }
+        }
+        let mut bp = self.b.clone();
+        bp.resize(cout.div_ceil(16) * 16, 0.0);
+        (p, bp)
     }
 
     /// [`Self::forward`] on raw channels-last pixels (`x`: `px·cin`, `out` and `skip`:
@@ -155,7 +160,7 @@ impl PointwiseHwc {
     #[cfg(target_arch = "x86_64")]
     fn forward_band(&self, x: &[f32], out: &mut [f32], skip: Option<&[f32]>) {
         let px = x.len() / self.cin;
-        let (w, b) = &self.packed;
+        let (w, b) = self.packed.get_or_init(|| self.pack());
         assert!(
             x.len() == px * self.cin
                 && out.len() == px * self.cout
