@@ -826,10 +826,15 @@ impl Winograd3x3 {
                 },
             );
         }
-        // Blocks of tile rows sized for the cache, and at least one per thread.
-        let rows_per_block = (WINOGRAD_BLOCK_BYTES / (4 * 16 * (cin + cout) * tw))
+        // Blocks of tile rows sized for the cache, and at least one per thread. Every block
+        // streams all of U once, so a layer whose U outweighs its V and M takes blocks as
+        // large as U (a 14x14 512-channel layer had cut a 7-tile block, 16 MB of U for 7
+        // tiles, off a 42-tile one: a third of its time); a layer's blocks balanced in size.
+        let budget = WINOGRAD_BLOCK_BYTES.max(4 * self.u.len());
+        let rows_per_block = (budget / (4 * 16 * (cin + cout) * tw))
             .min(th.div_ceil(workers()))
             .clamp(1, th);
+        let rows_per_block = th.div_ceil(th.div_ceil(rows_per_block));
         let (oh2, ow2) = (2 * th, 2 * tw);
         let mut out_full = if (oh2, ow2) == (h, w) {
             Fmap::scratch(cout, h, w)
@@ -1302,6 +1307,14 @@ mod tests {
         let b = rand(cout, 16);
         let got = Winograd3x3::new(&k, b.clone(), cin, Act::Relu, Pad::Zero).forward(&x);
         let want = relu(reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Zero, 1));
+        assert_close(&got, &want, 1e-4);
+        // U (16·cin·cout floats) past the cache budget: one block as large as U.
+        let (cin, cout, h, w) = (224, 232, 13, 14);
+        let x = fmap(cin, h, w, 17);
+        let k = rand(cout * cin * 9, 18);
+        let b = rand(cout, 19);
+        let got = Winograd3x3::new(&k, b.clone(), cin, Act::None, Pad::Reflect).forward(&x);
+        let want = reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Reflect, 1);
         assert_close(&got, &want, 1e-4);
     }
 
