@@ -10,6 +10,8 @@
 //! vectorise. [`encoder`] and [`translator`] build the networks from their folded burn
 //! modules; the pipeline runs them when the device is burn's CPU backend.
 
+#[cfg(target_arch = "x86_64")]
+pub mod direct;
 pub mod encoder;
 pub mod hwc;
 #[cfg(any(test, all(target_arch = "wasm32", target_feature = "simd128")))]

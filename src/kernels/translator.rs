@@ -1,4 +1,5 @@
 //! The translator (U-Net) on [`crate::kernels`]: every 3x3 convolution by Winograd F(2x2, 3x3)
+//! (natively with AVX-512 those with few channels directly, [`super::direct`])
 //! with its ReLU fused (zero padding in the U-Net blocks, reflection in the residual blocks),
 //! max-pooling, the 2x2 transposed convolutions, channel concatenation and the final 1x1 +
 //! sigmoid, one image at a time. Built from the trained modules one convolution at a time
@@ -21,7 +22,32 @@ fn bias_of(bias: &Option<burn::module::Param<Tensor<1>>>, n: usize) -> Result<Ve
     }
 }
 
-fn winograd(conv: &Conv2d, act: Act, pad: Pad) -> Result<Winograd3x3> {
+/// Layers with `cin · cout` up to this run direct (where the CPU has AVX-512), the others by
+/// Winograd. Measured per layer at 224 px on a 2-core Xeon (ms, Winograd → direct): 6x8
+/// 1.33 → 0.67, 8x8 1.41 → 0.76, 16x16 0.90 → 0.60, 16x32 0.39 → 0.30, 6x32 4.11 → 1.76; from
+/// 32x32 Winograd's fewer products win (32x32 at 224 px 8.9 vs 9.5, 64x64 5.7 vs 8.5).
+#[cfg(target_arch = "x86_64")]
+const DIRECT_MAX_CHANNELS: usize = 512;
+
+/// A 3x3 convolution on the kernel that suits its size.
+#[derive(Debug, Clone)]
+enum Conv3x3 {
+    Winograd(Winograd3x3),
+    #[cfg(target_arch = "x86_64")]
+    Direct(super::direct::Direct3x3),
+}
+
+impl Conv3x3 {
+    fn forward(&self, x: &Fmap) -> Fmap {
+        match self {
+            Conv3x3::Winograd(c) => c.forward(x),
+            #[cfg(target_arch = "x86_64")]
+            Conv3x3::Direct(c) => c.forward(x),
+        }
+    }
+}
+
+fn winograd(conv: &Conv2d, act: Act, pad: Pad) -> Result<Conv3x3> {
     let [cout, cin, kh, kw] = conv.weight.dims();
     if (kh, kw, conv.groups, conv.stride, conv.dilation) != (3, 3, 1, [1, 1], [1, 1]) {
         return Err(SmirkError::Invalid(format!(
@@ -30,19 +56,20 @@ fn winograd(conv: &Conv2d, act: Act, pad: Pad) -> Result<Winograd3x3> {
         )));
     }
     let w = host(conv.weight.val())?;
-    Ok(Winograd3x3::new(
-        &w,
-        bias_of(&conv.bias, cout)?,
-        cin,
-        act,
-        pad,
-    ))
+    let b = bias_of(&conv.bias, cout)?;
+    #[cfg(target_arch = "x86_64")]
+    if super::direct::Direct3x3::available() && cin * cout <= DIRECT_MAX_CHANNELS {
+        return Ok(Conv3x3::Direct(super::direct::Direct3x3::new(
+            &w, b, cin, act, pad,
+        )));
+    }
+    Ok(Conv3x3::Winograd(Winograd3x3::new(&w, b, cin, act, pad)))
 }
 
 #[derive(Debug, Clone)]
 struct Block {
-    conv1: Winograd3x3,
-    conv2: Winograd3x3,
+    conv1: Conv3x3,
+    conv2: Conv3x3,
 }
 
 impl Block {

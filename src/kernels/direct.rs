@@ -1,0 +1,244 @@
+//! Dense 3x3 convolution (stride 1, one pixel of zero or reflected padding) computed directly,
+//! natively with AVX-512: for the translator's layers with few channels, where Winograd's
+//! transforms (16 values per 2x2 tile, each written and read back) outweigh its saving in
+//! multiplications — the open default's whole U-Net and the released one's first layer.
+//! Each step: eight output channels by up to 48 pixels of one row (24 accumulators), each input
+//! vector loaded once for the eight, each weight broadcast from memory. x86_64 only (wasm and
+//! CPUs without AVX-512 keep Winograd).
+
+use super::{Act, Fmap, Pad, Shared, for_each_index_with, recycle, scratch};
+
+/// Output channels per step.
+const CB: usize = 8;
+
+/// A 3x3 convolution with bias and ReLU (or nothing) fused, weights packed for the kernel.
+#[derive(Debug, Clone)]
+pub struct Direct3x3 {
+    cin: usize,
+    cout: usize,
+    /// `[cout / 8][cin][9][8]` (cout rounded up, zeros past it): one step's weights contiguous.
+    w: Vec<f32>,
+    /// Rounded up like the weights.
+    b: Vec<f32>,
+    relu: bool,
+    pad: Pad,
+}
+
+impl Direct3x3 {
+    /// Whether this CPU runs the kernel (natively with AVX-512F).
+    pub fn available() -> bool {
+        std::is_x86_feature_detected!("avx512f")
+    }
+
+    /// `w`: `[cout, cin, 3, 3]` (PyTorch layout); `act` ReLU or none.
+    pub fn new(w: &[f32], b: Vec<f32>, cin: usize, act: Act, pad: Pad) -> Self {
+        let cout = b.len();
+        assert_eq!(w.len(), cout * cin * 9, "3x3 weights");
+        let relu = match act {
+            Act::None => false,
+            Act::Relu => true,
+            Act::Sigmoid => panic!("3x3 convolutions end in ReLU or nothing"),
+        };
+        let nb = cout.div_ceil(CB);
+        let mut p = vec![0.0; nb * cin * 9 * CB];
+        for co in 0..cout {
+            let (blk, c) = (co / CB, co % CB);
+            for ci in 0..cin {
+                for t in 0..9 {
+                    p[((blk * cin + ci) * 9 + t) * CB + c] = w[(co * cin + ci) * 9 + t];
+                }
+            }
+        }
+        let mut bp = b;
+        bp.resize(nb * CB, 0.0);
+        Direct3x3 {
+            cin,
+            cout,
+            w: p,
+            b: bp,
+            relu,
+            pad,
+        }
+    }
+
+    pub fn forward(&self, x: &Fmap) -> Fmap {
+        assert_eq!(x.c, self.cin, "3x3 conv input channels");
+        assert!(Self::available(), "the direct 3x3 kernel needs AVX-512F");
+        let (h, w, cin) = (x.h, x.w, self.cin);
+        assert!(
+            self.pad == Pad::Zero || (h >= 2 && w >= 2),
+            "reflection padding needs 2 pixels"
+        );
+        // Padded planes, rows `pw` wide: one pixel each side, zeros to a whole vector past it.
+        let (hp, pw) = (h + 2, w.div_ceil(16) * 16 + 2);
+        let mut xp = scratch(cin * hp * pw);
+        let reflect = self.pad == Pad::Reflect;
+        for ci in 0..cin {
+            let src = x.plane(ci);
+            for y in 0..hp {
+                let dst = &mut xp[(ci * hp + y) * pw..][..pw];
+                // Padded row y is source row y − 1, reflected or zero at the borders.
+                let sy = match y {
+                    0 if reflect => Some(1),
+                    0 => None,
+                    _ if y <= h => Some(y - 1),
+                    _ if reflect => Some(h - 2),
+                    _ => None,
+                };
+                let Some(sy) = sy else {
+                    dst.fill(0.0);
+                    continue;
+                };
+                let s = &src[sy * w..][..w];
+                dst[1..w + 1].copy_from_slice(s);
+                (dst[0], dst[w + 1]) = if reflect {
+                    (s[1], s[w - 2])
+                } else {
+                    (0.0, 0.0)
+                };
+                dst[w + 2..].fill(0.0);
+            }
+        }
+        let mut out = Fmap::scratch(self.cout, h, w);
+        let o = Shared::new(&mut out.data);
+        // Bands of rows: every step of a row reuses its three input rows from cache.
+        const ROWS: usize = 8;
+        for_each_index_with(
+            h.div_ceil(ROWS),
+            || (),
+            |_, band| {
+                let rows = [band * ROWS, ((band + 1) * ROWS).min(h)];
+                // SAFETY: AVX-512F (asserted); the band's output rows are its own.
+                unsafe { self.rows_avx512(o, &xp, [h, w, pw], rows) };
+            },
+        );
+        recycle(xp);
+        out
+    }
+
+    /// Output rows `y0..y1` of every channel.
+    ///
+    /// # Safety
+    /// AVX-512F; `out` is `[cout, h, w]`, no other task writes those rows meanwhile; `xp` the
+    /// padded input of [`Self::forward`].
+    #[target_feature(enable = "avx512f")]
+    unsafe fn rows_avx512(
+        &self,
+        out: Shared,
+        xp: &[f32],
+        [h, w, pw]: [usize; 3],
+        [y0, y1]: [usize; 2],
+    ) {
+        let vecs = w.div_ceil(16);
+        assert!(xp.len() >= self.cin * (h + 2) * pw && pw >= 16 * vecs + 2);
+        for y in y0..y1 {
+            for blk in 0..self.cout.div_ceil(CB) {
+                let mut v0 = 0;
+                // SAFETY: vectors v0.. < vecs, so every load stays in the padded rows (pw ≥
+                // 16·vecs + 2) and every store is masked to the row.
+                unsafe {
+                    while v0 + 3 <= vecs {
+                        self.step::<3>(out, xp, [h, w, pw], y, blk, v0);
+                        v0 += 3;
+                    }
+                    match vecs - v0 {
+                        2 => self.step::<2>(out, xp, [h, w, pw], y, blk, v0),
+                        1 => self.step::<1>(out, xp, [h, w, pw], y, blk, v0),
+                        _ => {}
+                    }
+                }
+            }
+        }
+    }
+
+    /// Output row `y`, channels `8·blk..`, vectors `v0..v0 + NV` of the row.
+    ///
+    /// # Safety
+    /// As [`Self::rows_avx512`], `v0 + NV ≤ ⌈w / 16⌉`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn step<const NV: usize>(
+        &self,
+        out: Shared,
+        xp: &[f32],
+        [h, w, pw]: [usize; 3],
+        y: usize,
+        blk: usize,
+        v0: usize,
+    ) {
+        use std::arch::x86_64::*;
+        let (cin, hp) = (self.cin, h + 2);
+        let x0 = 16 * v0;
+        // SAFETY: offsets inside xp, the packed weights and bias (the caller's contract).
+        unsafe {
+            let bias: [__m512; CB] =
+                std::array::from_fn(|c| _mm512_set1_ps(*self.b.get_unchecked(blk * CB + c)));
+            let mut acc: [[__m512; NV]; CB] = std::array::from_fn(|c| [bias[c]; NV]);
+            let mut wt = self.w.as_ptr().add(blk * cin * 9 * CB);
+            for ci in 0..cin {
+                let base = xp.as_ptr().add((ci * hp + y) * pw + x0);
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let r = base.add(dy * pw + dx);
+                        let xv: [__m512; NV] =
+                            std::array::from_fn(|v| _mm512_loadu_ps(r.add(16 * v)));
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            let wv = _mm512_set1_ps(*wt.add(c));
+                            for v in 0..NV {
+                                a[v] = _mm512_fmadd_ps(wv, xv[v], a[v]);
+                            }
+                        }
+                        wt = wt.add(CB);
+                    }
+                }
+            }
+            let zero = _mm512_setzero_ps();
+            for (c, a) in acc.iter().enumerate() {
+                let co = blk * CB + c;
+                if co >= self.cout {
+                    break;
+                }
+                for (v, &r) in a.iter().enumerate() {
+                    let xs = x0 + 16 * v;
+                    let mask = ((1u32 << (w - xs).min(16)) - 1) as __mmask16;
+                    let r = if self.relu { _mm512_max_ps(r, zero) } else { r };
+                    let dst = out.slice((co * h + y) * w + xs, (w - xs).min(16));
+                    _mm512_mask_storeu_ps(dst.as_mut_ptr(), mask, r);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{assert_close, fmap, rand, reference_conv, relu};
+    use super::*;
+
+    #[test]
+    fn direct_matches_the_definition() {
+        if !Direct3x3::available() {
+            eprintln!("no AVX-512F: the direct 3x3 kernel is not used here");
+            return;
+        }
+        // Channel counts off the 8-channel steps, widths off the 16- and 48-pixel steps.
+        for (cin, cout, h, w, pad, act) in [
+            (6, 8, 9, 37, Pad::Zero, Act::Relu),
+            (3, 13, 5, 16, Pad::Reflect, Act::None),
+            (16, 32, 12, 50, Pad::Reflect, Act::Relu),
+            (8, 5, 2, 2, Pad::Reflect, Act::Relu),
+            (24, 16, 7, 96, Pad::Zero, Act::None),
+        ] {
+            let x = fmap(cin, h, w, 31);
+            let k = rand(cout * cin * 9, 32);
+            let b = rand(cout, 33);
+            let got = Direct3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
+            let mut want = reference_conv(&x, &k, &b, 3, 1, [1; 4], pad, 1);
+            if act == Act::Relu {
+                want = relu(want);
+            }
+            assert_close(&got, &want, 5e-5);
+        }
+    }
+}
