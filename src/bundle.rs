@@ -63,6 +63,11 @@ pub struct Manifest {
     /// open default is trained smaller on a 2-core machine). Older manifests lack it: 224.
     #[serde(default = "default_image_size")]
     pub image_size: usize,
+    /// The side the encoder's pose and shape branches run at, when smaller than `image_size`
+    /// (the crop resized for them; [`crate::encoder::SmirkEncoder::pose_shape_size`]). Absent:
+    /// all three branches see the `image_size` crop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_shape_image_size: Option<usize>,
     /// Free-form notes on how the bundle was made (training recipe, compromises).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub notes: String,
@@ -163,6 +168,7 @@ impl Bundle {
             parameter_counts: counts,
             created_by: format!("smirk-rs {}", env!("CARGO_PKG_VERSION")),
             image_size: crate::camera::CROP_SIZE,
+            pose_shape_image_size: None,
             notes: String::new(),
         };
         Ok(Bundle {
@@ -289,6 +295,17 @@ impl Bundle {
                 ),
             ));
         }
+        if let Some(p) = manifest.pose_shape_image_size
+            && (!(32..=manifest.image_size).contains(&p) || !p.is_multiple_of(16))
+        {
+            return Err(SmirkError::format(
+                "bundle manifest",
+                format!(
+                    "pose_shape_image_size {p} is not a multiple of 16 in 32..=image_size ({})",
+                    manifest.image_size
+                ),
+            ));
+        }
         if !(32..=1024).contains(&manifest.image_size) || !manifest.image_size.is_multiple_of(16) {
             return Err(SmirkError::format(
                 "bundle manifest",
@@ -382,13 +399,17 @@ impl Bundle {
     }
 
     /// Decode the networks onto `device` (None when the bundle has no weights).
+    /// The networks (encoder with the manifest's `pose_shape_image_size`), if the bundle has
+    /// weights.
     pub fn networks(&self, device: &Device) -> Result<Option<Networks>> {
         match &self.weights {
-            Some(w) => Ok(Some(Networks::from_safetensors(
-                w.clone(),
-                self.manifest.networks,
-                device,
-            )?)),
+            Some(w) => {
+                let mut n = Networks::from_safetensors(w.clone(), self.manifest.networks, device)?;
+                if let Some(e) = n.smirk_encoder.as_mut() {
+                    e.pose_shape_size = self.manifest.pose_shape_image_size;
+                }
+                Ok(Some(n))
+            }
             None => Ok(None),
         }
     }

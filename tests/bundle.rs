@@ -126,3 +126,28 @@ fn a_missing_array_is_named() {
         .to_string();
     assert!(e.contains("face"), "{e}");
 }
+
+#[test]
+fn pose_shape_image_size_reaches_the_encoder_and_is_checked() {
+    let mut b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
+    assert_eq!(b.manifest.pose_shape_image_size, None);
+    let enc = |b: &Bundle| {
+        b.networks(&device())
+            .unwrap()
+            .unwrap()
+            .smirk_encoder
+            .unwrap()
+    };
+    assert_eq!(enc(&b).pose_shape_size, None);
+    b.manifest.pose_shape_image_size = Some(112);
+    let back = Bundle::from_bytes(&b.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.manifest.pose_shape_image_size, Some(112));
+    assert_eq!(enc(&back).pose_shape_size, Some(112));
+    for bad in [100, 16, 240] {
+        b.manifest.pose_shape_image_size = Some(bad);
+        let e = Bundle::from_bytes(&b.to_bytes().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&format!("pose_shape_image_size {bad}")), "{e}");
+    }
+}

@@ -316,3 +316,73 @@ fn bad_checkpoint_bytes_are_errors_naming_the_fault() {
         .to_string();
     assert!(e.contains("not a zip torch checkpoint"), "{e}");
 }
+
+/// `pose_shape_size`: the pose and shape branches see the input resized (bilinear, pixel
+/// centres), the expression branch the input itself — in every form of the encoder.
+#[test]
+fn pose_and_shape_branches_see_the_resized_input() {
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+    let device = device();
+    let r = npz("encoder_ref.npz");
+    let x = Tensor::<4>::from_data(
+        TensorData::new(f32s(&r, "images"), [4, 3, 224, 224]),
+        &device,
+    );
+    // The resize itself, independently: a horizontal ramp v = x stays the ramp sampled at the
+    // output pixels' centres, x = (j + 0.5)·224/112 − 0.5 = 2j + 0.5.
+    let ramp: Vec<f32> = (0..3 * 224 * 224).map(|i| (i % 224) as f32).collect();
+    let ramp = Tensor::<4>::from_data(TensorData::new(ramp, [1, 3, 224, 224]), &device);
+    let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
+        .with_align_corners(false)
+        .with_output_size([112, 112]);
+    let got = to_vec(interpolate(ramp, opts.clone()));
+    let want: Vec<f32> = (0..3 * 112 * 112)
+        .map(|i| 2.0 * (i % 112) as f32 + 0.5)
+        .collect();
+    assert_close("bilinear ramp", &got, &want, 1e-6);
+
+    let enc = networks().smirk_encoder.as_ref().unwrap();
+    let full = enc.forward(x.clone()).unwrap();
+    let small = enc.forward(interpolate(x.clone(), opts)).unwrap();
+    let mut sized = enc.clone();
+    sized.pose_shape_size = Some(112);
+    let inference = sized.for_inference().unwrap();
+    check_kernels(inference.kernels());
+    let burn = sized.for_inference_burn();
+    for (what, o, tol) in [
+        ("as trained", sized.forward(x.clone()).unwrap(), 1e-6),
+        ("inference", inference.forward(x.clone()).unwrap(), 2e-4),
+        ("folded on burn", burn.forward(x.clone()).unwrap(), 2e-4),
+    ] {
+        let pairs = [
+            ("pose", o.pose_params, small.pose_params.clone()),
+            ("cam", o.cam, small.cam.clone()),
+            (
+                "features_shape",
+                o.features_shape,
+                small.features_shape.clone(),
+            ),
+            (
+                "expression",
+                o.expression_params,
+                full.expression_params.clone(),
+            ),
+            (
+                "features_expression",
+                o.features_expression,
+                full.features_expression.clone(),
+            ),
+        ];
+        for (name, ours, want) in pairs {
+            assert_close(
+                &format!("{what}: {name}"),
+                &to_vec(ours),
+                &to_vec(want),
+                tol,
+            );
+        }
+    }
+    // And the resize changes what pose sees (else the comparison above proves nothing).
+    assert!(rel_err(&to_vec(full.features_pose), &to_vec(small.features_pose)) > 1e-3);
+}

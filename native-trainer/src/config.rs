@@ -26,6 +26,10 @@ pub struct DataConfig {
     pub validation: Vec<DataSource>,
     /// Crop side in pixels (224 in the paper; smaller for CPU runs).
     pub image_size: usize,
+    /// The side the pose and shape encoders see, when smaller than `image_size`: the crop
+    /// resized for them (the expression encoder sees the whole crop). Unset: all three see it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pose_shape_image_size: Option<usize>,
     pub train_scale_min: f64,
     pub train_scale_max: f64,
     pub test_scale: f64,
@@ -43,6 +47,7 @@ impl Default for DataConfig {
             train: vec![],
             validation: vec![],
             image_size: 224,
+            pose_shape_image_size: None,
             train_scale_min: 1.2,
             train_scale_max: 1.8,
             test_scale: 1.6,
@@ -260,6 +265,11 @@ impl Config {
         check(
             d.image_size >= 32 && d.image_size.is_multiple_of(16),
             "data.image_size must be a multiple of 16, at least 32",
+        )?;
+        check(
+            d.pose_shape_image_size
+                .is_none_or(|p| (32..=d.image_size).contains(&p) && p.is_multiple_of(16)),
+            "data.pose_shape_image_size must be a multiple of 16, at least 32, at most data.image_size",
         )?;
         check(
             0.0 < d.train_scale_min && d.train_scale_min <= d.train_scale_max,

@@ -254,6 +254,7 @@ impl Run {
         )?;
         // The library runs the networks at the size they were trained at.
         b.manifest.image_size = self.cfg.data.image_size;
+        b.manifest.pose_shape_image_size = self.cfg.data.pose_shape_image_size;
         Ok(b)
     }
 }

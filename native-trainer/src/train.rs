@@ -336,7 +336,8 @@ impl Trainer {
         // force it here, right after seeding, so the values never depend on what runs between
         // construction and the first step (nor on the order replicas first touch them).
         device.seed(cfg.train.seed);
-        let encoder = encoder.unwrap_or_else(|| SmirkEncoder::new(enc_cfg, &device));
+        let mut encoder = encoder.unwrap_or_else(|| SmirkEncoder::new(enc_cfg, &device));
+        encoder.pose_shape_size = cfg.data.pose_shape_image_size;
         encoder.visit(&mut Materialise);
         let encoder = Some(encoder);
         let translator = if a.enable_fuse_generator && cfg.train.stage == Stage::Core {

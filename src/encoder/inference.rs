@@ -14,7 +14,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 
 use super::mobilenet::{Block, MobileNetV3};
-use super::{EncoderConfig, EncoderOutput, SmirkEncoder, check_input, outputs};
+use super::{EncoderConfig, EncoderOutput, SmirkEncoder, check_input, outputs, pose_shape_input};
 use crate::error::Result;
 use crate::kernels::encoder::CpuEncoder;
 
@@ -133,6 +133,8 @@ enum Form {
 pub struct InferenceEncoder {
     form: Form,
     config: EncoderConfig,
+    /// As [`SmirkEncoder::pose_shape_size`].
+    pose_shape_size: Option<usize>,
 }
 
 impl SmirkEncoder {
@@ -151,6 +153,7 @@ impl SmirkEncoder {
         Ok(InferenceEncoder {
             form: Form::Cpu(Box::new(CpuEncoder::new(folded)?)),
             config: burn.config,
+            pose_shape_size: burn.pose_shape_size,
         })
     }
 
@@ -166,6 +169,7 @@ impl SmirkEncoder {
                 expression_layer: self.expression_encoder.expression_layers[0].clone(),
             })),
             config: self.config(),
+            pose_shape_size: self.pose_shape_size,
         }
     }
 }
@@ -186,12 +190,15 @@ impl InferenceEncoder {
     /// As [`SmirkEncoder::forward`].
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
+        let small = (self.pose_shape_size.is_some())
+            .then(|| pose_shape_input(&images, self.pose_shape_size));
         let e = match &self.form {
-            Form::Cpu(cpu) => return cpu.forward(images, self.config.n_exp),
+            Form::Cpu(cpu) => return cpu.forward(images, small, self.config.n_exp),
             Form::Burn(e) => e,
         };
-        let features_pose = e.pose.pooled_features(images.clone());
-        let features_shape = e.shape.pooled_features(images.clone());
+        let small = small.unwrap_or_else(|| images.clone());
+        let features_pose = e.pose.pooled_features(small.clone());
+        let features_shape = e.shape.pooled_features(small);
         let features_expression = e.expression.pooled_features(images);
         Ok(outputs(
             self.config.n_exp,

@@ -9,6 +9,8 @@ pub mod mobilenet;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::error::{Result, SmirkError};
@@ -56,6 +58,26 @@ pub struct SmirkEncoder {
     pub pose_encoder: PoseEncoder,
     pub shape_encoder: ShapeEncoder,
     pub expression_encoder: ExpressionEncoder,
+    /// The side the pose and shape branches see: when set (and not the input's), the input
+    /// resized to it, bilinearly, while the expression branch sees the input itself (a bundle's
+    /// `pose_shape_image_size`: the open default's expression encoder reads a larger crop than
+    /// its pose and shape encoders were trained on). `None`: all three see the input (SMIRK).
+    pub pose_shape_size: Option<usize>,
+}
+
+/// What the pose and shape branches see: `images` resized to `size` (see
+/// [`SmirkEncoder::pose_shape_size`]), or `images` itself.
+pub(crate) fn pose_shape_input(images: &Tensor<4>, size: Option<usize>) -> Tensor<4> {
+    let [_, _, h, w] = images.dims();
+    match size {
+        Some(s) if (h, w) != (s, s) => interpolate(
+            images.clone(),
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([s, s]),
+        ),
+        _ => images.clone(),
+    }
 }
 
 /// What the encoder predicts for a batch of N crops (all `[N, k]`).
@@ -146,6 +168,7 @@ impl SmirkEncoder {
                     device,
                 ),
             },
+            pose_shape_size: None,
         }
     }
 
@@ -165,8 +188,9 @@ impl SmirkEncoder {
     /// (BatchNorm folded into the convolutions).
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
-        let features_pose = self.pose_encoder.encoder.pooled_features(images.clone());
-        let features_shape = self.shape_encoder.encoder.pooled_features(images.clone());
+        let small = pose_shape_input(&images, self.pose_shape_size);
+        let features_pose = self.pose_encoder.encoder.pooled_features(small.clone());
+        let features_shape = self.shape_encoder.encoder.pooled_features(small);
         let features_expression = self.expression_encoder.encoder.pooled_features(images);
         Ok(outputs(
             self.config().n_exp,

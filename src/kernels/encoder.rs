@@ -164,25 +164,42 @@ impl CpuEncoder {
         })
     }
 
-    /// `[N, 3, H, W]` (checked by the caller) → the encoder's outputs, on the images' device.
-    pub fn forward(&self, images: Tensor<4>, n_exp: usize) -> Result<EncoderOutput> {
+    /// `[N, 3, H, W]` (checked by the caller) → the encoder's outputs, on the images' device;
+    /// `pose_shape`: what the pose and shape branches see instead of `images`, if not them
+    /// (`[N, 3, h, w]`, [`crate::encoder::SmirkEncoder::pose_shape_size`]).
+    pub fn forward(
+        &self,
+        images: Tensor<4>,
+        pose_shape: Option<Tensor<4>>,
+        n_exp: usize,
+    ) -> Result<EncoderOutput> {
         let [n, c, h, w] = images.dims();
         let device = images.device();
         let data = host(images)?;
+        let fmap = |data: &[f32], [c, h, w]: [usize; 3], i: usize| Fmap {
+            c,
+            h,
+            w,
+            data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
+        };
+        let small = match pose_shape {
+            Some(t) => {
+                let [_, c, h, w] = t.dims();
+                Some((host(t)?, [c, h, w]))
+            }
+            None => None,
+        };
         let mut cols: [Vec<f32>; 6] = Default::default();
         for i in 0..n {
-            let x = Fmap {
-                c,
-                h,
-                w,
-                data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
-            };
+            let x = fmap(&data, [c, h, w], i);
+            let xs = small.as_ref().map(|(d, dims)| fmap(d, *dims, i));
+            let xs = xs.as_ref().unwrap_or(&x);
             // The three branches side by side with the `threads` feature.
             let (fp, (fs, fe)) = super::join(
-                || self.pose.pooled_features(&x),
+                || self.pose.pooled_features(xs),
                 || {
                     super::join(
-                        || self.shape.pooled_features(&x),
+                        || self.shape.pooled_features(xs),
                         || self.expression.pooled_features(&x),
                     )
                 },
