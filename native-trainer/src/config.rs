@@ -376,6 +376,11 @@ mod tests {
         assert!(e.contains("batch_size"), "{e}");
         let e = Config::from_toml("[data]\nimage_size = 100\n").unwrap_err();
         assert!(e.contains("image_size"), "{e}");
+        let e = Config::from_toml("[data]\nimage_size = 96\npose_shape_image_size = 128\n")
+            .unwrap_err();
+        assert!(e.contains("pose_shape_image_size"), "{e}");
+        let c = Config::from_toml("[data]\nimage_size = 128\npose_shape_image_size = 96\n");
+        assert_eq!(c.unwrap().data.pose_shape_image_size, Some(96));
         let e = Config::default()
             .with_overrides(&["train.lr".into()])
             .unwrap_err();
