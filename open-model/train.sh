@@ -10,9 +10,11 @@
 #   5. the same again from stage 4's bundle with rare expressions drawn more often
 #      (data.expression_balance: closed eyes, open mouths);
 #   6. a shorter one from stage 5's bundle with the encoder at the translator's learning rate;
+#   7. from stage 6's bundle, the expression encoder on 128 px crops (pose and shape still see
+#      96 px: data.pose_shape_image_size), translator and renders at 128 px;
 #   then export as f16 into assets/, with the loss logs and the last grids in open-model/results/.
-# About 4 hours on this 2-core CPU (96 px; 3,600 pretraining + 800 + 450 + 1,500 + 1,500 +
-# 1,000 core iterations). For a GPU build: --device wgpu after building
+# About 4.5 hours on this 2-core CPU (96 px, the last stage 128; 3,600 pretraining + 800 + 450 +
+# 1,500 + 1,500 + 1,000 + 750 core iterations). For a GPU build: --device wgpu after building
 # smirk-trainer with `--features wgpu`, and raise data.image_size / translator width with --set.
 #   DEVICE=cpu open-model/train.sh [extra --set overrides for both stages]
 set -euo pipefail
@@ -27,7 +29,7 @@ T="$CARGO_TARGET_DIR/release/smirk-trainer"
 [ -f "$WORK/open-face-model.bundle" ] || bash scripts/build-open-model.sh
 SETS=()
 for s in "$@"; do SETS+=(--set "$s"); done
-WEIGHTS_NAME="smirk-rs open default v5: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px, translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws, the last 1,000 with the encoder at lr 3e-4"
+WEIGHTS_NAME="smirk-rs open default v6: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px"
 
 echo "== stage 1: pretraining the encoders" >&2
 "$T" train --device "$DEVICE" --config open-model/configs/pretrain.toml \
@@ -93,13 +95,28 @@ BAL6=(--set train.iterations=1000 --set train.save_every=250 --set train.validat
 echo "== stage 6: the encoder at the translator's learning rate" >&2
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}"
-mkdir -p assets open-model/results
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-balance6" --out assets/smirk-open.bundle --f16 \
+  --checkpoint "$WORK/runs/open-balance6" --out "$WORK/open-balance6.bundle" --f16 \
+  --weights-name "smirk-rs open default, stage 6 (v5: the encoder at lr 3e-4)"
+# Stage 7: 750 iterations at stage 6's settings from its bundle with 128 px crops for the
+# expression encoder, the translator and the renders (at 96 px an eye's aperture is ~4 px),
+# while the pose and shape encoders, frozen as in every core stage, see the crop resized to the
+# 96 px they were trained at (fed 128 px crops they lost landmark accuracy: NME 0.064).
+SPLIT7=(--set train.iterations=750 --set train.save_every=250 --set train.validate_every=500
+  --set train.visualize_every=250 --set train.lr=3e-4 --set train.encoder_lr_scale=1.0
+  --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
+  --set data.expression_balance=0.5 --set data.image_size=128 --set data.pose_shape_image_size=96)
+echo "== stage 7: the expression encoder on 128 px crops" >&2
+"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-balance6.bundle\"" --set "output_dir=\"$WORK/runs/open-split128\"" "${SPLIT7[@]}" "${SETS[@]}"
+mkdir -p assets open-model/results
+"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
+  --set "model=\"$WORK/open-balance6.bundle\"" --set "output_dir=\"$WORK/runs/open-split128\"" "${SPLIT7[@]}" "${SETS[@]}" \
+  --checkpoint "$WORK/runs/open-split128" --out assets/smirk-open.bundle --f16 \
   --weights-name "$WEIGHTS_NAME" \
   --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0): non-commercial research use"
-for stage in pretrain core gaps gaps4 balance5 balance6; do
+for stage in pretrain core gaps gaps4 balance5 balance6 split128; do
   cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
   grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
   [ -n "$grid" ] && cp "$grid" "open-model/results/$stage-grid.png"
@@ -110,7 +127,7 @@ VENV="${SMIRK_VENV:-$HOME/.cache/smirk-rs/venv}"
 "$VENV/bin/python" open-model/plot_losses.py open-model/results/core-losses.jsonl \
   --keys cycle_loss,total_first_path,reconstruction_loss,perceptual_msssim_loss,landmark_loss_mp \
   --out open-model/results/core-curves.png
-for stage in gaps gaps4 balance5 balance6; do
+for stage in gaps gaps4 balance5 balance6 split128; do
   "$VENV/bin/python" open-model/plot_losses.py "open-model/results/$stage-losses.jsonl" \
     --keys eye_closure_loss,lip_gap_loss,landmark_loss_mp,cycle_loss --out "open-model/results/$stage-curves.png"
 done
