@@ -398,9 +398,8 @@ impl Bundle {
         })
     }
 
-    /// Decode the networks onto `device` (None when the bundle has no weights).
-    /// The networks (encoder with the manifest's `pose_shape_image_size`), if the bundle has
-    /// weights.
+    /// Decode the networks onto `device`, the encoder with the manifest's
+    /// `pose_shape_image_size` (None when the bundle has no weights).
     pub fn networks(&self, device: &Device) -> Result<Option<Networks>> {
         match &self.weights {
             Some(w) => {

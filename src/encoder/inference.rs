@@ -190,8 +190,7 @@ impl InferenceEncoder {
     /// As [`SmirkEncoder::forward`].
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
-        let small = (self.pose_shape_size.is_some())
-            .then(|| pose_shape_input(&images, self.pose_shape_size));
+        let small = pose_shape_input(&images, self.pose_shape_size);
         let e = match &self.form {
             Form::Cpu(cpu) => return cpu.forward(images, small, self.config.n_exp),
             Form::Burn(e) => e,

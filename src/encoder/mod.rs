@@ -65,19 +65,17 @@ pub struct SmirkEncoder {
     pub pose_shape_size: Option<usize>,
 }
 
-/// What the pose and shape branches see: `images` resized to `size` (see
-/// [`SmirkEncoder::pose_shape_size`]), or `images` itself.
-pub(crate) fn pose_shape_input(images: &Tensor<4>, size: Option<usize>) -> Tensor<4> {
+/// What the pose and shape branches see when it is not `images` itself: `images` resized to
+/// `size` (see [`SmirkEncoder::pose_shape_size`]).
+pub(crate) fn pose_shape_input(images: &Tensor<4>, size: Option<usize>) -> Option<Tensor<4>> {
     let [_, _, h, w] = images.dims();
-    match size {
-        Some(s) if (h, w) != (s, s) => interpolate(
-            images.clone(),
-            InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_align_corners(false)
-                .with_output_size([s, s]),
-        ),
-        _ => images.clone(),
-    }
+    let s = size.filter(|&s| (h, w) != (s, s))?;
+    Some(interpolate(
+        images.clone(),
+        InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(false)
+            .with_output_size([s, s]),
+    ))
 }
 
 /// What the encoder predicts for a batch of N crops (all `[N, k]`).
@@ -188,7 +186,8 @@ impl SmirkEncoder {
     /// (BatchNorm folded into the convolutions).
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
-        let small = pose_shape_input(&images, self.pose_shape_size);
+        let small =
+            pose_shape_input(&images, self.pose_shape_size).unwrap_or_else(|| images.clone());
         let features_pose = self.pose_encoder.encoder.pooled_features(small.clone());
         let features_shape = self.shape_encoder.encoder.pooled_features(small);
         let features_expression = self.expression_encoder.encoder.pooled_features(images);
