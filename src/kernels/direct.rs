@@ -6,7 +6,7 @@
 //! vector loaded once for the eight, each weight broadcast from memory. x86_64 only (wasm and
 //! CPUs without AVX-512 keep Winograd).
 
-use super::{Act, Fmap, Pad, Shared, for_each_index_with, recycle, scratch};
+use super::{Act, Fmap, Pad, Shared, for_each_index_with, pad_plane_strided, recycle, scratch};
 
 /// Output channels per step.
 const CB: usize = 8;
@@ -72,32 +72,8 @@ impl Direct3x3 {
         // Padded planes, rows `pw` wide: one pixel each side, zeros to a whole vector past it.
         let (hp, pw) = (h + 2, w.div_ceil(16) * 16 + 2);
         let mut xp = scratch(cin * hp * pw);
-        let reflect = self.pad == Pad::Reflect;
-        for ci in 0..cin {
-            let src = x.plane(ci);
-            for y in 0..hp {
-                let dst = &mut xp[(ci * hp + y) * pw..][..pw];
-                // Padded row y is source row y − 1, reflected or zero at the borders.
-                let sy = match y {
-                    0 if reflect => Some(1),
-                    0 => None,
-                    _ if y <= h => Some(y - 1),
-                    _ if reflect => Some(h - 2),
-                    _ => None,
-                };
-                let Some(sy) = sy else {
-                    dst.fill(0.0);
-                    continue;
-                };
-                let s = &src[sy * w..][..w];
-                dst[1..w + 1].copy_from_slice(s);
-                (dst[0], dst[w + 1]) = if reflect {
-                    (s[1], s[w - 2])
-                } else {
-                    (0.0, 0.0)
-                };
-                dst[w + 2..].fill(0.0);
-            }
+        for (ci, plane) in xp.chunks_exact_mut(hp * pw).enumerate() {
+            pad_plane_strided(x.plane(ci), h, w, [1; 4], self.pad, plane, pw);
         }
         let mut out = Fmap::scratch(self.cout, h, w);
         let o = Shared::new(&mut out.data);

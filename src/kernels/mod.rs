@@ -396,16 +396,33 @@ pub fn same_padding(h: usize, w: usize, k: usize, stride: usize) -> [usize; 4] {
 /// Copy one `h×w` plane into `dst` (`(h+t+b) × (w+l+r)`) with zero or reflected borders.
 /// Reflection needs `t, b < h` and `l, r < w`.
 fn pad_plane(src: &[f32], h: usize, w: usize, pads: [usize; 4], mode: Pad, dst: &mut [f32]) {
+    pad_plane_strided(src, h, w, pads, mode, dst, w + pads[1] + pads[3]);
+}
+
+/// [`pad_plane`] into rows `stride` wide (at least `w + l + r`; zeros past the padding).
+fn pad_plane_strided(
+    src: &[f32],
+    h: usize,
+    w: usize,
+    pads: [usize; 4],
+    mode: Pad,
+    dst: &mut [f32],
+    stride: usize,
+) {
     let [t, l, b, r] = pads;
     let (hp, wp) = (h + t + b, w + l + r);
-    debug_assert_eq!(dst.len(), hp * wp);
+    assert!(
+        stride >= wp && dst.len() == hp * stride,
+        "padded plane size"
+    );
     let reflect = |i: isize, n: usize| -> usize {
         let n = n as isize;
         let i = if i < 0 { -i } else { i };
         (if i >= n { 2 * (n - 1) - i } else { i }) as usize
     };
     for y in 0..hp {
-        let row = &mut dst[y * wp..(y + 1) * wp];
+        let (row, past) = dst[y * stride..(y + 1) * stride].split_at_mut(wp);
+        past.fill(0.0);
         let sy = y as isize - t as isize;
         let inside = sy >= 0 && (sy as usize) < h;
         if !inside && mode == Pad::Zero {

@@ -47,7 +47,7 @@ impl Conv3x3 {
     }
 }
 
-fn winograd(conv: &Conv2d, act: Act, pad: Pad) -> Result<Conv3x3> {
+fn conv3x3(conv: &Conv2d, act: Act, pad: Pad) -> Result<Conv3x3> {
     let [cout, cin, kh, kw] = conv.weight.dims();
     if (kh, kw, conv.groups, conv.stride, conv.dilation) != (3, 3, 1, [1, 1], [1, 1]) {
         return Err(SmirkError::Invalid(format!(
@@ -75,15 +75,15 @@ struct Block {
 impl Block {
     fn unet(b: &UNetBlock) -> Result<Self> {
         Ok(Block {
-            conv1: winograd(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Zero)?,
-            conv2: winograd(&fold_batchnorm(&b.conv2, &b.norm2), Act::Relu, Pad::Zero)?,
+            conv1: conv3x3(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Zero)?,
+            conv2: conv3x3(&fold_batchnorm(&b.conv2, &b.norm2), Act::Relu, Pad::Zero)?,
         })
     }
 
     fn res(b: &ResBlock) -> Result<Self> {
         Ok(Block {
-            conv1: winograd(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Reflect)?,
-            conv2: winograd(&fold_batchnorm(&b.conv2, &b.norm2), Act::None, Pad::Reflect)?,
+            conv1: conv3x3(&fold_batchnorm(&b.conv1, &b.norm1), Act::Relu, Pad::Reflect)?,
+            conv2: conv3x3(&fold_batchnorm(&b.conv2, &b.norm2), Act::None, Pad::Reflect)?,
         })
     }
 
