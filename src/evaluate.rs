@@ -2,8 +2,49 @@
 //! rank correlation of mouth opening and eyelid closure with MediaPipe's blendshape scores,
 //! and the unedited re-render's L1 error inside the face.
 
+use std::collections::BTreeMap;
+
 use crate::error::{Result, SmirkError};
 use crate::pipeline::Reconstruction;
+
+/// The MediaPipe blendshape scores the expression measures are ranked against, in the order
+/// [`read_blendshapes`] returns them.
+pub const BLENDSHAPE_COLUMNS: [&str; 3] = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"];
+
+/// Per photo name, the [`BLENDSHAPE_COLUMNS`] scores of a blendshape table
+/// (`open-model/blendshapes.py`'s .npz: `names` N, `categories` 52, `scores` N x 52); `what`
+/// names the file in errors (missing arrays or categories, a row count that is not the names').
+pub fn read_blendshapes(bytes: &[u8], what: &str) -> Result<BTreeMap<String, [f32; 3]>> {
+    let a = crate::io::read_npz(bytes).map_err(|e| SmirkError::format(what, e.to_string()))?;
+    let get = |k: &str| {
+        a.get(k)
+            .ok_or_else(|| SmirkError::missing(what, vec![k.into()]))
+    };
+    let names = get("names")?.to_strings()?;
+    let cats = get("categories")?.to_strings()?;
+    let table = get("scores")?;
+    let k = cats.len();
+    if table.shape != [names.len(), k] {
+        return Err(SmirkError::shape(
+            format!("{what} scores"),
+            format!("[{}, {k}] (names x categories)", names.len()),
+            format!("{:?}", table.shape),
+        ));
+    }
+    let scores = table.to_f32()?;
+    let mut cols = [0usize; 3];
+    for (c, name) in cols.iter_mut().zip(BLENDSHAPE_COLUMNS) {
+        *c = cats
+            .iter()
+            .position(|x| x == name)
+            .ok_or_else(|| SmirkError::missing(format!("{what} categories"), vec![name.into()]))?;
+    }
+    Ok(names
+        .into_iter()
+        .enumerate()
+        .map(|(i, n)| (n, cols.map(|c| scores[i * k + c])))
+        .collect())
+}
 
 /// MediaPipe's outer eye corners (subject's right, left): the inter-ocular normaliser.
 pub const OUTER_EYE_CORNERS: [usize; 2] = [33, 263];
@@ -188,6 +229,56 @@ mod tests {
         assert!((r - 0.5).abs() < 1e-6, "{r}");
         let e = landmark_ratio(&pts, &idx, [386, 374], EYES[0].1).unwrap_err();
         assert!(e.to_string().contains("386"), "{e}");
+    }
+
+    #[test]
+    fn blendshapes_round_trip_and_bad_tables_are_named() {
+        use crate::io::{ArrayData, NdArray, write_npz};
+        let strs = |v: &[&str]| {
+            NdArray::new(
+                vec![v.len()],
+                ArrayData::Str(v.iter().map(|s| s.to_string()).collect()),
+            )
+            .unwrap()
+        };
+        let names = strs(&["a.jpg", "b.jpg"]);
+        let cats = strs(&["eyeBlinkRight", "x", "jawOpen", "eyeBlinkLeft"]);
+        let scores = NdArray::new(
+            vec![2, 4],
+            ArrayData::F32(vec![0.1, 9.0, 0.2, 0.3, 0.4, 9.0, 0.5, 0.6]),
+        )
+        .unwrap();
+        let file = |arrays: &[(&str, &NdArray)]| write_npz(arrays).unwrap();
+        let ok = file(&[
+            ("names", &names),
+            ("categories", &cats),
+            ("scores", &scores),
+        ]);
+        let m = read_blendshapes(&ok, "bs.npz").unwrap();
+        assert_eq!(m["a.jpg"], [0.2, 0.3, 0.1]);
+        assert_eq!(m["b.jpg"], [0.5, 0.6, 0.4]);
+        let e = read_blendshapes(&file(&[("names", &names), ("scores", &scores)]), "bs.npz");
+        assert!(e.unwrap_err().to_string().contains("categories"));
+        let no_jaw = strs(&["eyeBlinkRight", "x", "y", "eyeBlinkLeft"]);
+        let e = read_blendshapes(
+            &file(&[
+                ("names", &names),
+                ("categories", &no_jaw),
+                ("scores", &scores),
+            ]),
+            "bs.npz",
+        );
+        assert!(e.unwrap_err().to_string().contains("jawOpen"));
+        let e = read_blendshapes(
+            &file(&[
+                ("names", &strs(&["a"])),
+                ("categories", &cats),
+                ("scores", &scores),
+            ]),
+            "bs.npz",
+        );
+        assert!(e.unwrap_err().to_string().contains("names x categories"));
+        assert!(read_blendshapes(&ok[..ok.len() / 2], "bs.npz").is_err());
     }
 
     #[test]

@@ -563,7 +563,7 @@ fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32
 fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     use smirk::evaluate::{
         EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, eye_closure, jaw_opening,
-        landmark_ratio, masked_l1, mouth_opening, nme, spearman,
+        landmark_ratio, masked_l1, mouth_opening, nme, read_blendshapes, spearman,
     };
     let (names, shape, lm) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
     if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
@@ -575,29 +575,10 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     }
     let (p, d) = (shape[1], shape[2]);
     let blend = match &args.blendshapes {
-        Some(path) => {
-            let (bn, bs, scores) = npz_table(path, "scores")?;
-            let a = io::read_npz(&fs::read(path)?)?;
-            let cats = a
-                .get("categories")
-                .ok_or_else(|| {
-                    SmirkError::missing(path.display().to_string(), vec!["categories".into()])
-                })?
-                .to_strings()?;
-            let col = |c: &str| {
-                cats.iter().position(|x| x == c).ok_or_else(|| {
-                    SmirkError::missing(format!("{} categories", path.display()), vec![c.into()])
-                })
-            };
-            let cols = [col("jawOpen")?, col("eyeBlinkLeft")?, col("eyeBlinkRight")?];
-            let k = bs.get(1).copied().unwrap_or(0);
-            let map: BTreeMap<String, [f32; 3]> = bn
-                .into_iter()
-                .enumerate()
-                .map(|(i, n)| (n, cols.map(|c| scores[i * k + c])))
-                .collect();
-            Some(map)
-        }
+        Some(path) => Some(read_blendshapes(
+            &fs::read(path)?,
+            &path.display().to_string(),
+        )?),
         None => None,
     };
     let keep: Vec<usize> = (0..names.len())

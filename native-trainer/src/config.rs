@@ -73,6 +73,11 @@ pub struct LossWeights {
     /// MediaPipe landmarks (`losses::gap_loss`), 0 (off) by default.
     pub eye_closure: f64,
     pub lip_gap: f64,
+    /// Not in the official config: the blendshape teacher (`losses::teacher_loss`), pulling the
+    /// projected mouth opening and eye closures towards `data::TeacherMap`'s targets from
+    /// MediaPipe's blendshape scores; needs `blendshapes` on a training dataset. 0 (off) by
+    /// default.
+    pub teacher: f64,
 }
 
 impl Default for LossWeights {
@@ -88,6 +93,7 @@ impl Default for LossWeights {
             cycle_loss: 1.0,
             eye_closure: 0.0,
             lip_gap: 0.0,
+            teacher: 0.0,
         }
     }
 }
@@ -299,6 +305,7 @@ impl Config {
             w.cycle_loss,
             w.eye_closure,
             w.lip_gap,
+            w.teacher,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
@@ -309,6 +316,11 @@ impl Config {
             "train.loss_weights.emotion_loss > 0 needs a frozen emotion-recognition network: \
              set emotion_network to EMOCA's ResNet-50 emotion checkpoint (the .ckpt the \
              official code loads), or set emotion_loss = 0",
+        )?;
+        check(
+            w.teacher == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
+            "train.loss_weights.teacher > 0 needs blendshape scores: set blendshapes on a \
+             training dataset (an .npz from open-model/blendshapes.py), or set teacher = 0",
         )?;
         check(
             self.emotion_network.as_ref().is_none_or(|p| !p.is_empty()),

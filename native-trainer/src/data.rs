@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use smirk::camera::pixel_to_ndc;
 use smirk::crop::{CropTransform, crop_rgb8};
 use smirk::error::{Result, SmirkError};
+use smirk::evaluate::read_blendshapes;
 use smirk::image_io::RgbImage;
 use smirk::io::{ArrayData, NdArray, fs, read_npy, read_npz, to_ndarray};
 use smirk::masking::hull_mask;
@@ -73,6 +74,11 @@ pub struct DatasetConfig {
     /// official `dataset_ratios`, normalised by their sum).
     #[serde(default = "one")]
     pub percentage: f64,
+    /// MediaPipe's blendshape scores of the items (`open-model/blendshapes.py`'s .npz, rows
+    /// matched by name), the teacher of `train.loss_weights.teacher` ([`TeacherMap`]); items
+    /// without a row have no teacher target.
+    #[serde(default)]
+    pub blendshapes: Option<PathBuf>,
 }
 
 fn one() -> f64 {
@@ -89,6 +95,7 @@ impl DatasetConfig {
             include: vec![],
             exclude: vec![],
             percentage: 1.0,
+            blendshapes: None,
         }
     }
 
@@ -121,6 +128,12 @@ impl DatasetConfig {
     /// With this share of the batches.
     pub fn percentage(mut self, percentage: f64) -> Self {
         self.percentage = percentage;
+        self
+    }
+
+    /// With the items' blendshape scores from `file`.
+    pub fn with_blendshapes(mut self, file: impl Into<PathBuf>) -> Self {
+        self.blendshapes = Some(file.into());
         self
     }
 }
@@ -166,6 +179,8 @@ struct Item {
     image: PathBuf,
     mediapipe: Points,
     fan: Option<Points>,
+    /// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] scores, when the dataset has a blendshape table with this name.
+    scores: Option<[f32; 3]>,
 }
 
 /// An opened dataset: its usable items in a fixed (sorted or file) order.
@@ -206,6 +221,7 @@ impl Dataset {
             e.0 += 1;
         };
         let (mut listed, mut filtered) = (0usize, 0usize);
+        let (mut skip_scores, mut first_unscored) = (0usize, None);
         let mut items = Vec::new();
         match &cfg.mediapipe_dir {
             None => {
@@ -252,6 +268,7 @@ impl Dataset {
                         image,
                         mediapipe: Points::Loaded(points),
                         fan,
+                        scores: None,
                     });
                 }
             }
@@ -284,11 +301,26 @@ impl Dataset {
                             .as_ref()
                             .map(|dir| Points::File(npy_path(dir, &name))),
                         name,
+                        scores: None,
                     });
                 }
             }
         }
-        let warnings: Vec<String> = skipped
+        if let Some(file) = &cfg.blendshapes {
+            let table = read_blendshapes(
+                &fs::read(file).map_err(|e| in_file(file, e))?,
+                &file.display().to_string(),
+            )
+            .map_err(|e| here(format!("blendshapes: {e}")))?;
+            for it in &mut items {
+                it.scores = table.get(&it.name).copied();
+                if it.scores.is_none() {
+                    skip_scores += 1;
+                    first_unscored.get_or_insert_with(|| it.name.clone());
+                }
+            }
+        }
+        let mut warnings: Vec<String> = skipped
             .iter()
             .map(|(why, (count, first))| {
                 format!(
@@ -297,6 +329,13 @@ impl Dataset {
                 )
             })
             .collect();
+        if let Some(first) = first_unscored {
+            warnings.push(format!(
+                "dataset {}: {skip_scores} item(s) have no blendshape scores, so no teacher \
+                 target (first: {first})",
+                path.display()
+            ));
+        }
         if items.is_empty() {
             return Err(here(format!(
                 "no usable items ({listed} listed, {filtered} filtered out by include/exclude{})",
@@ -365,6 +404,101 @@ impl Dataset {
                     .and_then(|p| expression_measure(&p)),
             })
             .collect()
+    }
+}
+
+impl Dataset {
+    /// Each item's blendshape scores and detected [`teacher_measure`], where it has both.
+    pub fn teacher_pairs(&self) -> Vec<Option<([f32; 3], [f32; 3])>> {
+        self.items
+            .iter()
+            .map(|it| {
+                let scores = it.scores?;
+                let m = match &it.mediapipe {
+                    Points::Loaded(p) => teacher_measure(p),
+                    Points::File(f) => read_points_npy(f, None)
+                        .ok()
+                        .and_then(|p| teacher_measure(&p)),
+                }?;
+                Some((scores, m))
+            })
+            .collect()
+    }
+}
+
+/// The expression measures the blendshape teacher supervises, of MediaPipe points (478, or a
+/// model's projected landmarks through `indices`), in [`smirk::evaluate::BLENDSHAPE_COLUMNS`] order:
+/// `[inner-lip gap / inter-ocular distance, left eye's closure, right eye's closure]`
+/// (`smirk evaluate`'s mouth opening and mesh eye closures).
+pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 3]> {
+    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, landmark_ratio};
+    let all: Vec<u32> = (0..points.len() as u32).collect();
+    let ratio = |g, n| landmark_ratio(points, &all, g, n).ok();
+    let m = [
+        ratio(INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS)?,
+        1.0 - ratio(EYES[1].0, EYES[1].1)?,
+        1.0 - ratio(EYES[0].0, EYES[0].1)?,
+    ];
+    m.iter().all(|v| v.is_finite()).then_some(m)
+}
+
+/// The blendshape teacher: each score mapped to the detected measure at the same quantile over
+/// the training items (`target = Q_measure(F_score(s))`, per column). The targets keep the
+/// detected measures' distribution (so they ask for no larger or smaller mouths and eyes than
+/// the landmarks do) but order the photos as MediaPipe's blendshape model does, which sees the
+/// whole face rather than four landmarks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TeacherMap {
+    /// Per column, the training items' scores and measures, each sorted.
+    scores: [Vec<f32>; 3],
+    measures: [Vec<f32>; 3],
+}
+
+impl TeacherMap {
+    /// From (scores, detected measures) pairs; `None` with fewer than 2.
+    pub fn new(pairs: &[([f32; 3], [f32; 3])]) -> Option<Self> {
+        if pairs.len() < 2 {
+            return None;
+        }
+        let col = |side: usize, c: usize| {
+            let mut v: Vec<f32> = pairs
+                .iter()
+                .map(|(s, m)| if side == 0 { s[c] } else { m[c] })
+                .collect();
+            v.sort_by(f32::total_cmp);
+            v
+        };
+        Some(TeacherMap {
+            scores: [0, 1, 2].map(|c| col(0, c)),
+            measures: [0, 1, 2].map(|c| col(1, c)),
+        })
+    }
+
+    /// How many training items it was built from.
+    pub fn len(&self) -> usize {
+        self.scores[0].len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scores[0].is_empty()
+    }
+
+    /// The target measures of an item with these scores: a score's rank among the training
+    /// scores as a fraction (ties share their mean rank; between two scores, halfway), then the
+    /// measures' quantile there (linear between order statistics).
+    pub fn target(&self, scores: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|c| {
+            let (s, m) = (&self.scores[c], &self.measures[c]);
+            let below = s.partition_point(|&x| x < scores[c]);
+            let upto = s.partition_point(|&x| x <= scores[c]);
+            // a training score's own order statistic; between two, halfway
+            let rank = (below + upto) as f64 / 2.0 - 0.5;
+            let frac = (rank / (s.len() - 1) as f64).clamp(0.0, 1.0);
+            let pos = frac * (m.len() - 1) as f64;
+            let (lo, t) = (pos.floor() as usize, pos.fract() as f32);
+            let hi = (lo + 1).min(m.len() - 1);
+            m[lo] + (m[hi] - m[lo]) * t
+        })
     }
 }
 
@@ -635,6 +769,10 @@ pub struct Batch {
     pub names: Vec<String>,
     /// Index of the dataset each sample came from.
     pub datasets: Vec<usize>,
+    /// `len x 3`: the blendshape teacher's target measures ([`teacher_measure`],
+    /// [`TeacherMap`]); zeros where `teacher_valid` is false.
+    pub teacher: Vec<f32>,
+    pub teacher_valid: Vec<bool>,
 }
 
 /// One processed sample.
@@ -643,6 +781,7 @@ struct Sample {
     mp: Vec<[f32; 2]>,
     fan: Option<Vec<[f32; 2]>>,
     mask: Vec<f32>,
+    teacher: Option<[f32; 3]>,
     name: String,
     dataset: usize,
 }
@@ -656,6 +795,8 @@ pub struct Loader {
     /// Per dataset, the cumulative normalised item weights ([`expression_weights`]); `None`:
     /// items uniformly.
     item_cdf: Vec<Option<Vec<f64>>>,
+    /// Over the training items with blendshape scores; `None` when none has them.
+    teacher: Option<TeacherMap>,
     cfg: LoaderConfig,
     skipped: AtomicU64,
     warnings: Mutex<Vec<String>>,
@@ -704,10 +845,17 @@ impl Loader {
                 })
             })
             .collect();
+        let pairs: Vec<_> = datasets
+            .iter()
+            .flat_map(|d| d.teacher_pairs())
+            .flatten()
+            .collect();
+        let teacher = TeacherMap::new(&pairs);
         let loader = Loader {
             datasets,
             cdf,
             item_cdf,
+            teacher,
             cfg,
             skipped: AtomicU64::new(0),
             warnings: Mutex::new(Vec::new()),
@@ -744,6 +892,11 @@ impl Loader {
 
     pub fn datasets(&self) -> &[Dataset] {
         &self.datasets
+    }
+
+    /// The blendshape teacher built from the training items, if any has scores.
+    pub fn teacher(&self) -> Option<&TeacherMap> {
+        self.teacher.as_ref()
     }
 
     /// Items skipped so far because their files could not be used.
@@ -992,11 +1145,18 @@ impl Loader {
                 rng,
             )?;
         }
+        // The measures are ratios of landmark distances, which the crop and the augmentation's
+        // shift, scale and rotation leave unchanged: the targets of the photo hold for the crop.
+        let teacher = item
+            .scores
+            .zip(self.teacher.as_ref())
+            .map(|(s, t)| t.target(s));
         Ok(Sample {
             image,
             mp,
             fan,
             mask,
+            teacher,
             name: item.name.clone(),
             dataset: d,
         })
@@ -1018,6 +1178,8 @@ impl Loader {
             len: n,
             names: Vec::with_capacity(n),
             datasets: Vec::with_capacity(n),
+            teacher: Vec::with_capacity(n * 3),
+            teacher_valid: Vec::with_capacity(n),
         };
         for s in samples {
             b.images.extend_from_slice(&s.image);
@@ -1028,6 +1190,8 @@ impl Loader {
             }
             b.fan_valid.push(s.fan.is_some());
             b.hull_masks.extend_from_slice(&s.mask);
+            b.teacher.extend(s.teacher.unwrap_or_default());
+            b.teacher_valid.push(s.teacher.is_some());
             b.names.push(s.name);
             b.datasets.push(s.dataset);
         }
@@ -1038,6 +1202,32 @@ impl Loader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn teacher_targets_are_the_measures_at_the_scores_quantile() {
+        // scores and measures are sorted separately: only their ranks pair up
+        let pairs: Vec<([f32; 3], [f32; 3])> = (0..5)
+            .map(|i| {
+                let s = (i + 1) as f32;
+                (
+                    [s, 10.0 - s, s],
+                    [(5 - i) as f32, i as f32, 10.0 * i as f32],
+                )
+            })
+            .collect();
+        let t = TeacherMap::new(&pairs).unwrap();
+        assert_eq!(t.len(), 5);
+        // 3 is the middle score of columns 0 and 2 → their middle measures 3 and 20; column 1's
+        // scores are 5..9, and 8 its fourth → its fourth measure, 3
+        assert_eq!(t.target([3.0, 8.0, 3.0]), [3.0, 3.0, 20.0]);
+        // beyond the range: the extremes; between two scores: halfway between their measures
+        assert_eq!(t.target([-1.0, 99.0, 99.0]), [1.0, 4.0, 40.0]);
+        assert_eq!(t.target([2.5, 5.5, 4.5]), [2.5, 0.5, 35.0]);
+        // ties share their mean rank
+        let tied = TeacherMap::new(&[([0.0; 3], [0.0; 3]), ([0.0; 3], [1.0; 3])]).unwrap();
+        assert_eq!(tied.target([0.0; 3]), [0.5; 3]);
+        assert!(TeacherMap::new(&pairs[..1]).is_none());
+    }
 
     #[test]
     fn patterns_are_prefixes_or_globs() {

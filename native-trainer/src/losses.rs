@@ -55,6 +55,68 @@ pub fn gap_loss(pred: Tensor<3>, gt: Tensor<3>, pairs: &[[usize; 2]]) -> Option<
     Some(l1(gap(pred), gap(gt)))
 }
 
+/// The blendshape teacher's ratios as MediaPipe point quadruples `(gap a, gap b, norm c,
+/// norm d)`, ratio `|p_a − p_b| / |p_c − p_d|`, in `smirk::evaluate::BLENDSHAPE_COLUMNS` order:
+/// inner-lip gap over the eye corners, then the left and the right eye's lid gap over its width
+/// (`data::teacher_measure` is `[mouth, 1 − left, 1 − right]` of these).
+pub const TEACHER_RATIOS: [[u32; 4]; 3] =
+    [[13, 14, 33, 263], [386, 374, 362, 263], [159, 145, 33, 133]];
+
+/// Where [`TEACHER_RATIOS`]' points sit in a model's landmark list; `None` if one is missing.
+pub fn teacher_points(indices: &[u32]) -> Option<[[usize; 4]; 3]> {
+    let at = |mp: u32| indices.iter().position(|&i| i == mp);
+    let mut out = [[0usize; 4]; 3];
+    for (o, q) in out.iter_mut().zip(TEACHER_RATIOS) {
+        for (x, mp) in o.iter_mut().zip(q) {
+            *x = at(mp)?;
+        }
+    }
+    Some(out)
+}
+
+/// The blendshape teacher's loss: mean |ratio − target ratio| over the rows in `rows` and the
+/// three [`TEACHER_RATIOS`] of the projected landmarks `pred` (`[N, K, 2]`, `points` from
+/// [`teacher_points`]); `targets` are the batch's `N x 3` `data::teacher_measure`s, host side
+/// (eyes as closures, `1 − ratio`). `None` without rows. Distances are `sqrt(d² + 1e-8)`, so a
+/// shut eye has a finite gradient.
+pub fn teacher_loss(
+    pred: Tensor<3>,
+    targets: &[f32],
+    rows: &[usize],
+    points: &[[usize; 4]; 3],
+) -> Option<Tensor<1>> {
+    if rows.is_empty() {
+        return None;
+    }
+    let device = pred.device();
+    let ints = |v: Vec<i64>| {
+        let n = v.len();
+        Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
+    };
+    let p = pred.select(0, ints(rows.iter().map(|&r| r as i64).collect()));
+    let col = |k: usize| ints(points.iter().map(|q| q[k] as i64).collect());
+    let dist = |a: usize, b: usize| {
+        (p.clone().select(1, col(a)) - p.clone().select(1, col(b)))
+            .powi_scalar(2)
+            .sum_dim(2)
+            .add_scalar(1e-8)
+            .sqrt()
+    };
+    let r = rows.len();
+    let ratio = (dist(0, 1) / dist(2, 3)).reshape([r, 3]);
+    let want: Vec<f32> = rows
+        .iter()
+        .flat_map(|&i| {
+            let t = &targets[3 * i..3 * i + 3];
+            [t[0], 1.0 - t[1], 1.0 - t[2]]
+        })
+        .collect();
+    Some(l1(
+        ratio,
+        Tensor::<2>::from_data(TensorData::new(want, [r, 3]), &device),
+    ))
+}
+
 /// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
 /// `use_base_model_for_regularization: False`).
 pub fn regularizer(x: Tensor<2>) -> Tensor<1> {
@@ -167,6 +229,47 @@ mod tests {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .unwrap()[0]
+    }
+
+    #[test]
+    fn teacher_loss_is_zero_on_the_points_own_measures_and_l1_off_them() {
+        let device = Device::default();
+        let idx = [13u32, 14, 33, 263, 386, 374, 362, 159, 145, 133];
+        let pts: [[f32; 2]; 10] = [
+            [0.0, 0.5],
+            [0.0, 0.6],
+            [-0.4, -0.2],
+            [0.4, -0.2],
+            [0.25, -0.22],
+            [0.25, -0.17],
+            [0.1, -0.2],
+            [-0.25, -0.21],
+            [-0.25, -0.19],
+            [-0.1, -0.2],
+        ];
+        // the host measure on the 478-point layout, as the data loader computes targets
+        let mut all = vec![[0.0f32; 2]; 478];
+        for (&i, p) in idx.iter().zip(&pts) {
+            all[i as usize] = *p;
+        }
+        let m = crate::data::teacher_measure(&all).unwrap();
+        // by hand: mouth 0.1 / 0.8; left eye 1 − 0.05 / 0.3; right eye 1 − 0.02 / 0.3
+        for (a, b) in m.iter().zip([0.125, 1.0 - 0.05 / 0.3, 1.0 - 0.02 / 0.3]) {
+            assert!((a - b).abs() < 1e-5, "{m:?}");
+        }
+        let points = teacher_points(&idx).unwrap();
+        assert!(teacher_points(&idx[1..]).is_none());
+        // two samples; row 1 is left out by `rows`
+        let flat: Vec<f32> = pts.iter().chain(&pts).flatten().copied().collect();
+        let pred = Tensor::<3>::from_data(TensorData::new(flat, [2, 10, 2]), &device);
+        let mut targets = [m, [9.0; 3]].concat();
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points).unwrap());
+        assert!(l.abs() < 1e-5, "{l}");
+        targets[0] += 0.3; // mouth target 0.3 wider, right eye 0.06 more closed
+        targets[2] += 0.06;
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points).unwrap());
+        assert!((l - 0.12).abs() < 1e-5, "{l}");
+        assert!(teacher_loss(pred, &targets, &[], &points).is_none());
     }
 
     #[test]

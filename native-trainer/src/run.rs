@@ -51,8 +51,20 @@ impl Run {
     }
 
     /// As [`Run::open`], data-parallel over `devices` (the first is the main one).
-    pub fn open_multi(cfg: Config, resume: Option<&Path>, devices: &[Device]) -> Result<Self> {
+    pub fn open_multi(mut cfg: Config, resume: Option<&Path>, devices: &[Device]) -> Result<Self> {
         let bundle = Bundle::from_bytes(&fs::read(Path::new(&cfg.model))?)?;
+        // Fine-tuning a bundle whose pose and shape encoders see a resized crop keeps feeding
+        // them that size unless the config says otherwise (a larger crop costs them accuracy).
+        if cfg.data.pose_shape_image_size.is_none()
+            && let Some(p) = bundle.manifest.pose_shape_image_size
+            && p < cfg.data.image_size
+        {
+            eprintln!(
+                "data.pose_shape_image_size = {p}, from the starting bundle's manifest (set it to \
+                 data.image_size to feed pose and shape the whole crop)"
+            );
+            cfg.data.pose_shape_image_size = Some(p);
+        }
         let bank = match &cfg.templates {
             Some(dir) => TemplateBank::from_famos_dir(Path::new(dir), cfg.arch.num_expression)
                 .map_err(SmirkError::Invalid)?,
@@ -75,6 +87,19 @@ impl Run {
             ));
         }
         let loader = Loader::new(datasets(&d.train)?, lc)?;
+        if cfg.train.loss_weights.teacher > 0.0 {
+            let t = loader.teacher().ok_or_else(|| {
+                SmirkError::Invalid(
+                    "train.loss_weights.teacher > 0 but no training item has both blendshape \
+                     scores and landmarks (do the blendshapes tables' names match the images'?)"
+                        .into(),
+                )
+            })?;
+            eprintln!(
+                "blendshape teacher: targets from {} training items' scores",
+                t.len()
+            );
+        }
         let validation = datasets(&d.validation)?;
         let mut trainer = Trainer::new_multi(cfg.clone(), &bundle, bank, devices)?;
         if let Some(dir) = resume {

@@ -80,6 +80,8 @@ pub struct Trainer {
     /// Positions of `losses::EYE_PAIRS` / `LIP_PAIRS` in the model's landmarks.
     eye_pairs: Vec<[usize; 2]>,
     lip_pairs: Vec<[usize; 2]>,
+    /// The blendshape teacher's points among the model's landmarks (`None`: the model lacks one).
+    teacher_points: Option<[[usize; 4]; 3]>,
     /// Iterations done.
     pub iteration: u64,
 }
@@ -347,6 +349,18 @@ impl Trainer {
         } else {
             None
         };
+        let teacher_points = losses::teacher_points(&bundle.assets.mediapipe_indices);
+        if cfg.train.loss_weights.teacher > 0.0 && teacher_points.is_none() {
+            return Err(SmirkError::missing(
+                "the model's MediaPipe landmarks (for train.loss_weights.teacher)",
+                losses::TEACHER_RATIOS
+                    .iter()
+                    .flatten()
+                    .filter(|mp| !bundle.assets.mediapipe_indices.contains(mp))
+                    .map(|mp| format!("point {mp}"))
+                    .collect(),
+            ));
+        }
         let t = &cfg.train;
         let encoder_optim = AdamConfig::new().init();
         let translator_optim = AdamConfig::new()
@@ -368,6 +382,7 @@ impl Trainer {
             bank,
             eye_pairs: losses::landmark_pairs(&bundle.assets.mediapipe_indices, &losses::EYE_PAIRS),
             lip_pairs: losses::landmark_pairs(&bundle.assets.mediapipe_indices, &losses::LIP_PAIRS),
+            teacher_points,
             iteration: 0,
         })
     }
@@ -631,10 +646,21 @@ impl Trainer {
                     .flatten()
                     .map(|l| (name, weight, l))
             });
+            let teacher = match (w.teacher > 0.0, &self.teacher_points) {
+                (true, Some(points)) => {
+                    let rows: Vec<usize> = (0..m)
+                        .filter(|&j| batch.teacher_valid[r.start + j])
+                        .collect();
+                    let targets = &batch.teacher[3 * r.start..3 * r.end];
+                    losses::teacher_loss(lmk.clone(), targets, &rows, points)
+                }
+                _ => None,
+            };
             let lmk_mp = losses::mse(lmk, gt_mp);
             add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
             let mut total = lmk_mp * w.landmark_loss;
-            for (name, weight, l) in gaps.into_iter().flatten() {
+            let teacher = teacher.map(|l| ("teacher_loss", w.teacher, l));
+            for (name, weight, l) in gaps.into_iter().flatten().chain(teacher) {
                 add(&mut losses, name, scalar(&l)?, r);
                 total = total + l * weight;
             }

@@ -57,6 +57,8 @@ fn doubled(b: &smirk_trainer::data::Batch) -> smirk_trainer::data::Batch {
         len: 2 * b.len,
         names: [b.names.clone(), b.names.clone()].concat(),
         datasets: [b.datasets.clone(), b.datasets.clone()].concat(),
+        teacher: twice(&b.teacher),
+        teacher_valid: [b.teacher_valid.clone(), b.teacher_valid.clone()].concat(),
     }
 }
 

@@ -201,3 +201,121 @@ fn eye_closure_and_lip_gap_terms_train_and_are_logged() {
         }
     }
 }
+
+/// A blendshape table for `../shared/data/london`'s photos (every other one), with scores that
+/// rise with the name's position.
+fn london_blendshapes(path: &Path) {
+    use smirk::io::{ArrayData, NdArray, read_npz, write_npz};
+    let lm = read_npz(&fs::read(&shared("data/london/landmarks.npz")).unwrap()).unwrap();
+    let names: Vec<String> = lm["names"]
+        .to_strings()
+        .unwrap()
+        .into_iter()
+        .step_by(2)
+        .collect();
+    let n = names.len();
+    let cats = ["eyeBlinkLeft", "jawOpen", "eyeBlinkRight"]
+        .map(String::from)
+        .to_vec();
+    let scores: Vec<f32> = (0..n * 3).map(|i| (i / 3) as f32 / n as f32).collect();
+    let arr = |shape, data| NdArray::new(shape, data).unwrap();
+    let bytes = write_npz(&[
+        ("names", &arr(vec![n], ArrayData::Str(names))),
+        ("categories", &arr(vec![3], ArrayData::Str(cats))),
+        ("scores", &arr(vec![n, 3], ArrayData::F32(scores))),
+    ])
+    .unwrap();
+    fs::write(path, &bytes).unwrap();
+}
+
+#[test]
+fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
+    let device = Device::default();
+    let model = model_bundle();
+    let out = tmp("teacher");
+    let table = out.join("bs.npz");
+    london_blendshapes(&table);
+    let base = config(&model, &out, 2).with_overrides(&[
+        "train.loss_weights.teacher=10.0".into(),
+        "train.batch_size=2".into(),
+    ]);
+    // no blendshapes on any training dataset: refused by the config check, naming the key
+    let e = base.clone().unwrap_err();
+    assert!(e.contains("blendshapes"), "{e}");
+    let mut c = config(&model, &out, 2);
+    c.data.train[0].blendshapes = Some(table.clone());
+    let c = c
+        .with_overrides(&[
+            "train.loss_weights.teacher=10.0".into(),
+            "train.batch_size=2".into(),
+        ])
+        .unwrap();
+    let mut run = Run::open(c.clone(), None, &device).unwrap();
+    let t = run
+        .loader
+        .teacher()
+        .expect("a teacher from the scored items");
+    assert!(t.len() > 10 && t.len() < 200, "{}", t.len());
+    run.train(Arc::new(AtomicBool::new(false))).unwrap();
+    for x in losses(&out) {
+        let v = x["teacher_loss"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("not logged: {x}"));
+        assert!(v.is_finite() && v >= 0.0, "{x}");
+    }
+    // a table whose names match none of the training photos
+    let mut other = c.clone();
+    other.data.train[0].include = vec!["smiling_front_".into()];
+    let odd = out.join("odd.npz");
+    {
+        use smirk::io::{ArrayData, NdArray, write_npz};
+        let arr = |shape, data| NdArray::new(shape, data).unwrap();
+        let cats = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"]
+            .map(String::from)
+            .to_vec();
+        let bytes = write_npz(&[
+            (
+                "names",
+                &arr(vec![1], ArrayData::Str(vec!["nobody.jpg".into()])),
+            ),
+            ("categories", &arr(vec![3], ArrayData::Str(cats))),
+            ("scores", &arr(vec![1, 3], ArrayData::F32(vec![0.5; 3]))),
+        ])
+        .unwrap();
+        fs::write(&odd, &bytes).unwrap();
+    }
+    other.data.train[0].blendshapes = Some(odd);
+    let e = Run::open(other.clone(), None, &device)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("no training item has both"), "{e}");
+    // a file that is not a table: the error names it
+    other.data.train[0].blendshapes = Some(model.clone());
+    let e = Run::open(other, None, &device)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        e.contains("blendshapes") && e.contains("model.bundle"),
+        "{e}"
+    );
+}
+
+#[test]
+fn pose_shape_image_size_comes_from_the_starting_bundle_unless_set() {
+    let device = Device::default();
+    let model = model_bundle();
+    let mut b = Bundle::from_bytes(&fs::read(&model).unwrap()).unwrap();
+    b.manifest.image_size = 64;
+    b.manifest.pose_shape_image_size = Some(32);
+    fs::write(&model, &b.to_bytes().unwrap()).unwrap();
+    let out = tmp("pose-shape");
+    let run = Run::open(config(&model, &out, 1), None, &device).unwrap();
+    assert_eq!(run.cfg.data.pose_shape_image_size, Some(32));
+    let c = config(&model, &out, 1)
+        .with_overrides(&["data.pose_shape_image_size=64".into()])
+        .unwrap();
+    let run = Run::open(c, None, &device).unwrap();
+    assert_eq!(run.cfg.data.pose_shape_image_size, Some(64));
+}
