@@ -179,7 +179,8 @@ struct Item {
     image: PathBuf,
     mediapipe: Points,
     fan: Option<Points>,
-    /// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] scores, when the dataset has a blendshape table with this name.
+    /// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] scores, when the dataset's blendshape table has
+    /// this name.
     scores: Option<[f32; 3]>,
 }
 
@@ -405,9 +406,7 @@ impl Dataset {
             })
             .collect()
     }
-}
 
-impl Dataset {
     /// Each item's blendshape scores and detected [`teacher_measure`], where it has both.
     pub fn teacher_pairs(&self) -> Vec<Option<([f32; 3], [f32; 3])>> {
         self.items
@@ -426,8 +425,8 @@ impl Dataset {
     }
 }
 
-/// The expression measures the blendshape teacher supervises, of MediaPipe points (478, or a
-/// model's projected landmarks through `indices`), in [`smirk::evaluate::BLENDSHAPE_COLUMNS`] order:
+/// The expression measures the blendshape teacher supervises, of MediaPipe's 478 points, in
+/// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] order:
 /// `[inner-lip gap / inter-ocular distance, left eye's closure, right eye's closure]`
 /// (`smirk evaluate`'s mouth opening and mesh eye closures).
 pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 3]> {

@@ -58,13 +58,20 @@ pub fn gap_loss(pred: Tensor<3>, gt: Tensor<3>, pairs: &[[usize; 2]]) -> Option<
 /// The blendshape teacher's ratios as MediaPipe point quadruples `(gap a, gap b, norm c,
 /// norm d)`, ratio `|p_a − p_b| / |p_c − p_d|`, in `smirk::evaluate::BLENDSHAPE_COLUMNS` order:
 /// inner-lip gap over the eye corners, then the left and the right eye's lid gap over its width
-/// (`data::teacher_measure` is `[mouth, 1 − left, 1 − right]` of these).
-pub const TEACHER_RATIOS: [[u32; 4]; 3] =
-    [[13, 14, 33, 263], [386, 374, 362, 263], [159, 145, 33, 133]];
+/// (`smirk evaluate`'s points; `data::teacher_measure` is `[mouth, 1 − left, 1 − right]`).
+pub const TEACHER_RATIOS: [[usize; 4]; 3] = {
+    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS as LIP, OUTER_EYE_CORNERS as IOD};
+    let ((lg, ln), (rg, rn)) = (EYES[1], EYES[0]);
+    [
+        [LIP[0], LIP[1], IOD[0], IOD[1]],
+        [lg[0], lg[1], ln[0], ln[1]],
+        [rg[0], rg[1], rn[0], rn[1]],
+    ]
+};
 
 /// Where [`TEACHER_RATIOS`]' points sit in a model's landmark list; `None` if one is missing.
 pub fn teacher_points(indices: &[u32]) -> Option<[[usize; 4]; 3]> {
-    let at = |mp: u32| indices.iter().position(|&i| i == mp);
+    let at = |mp: usize| indices.iter().position(|&i| i as usize == mp);
     let mut out = [[0usize; 4]; 3];
     for (o, q) in out.iter_mut().zip(TEACHER_RATIOS) {
         for (x, mp) in o.iter_mut().zip(q) {

@@ -356,7 +356,7 @@ impl Trainer {
                 losses::TEACHER_RATIOS
                     .iter()
                     .flatten()
-                    .filter(|mp| !bundle.assets.mediapipe_indices.contains(mp))
+                    .filter(|&&mp| !bundle.assets.mediapipe_indices.contains(&(mp as u32)))
                     .map(|mp| format!("point {mp}"))
                     .collect(),
             ));
