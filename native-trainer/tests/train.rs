@@ -202,11 +202,25 @@ fn eye_closure_and_lip_gap_terms_train_and_are_logged() {
     }
 }
 
+/// A blendshape table at `path`: `names`, the categories `cats`, one row of scores per name.
+fn write_blendshapes(path: &Path, names: Vec<String>, cats: &[&str], scores: Vec<f32>) {
+    use smirk::io::{ArrayData, NdArray, write_npz};
+    let (n, k) = (names.len(), cats.len());
+    let arr = |shape, data| NdArray::new(shape, data).unwrap();
+    let cats = cats.iter().map(|c| c.to_string()).collect();
+    let bytes = write_npz(&[
+        ("names", &arr(vec![n], ArrayData::Str(names))),
+        ("categories", &arr(vec![k], ArrayData::Str(cats))),
+        ("scores", &arr(vec![n, k], ArrayData::F32(scores))),
+    ])
+    .unwrap();
+    fs::write(path, &bytes).unwrap();
+}
+
 /// A blendshape table for `../shared/data/london`'s photos (every other one), with scores that
 /// rise with the name's position.
 fn london_blendshapes(path: &Path) {
-    use smirk::io::{ArrayData, NdArray, read_npz, write_npz};
-    let lm = read_npz(&fs::read(&shared("data/london/landmarks.npz")).unwrap()).unwrap();
+    let lm = smirk::io::read_npz(&fs::read(&shared("data/london/landmarks.npz")).unwrap()).unwrap();
     let names: Vec<String> = lm["names"]
         .to_strings()
         .unwrap()
@@ -214,18 +228,13 @@ fn london_blendshapes(path: &Path) {
         .step_by(2)
         .collect();
     let n = names.len();
-    let cats = ["eyeBlinkLeft", "jawOpen", "eyeBlinkRight"]
-        .map(String::from)
-        .to_vec();
     let scores: Vec<f32> = (0..n * 3).map(|i| (i / 3) as f32 / n as f32).collect();
-    let arr = |shape, data| NdArray::new(shape, data).unwrap();
-    let bytes = write_npz(&[
-        ("names", &arr(vec![n], ArrayData::Str(names))),
-        ("categories", &arr(vec![3], ArrayData::Str(cats))),
-        ("scores", &arr(vec![n, 3], ArrayData::F32(scores))),
-    ])
-    .unwrap();
-    fs::write(path, &bytes).unwrap();
+    write_blendshapes(
+        path,
+        names,
+        &["eyeBlinkLeft", "jawOpen", "eyeBlinkRight"],
+        scores,
+    );
 }
 
 #[test]
@@ -267,23 +276,12 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
     let mut other = c.clone();
     other.data.train[0].include = vec!["smiling_front_".into()];
     let odd = out.join("odd.npz");
-    {
-        use smirk::io::{ArrayData, NdArray, write_npz};
-        let arr = |shape, data| NdArray::new(shape, data).unwrap();
-        let cats = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"]
-            .map(String::from)
-            .to_vec();
-        let bytes = write_npz(&[
-            (
-                "names",
-                &arr(vec![1], ArrayData::Str(vec!["nobody.jpg".into()])),
-            ),
-            ("categories", &arr(vec![3], ArrayData::Str(cats))),
-            ("scores", &arr(vec![1, 3], ArrayData::F32(vec![0.5; 3]))),
-        ])
-        .unwrap();
-        fs::write(&odd, &bytes).unwrap();
-    }
+    write_blendshapes(
+        &odd,
+        vec!["nobody.jpg".into()],
+        &["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"],
+        vec![0.5; 3],
+    );
     other.data.train[0].blendshapes = Some(odd);
     let e = Run::open(other.clone(), None, &device)
         .err()
