@@ -37,6 +37,7 @@ for s in "$@"; do SETS+=(--set "$s"); done
 WEIGHTS_NAME="smirk-rs open default v8: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher"
 
 echo "== stage 1: pretraining the encoders" >&2
+rm -rf "$WORK/runs/open-pretrain"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/pretrain.toml \
   --set "model=\"$WORK/open-face-model.bundle\"" --set "output_dir=\"$WORK/runs/open-pretrain\"" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/pretrain.toml \
@@ -45,6 +46,7 @@ echo "== stage 1: pretraining the encoders" >&2
   --weights-name "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"
 
 echo "== stage 2: core (reconstruction + cycle paths)" >&2
+rm -rf "$WORK/runs/open-core"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -58,6 +60,7 @@ echo "== stage 2: core (reconstruction + cycle paths)" >&2
 GAPS=(--set train.iterations=450 --set train.save_every=50 --set train.validate_every=150
   --set train.lr=3e-4 --set train.loss_weights.eye_closure=20.0 --set train.loss_weights.lip_gap=20.0)
 echo "== stage 3: eye-closure and lip-gap fine-tuning" >&2
+rm -rf "$WORK/runs/open-gaps"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-core.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps\"" "${GAPS[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -71,6 +74,7 @@ GAPS4=(--set train.iterations=1500 --set train.save_every=250 --set train.valida
   --set train.visualize_every=250 --set train.lr=3e-4
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0)
 echo "== stage 4: gap terms 150 / 100" >&2
+rm -rf "$WORK/runs/open-gaps4"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-gaps.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps4\"" "${GAPS4[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -83,6 +87,7 @@ echo "== stage 4: gap terms 150 / 100" >&2
 # 9% of the draws): a uniform draw hardly shows the networks a closed eye.
 BAL5=("${GAPS4[@]}" --set data.expression_balance=0.5)
 echo "== stage 5: expression-balanced draws" >&2
+rm -rf "$WORK/runs/open-balance5"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-gaps4.bundle\"" --set "output_dir=\"$WORK/runs/open-balance5\"" "${BAL5[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -98,6 +103,7 @@ BAL6=(--set train.iterations=1000 --set train.save_every=250 --set train.validat
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
   --set data.expression_balance=0.5)
 echo "== stage 6: the encoder at the translator's learning rate" >&2
+rm -rf "$WORK/runs/open-balance6"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -113,6 +119,7 @@ SPLIT7=(--set train.iterations=750 --set train.save_every=250 --set train.valida
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
   --set data.expression_balance=0.5 --set data.image_size=128 --set data.pose_shape_image_size=96)
 echo "== stage 7: the expression encoder on 128 px crops" >&2
+rm -rf "$WORK/runs/open-split128"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-balance6.bundle\"" --set "output_dir=\"$WORK/runs/open-split128\"" "${SPLIT7[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -128,6 +135,7 @@ bash open-model/blendshapes.sh
 SCORED="data.train=[{path=\"$SHARED/data/utkface\", exclude=[\"*9.jpg.chip.jpg\"], percentage=0.8, blendshapes=\"$WORK/utkface-blendshapes.npz\"}, {path=\"$SHARED/data/london\", include=[\"neutral_front_\", \"canada_\"], percentage=0.2, blendshapes=\"$WORK/london-blendshapes.npz\"}]"
 TEACH8=("${SPLIT7[@]}" --set train.loss_weights.teacher=60.0 --set "$SCORED")
 echo "== stage 8: the blendshape teacher" >&2
+rm -rf "$WORK/runs/open-teacher128"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-split128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128\"" "${TEACH8[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -136,6 +144,7 @@ echo "== stage 8: the blendshape teacher" >&2
   --weights-name "smirk-rs open default, stage 8 (the blendshape teacher, 750 iterations)"
 # Stage 9: stage 8 again from its bundle (a second cosine schedule): the eyes kept improving.
 echo "== stage 9: the blendshape teacher, 750 more" >&2
+rm -rf "$WORK/runs/open-teacher128b"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-teacher128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128b\"" "${TEACH8[@]}" "${SETS[@]}"
 "$T" export --device "$DEVICE" --config open-model/configs/core.toml \
@@ -146,6 +155,7 @@ echo "== stage 9: the blendshape teacher, 750 more" >&2
 # ranks as stage 9 with the landmarks closer (held-out NME 0.0527 -> 0.0514 and 0.0510 -> 0.0480).
 TEACH10=("${TEACH8[@]}" --set train.iterations=500)
 echo "== stage 10: the blendshape teacher, 500 more" >&2
+rm -rf "$WORK/runs/open-teacher128c"  # a fresh run (the trainer refuses a used output_dir)
 "$T" train --device "$DEVICE" --config open-model/configs/core.toml \
   --set "model=\"$WORK/open-teacher128b.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128c\"" "${TEACH10[@]}" "${SETS[@]}"
 mkdir -p assets open-model/results

@@ -30,6 +30,53 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
     }
 }
 
+/// A fresh run must not append to another run's log or mix its checkpoints with its own.
+fn refuse_used_output_dir(out: &Path) -> Result<()> {
+    let log = out.join("losses.jsonl");
+    let used = std::fs::metadata(&log)
+        .map(|m| m.len() > 0)
+        .unwrap_or(false)
+        || out.join("checkpoints").join("latest").is_file();
+    if used {
+        return Err(SmirkError::Invalid(format!(
+            "output_dir {} already holds a run (losses.jsonl or checkpoints/latest): resume it \
+             with --resume {0}, or pick another output_dir, or delete that one",
+            out.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Resuming at `iteration`: drop the log's lines from that iteration on (an older checkpoint
+/// than the log's end, e.g. after a crash), so the log reads as one uninterrupted run.
+fn trim_log(log: &Path, iteration: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(log) else {
+        return Ok(());
+    };
+    let keep = |line: &&str| {
+        let v: serde_json::Value = match serde_json::from_str(line) {
+            Ok(v) => v,
+            Err(_) => return false, // a line cut short by the crash
+        };
+        let it = v["iteration"].as_u64().unwrap_or(0);
+        // validation at N is logged after step N - 1, with the checkpoint at N
+        if v.get("validation").is_some() {
+            it <= iteration
+        } else {
+            it < iteration
+        }
+    };
+    let kept: Vec<&str> = text.lines().filter(keep).collect();
+    if kept.len() != text.lines().count() {
+        let mut t = kept.join("\n");
+        if !t.is_empty() {
+            t.push('\n');
+        }
+        std::fs::write(log, t).map_err(io_err(log))?;
+    }
+    Ok(())
+}
+
 fn datasets(sources: &[DataSource]) -> Result<Vec<Dataset>> {
     sources.iter().map(Dataset::open).collect()
 }
@@ -106,6 +153,10 @@ impl Run {
             load_checkpoint(&mut trainer, dir)?;
         }
         let out = PathBuf::from(&cfg.output_dir);
+        match resume {
+            None => refuse_used_output_dir(&out)?,
+            Some(_) => trim_log(&out.join("losses.jsonl"), trainer.iteration)?,
+        }
         std::fs::create_dir_all(out.join("checkpoints")).map_err(io_err(&out))?;
         std::fs::create_dir_all(out.join("grids")).map_err(io_err(&out))?;
         fs::write(&out.join("config.toml"), cfg.to_toml().as_bytes())?;

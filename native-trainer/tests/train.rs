@@ -102,6 +102,28 @@ fn tiny_run_learns_resumes_exactly_and_exports() {
     for (x, y) in la.iter().zip(&lb) {
         assert_eq!(x, y, "resumed run diverged");
     }
+    // Resumed again from the older checkpoint at 12: the log's lines from 12 on are replaced,
+    // not appended to, so it still reads as the uninterrupted run.
+    let mut b3 = Run::open(
+        config(&model, &out_b, 24),
+        Some(&out_b.join("checkpoints/iter_000012")),
+        &device,
+    )
+    .unwrap();
+    assert_eq!(b3.trainer.iteration, 12);
+    assert_eq!(losses(&out_b).len(), 12);
+    b3.train(Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(losses(&out_b), la);
+    // A fresh run into a used output_dir is refused, naming it, and leaves the log alone.
+    let e = Run::open(config(&model, &out_a, 24), None, &device)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        e.contains("already holds a run") && e.contains(&out_a.display().to_string()),
+        "{e}"
+    );
+    assert_eq!(losses(&out_a), la);
 
     // The export loads in the library and reconstructs a photo.
     let bundle = a
