@@ -78,6 +78,9 @@ pub struct LossWeights {
     /// MediaPipe's blendshape scores; needs `blendshapes` on a training dataset. 0 (off) by
     /// default.
     pub teacher: f64,
+    /// The teacher's two eye columns weighted by this relative to its mouth column (1: all
+    /// three alike), so the eyes can be taught harder without pushing mouths off the landmarks.
+    pub teacher_eye_scale: f64,
 }
 
 impl Default for LossWeights {
@@ -94,6 +97,7 @@ impl Default for LossWeights {
             eye_closure: 0.0,
             lip_gap: 0.0,
             teacher: 0.0,
+            teacher_eye_scale: 1.0,
         }
     }
 }
@@ -306,6 +310,7 @@ impl Config {
             w.eye_closure,
             w.lip_gap,
             w.teacher,
+            w.teacher_eye_scale,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),

@@ -81,16 +81,17 @@ pub fn teacher_points(indices: &[u32]) -> Option<[[usize; 4]; 3]> {
     Some(out)
 }
 
-/// The blendshape teacher's loss: mean |ratio − target ratio| over the rows in `rows` and the
-/// three [`TEACHER_RATIOS`] of the projected landmarks `pred` (`[N, K, 2]`, `points` from
-/// [`teacher_points`]); `targets` are the batch's `N x 3` `data::teacher_measure`s, host side
-/// (eyes as closures, `1 − ratio`). `None` without rows. Distances are `sqrt(d² + 1e-8)`, so a
-/// shut eye has a finite gradient.
+/// The blendshape teacher's loss: mean `w_c |ratio − target ratio|` over the rows in `rows`
+/// and the three [`TEACHER_RATIOS`] `c` of the projected landmarks `pred` (`[N, K, 2]`, `points`
+/// from [`teacher_points`]), `w = [1, eye_scale, eye_scale]`; `targets` are the batch's `N x 3`
+/// `data::teacher_measure`s, host side (eyes as closures, `1 − ratio`). `None` without rows.
+/// Distances are `sqrt(d² + 1e-8)`, so a shut eye has a finite gradient.
 pub fn teacher_loss(
     pred: Tensor<3>,
     targets: &[f32],
     rows: &[usize],
     points: &[[usize; 4]; 3],
+    eye_scale: f32,
 ) -> Option<Tensor<1>> {
     if rows.is_empty() {
         return None;
@@ -118,10 +119,15 @@ pub fn teacher_loss(
             [t[0], 1.0 - t[1], 1.0 - t[2]]
         })
         .collect();
-    Some(l1(
-        ratio,
-        Tensor::<2>::from_data(TensorData::new(want, [r, 3]), &device),
-    ))
+    let want = Tensor::<2>::from_data(TensorData::new(want, [r, 3]), &device);
+    if eye_scale == 1.0 {
+        return Some(l1(ratio, want));
+    }
+    let w = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0, eye_scale, eye_scale], [1, 3]),
+        &device,
+    );
+    Some(((ratio - want).abs() * w).mean())
 }
 
 /// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
@@ -270,13 +276,16 @@ mod tests {
         let flat: Vec<f32> = pts.iter().chain(&pts).flatten().copied().collect();
         let pred = Tensor::<3>::from_data(TensorData::new(flat, [2, 10, 2]), &device);
         let mut targets = [m, [9.0; 3]].concat();
-        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points).unwrap());
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 1.0).unwrap());
         assert!(l.abs() < 1e-5, "{l}");
         targets[0] += 0.3; // mouth target 0.3 wider, right eye 0.06 more closed
         targets[2] += 0.06;
-        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points).unwrap());
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 1.0).unwrap());
         assert!((l - 0.12).abs() < 1e-5, "{l}");
-        assert!(teacher_loss(pred, &targets, &[], &points).is_none());
+        // the eyes' column weighted 5x: (0.3 + 5 * 0.06) / 3
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 5.0).unwrap());
+        assert!((l - 0.2).abs() < 1e-5, "{l}");
+        assert!(teacher_loss(pred, &targets, &[], &points, 1.0).is_none());
     }
 
     #[test]

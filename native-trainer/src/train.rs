@@ -652,7 +652,13 @@ impl Trainer {
                         .filter(|&j| batch.teacher_valid[r.start + j])
                         .collect();
                     let targets = &batch.teacher[3 * r.start..3 * r.end];
-                    losses::teacher_loss(lmk.clone(), targets, &rows, points)
+                    losses::teacher_loss(
+                        lmk.clone(),
+                        targets,
+                        &rows,
+                        points,
+                        w.teacher_eye_scale as f32,
+                    )
                 }
                 _ => None,
             };
