@@ -209,6 +209,14 @@ impl PointwiseHwc {
             });
             out
         };
+        // Expansions (few inputs, many outputs) run faster on the direct kernel than on gemm
+        // at every map size (the encoder 3% faster); projections' long reductions do not.
+        #[cfg(target_arch = "x86_64")]
+        if self.cin < self.cout && std::is_x86_feature_detected!("avx512f") {
+            let mut out = Hwc::scratch(x.h, x.w, self.cout);
+            self.forward_band(&x.data[..px * self.cin], &mut out.data, skip);
+            return out;
+        }
         #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
         let out = {
             let n = px * self.cout;
@@ -1040,6 +1048,10 @@ mod tests {
             (3, 17, 5, 7),
             (24, 72, 5, 7),
             (40, 40, 1, 1),
+            // the deep layers' shapes: an expansion on the direct kernel (three 64-channel
+            // blocks, the last partial) and a projection on gemm
+            (80, 184, 7, 9),
+            (184, 80, 7, 9),
         ] {
             let x = fmap(cin, h, wd, 1);
             let w = rand(cout * cin, 2);
