@@ -78,9 +78,25 @@ pub struct LossWeights {
     /// MediaPipe's blendshape scores; needs `blendshapes` on a training dataset. 0 (off) by
     /// default.
     pub teacher: f64,
-    /// The teacher's two eye columns weighted by this relative to its mouth column (1: all
-    /// three alike), so the eyes can be taught harder without pushing mouths off the landmarks.
+    /// The teacher's columns' weights relative to `teacher`: the lip gap's, the two eyes' and
+    /// the jaw opening's (nose base to lower lip, taught from `jawOpen` too; off by default),
+    /// so that each can be taught harder or not at all.
+    pub teacher_mouth_scale: f64,
     pub teacher_eye_scale: f64,
+    pub teacher_jaw_scale: f64,
+}
+
+impl LossWeights {
+    /// The blendshape teacher's per-column weights relative to `teacher`, in
+    /// `data::teacher_measure`'s order (lip gap, left eye, right eye, jaw).
+    pub fn teacher_columns(&self) -> [f32; 4] {
+        let (m, e, j) = (
+            self.teacher_mouth_scale as f32,
+            self.teacher_eye_scale as f32,
+            self.teacher_jaw_scale as f32,
+        );
+        [m, e, e, j]
+    }
 }
 
 impl Default for LossWeights {
@@ -97,7 +113,9 @@ impl Default for LossWeights {
             eye_closure: 0.0,
             lip_gap: 0.0,
             teacher: 0.0,
+            teacher_mouth_scale: 1.0,
             teacher_eye_scale: 1.0,
+            teacher_jaw_scale: 0.0,
         }
     }
 }
@@ -310,7 +328,9 @@ impl Config {
             w.eye_closure,
             w.lip_gap,
             w.teacher,
+            w.teacher_mouth_scale,
             w.teacher_eye_scale,
+            w.teacher_jaw_scale,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
@@ -321,6 +341,11 @@ impl Config {
             "train.loss_weights.emotion_loss > 0 needs a frozen emotion-recognition network: \
              set emotion_network to EMOCA's ResNet-50 emotion checkpoint (the .ckpt the \
              official code loads), or set emotion_loss = 0",
+        )?;
+        check(
+            w.teacher == 0.0 || w.teacher_columns().iter().any(|&c| c > 0.0),
+            "train.loss_weights.teacher > 0 but teacher_mouth_scale, teacher_eye_scale and \
+             teacher_jaw_scale are all 0",
         )?;
         check(
             w.teacher == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
@@ -415,6 +440,13 @@ mod tests {
         .unwrap();
         assert_eq!(c.emotion_network.as_deref(), Some("emotion.ckpt"));
         assert!(Config::from_toml("emotion_network = \"\"\n").is_err());
+        let e = Config::from_toml(
+            "[train.loss_weights]\nteacher = 1.0\nteacher_mouth_scale = 0.0\nteacher_eye_scale = 0.0\n",
+        )
+        .unwrap_err();
+        assert!(e.contains("all 0"), "{e}");
+        let e = Config::from_toml("[train.loss_weights]\nteacher_jaw_scale = -1.0\n").unwrap_err();
+        assert!(e.contains("≥ 0"), "{e}");
         let c = Config::from_toml("vgg16_weights = \"vgg16-397923af.pth\"\n").unwrap();
         assert_eq!(c.vgg16_weights.as_deref(), Some("vgg16-397923af.pth"));
     }

@@ -408,7 +408,7 @@ impl Dataset {
     }
 
     /// Each item's blendshape scores and detected [`teacher_measure`], where it has both.
-    pub fn teacher_pairs(&self) -> Vec<Option<([f32; 3], [f32; 3])>> {
+    pub fn teacher_pairs(&self) -> Vec<Option<([f32; 3], [f32; 4])>> {
         self.items
             .iter()
             .map(|it| {
@@ -425,18 +425,21 @@ impl Dataset {
     }
 }
 
-/// The expression measures the blendshape teacher supervises, of MediaPipe's 478 points, in
-/// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] order:
-/// `[inner-lip gap / inter-ocular distance, left eye's closure, right eye's closure]`
-/// (`smirk evaluate`'s mouth opening and mesh eye closures).
-pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 3]> {
-    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, landmark_ratio};
+/// The expression measures the blendshape teacher supervises, of MediaPipe's 478 points:
+/// `[inner-lip gap / inter-ocular distance, left eye's closure, right eye's closure, nose base
+/// to lower inner lip / inter-ocular distance]` (`smirk evaluate`'s mouth opening, mesh eye
+/// closures and jaw opening), each taught from the score [`TEACHER_SCORE`] names.
+pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 4]> {
+    use smirk::evaluate::{
+        EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, landmark_ratio,
+    };
     let all: Vec<u32> = (0..points.len() as u32).collect();
     let ratio = |g, n| landmark_ratio(points, &all, g, n).ok();
     let m = [
         ratio(INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS)?,
         1.0 - ratio(EYES[1].0, EYES[1].1)?,
         1.0 - ratio(EYES[0].0, EYES[0].1)?,
+        ratio(JAW_POINTS, OUTER_EYE_CORNERS)?,
     ];
     m.iter().all(|v| v.is_finite()).then_some(m)
 }
@@ -448,28 +451,32 @@ pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 3]> {
 /// whole face rather than four landmarks.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TeacherMap {
-    /// Per column, the training items' scores and measures, each sorted.
-    scores: [Vec<f32>; 3],
-    measures: [Vec<f32>; 3],
+    /// Per measure column, the training items' scores (of its [`TEACHER_SCORE`] column) and
+    /// measures, each sorted.
+    scores: [Vec<f32>; 4],
+    measures: [Vec<f32>; 4],
 }
+
+/// For each [`teacher_measure`] column, the [`smirk::evaluate::BLENDSHAPE_COLUMNS`] score
+/// that orders it: `jawOpen` for the lip gap and the jaw opening, `eyeBlinkLeft/Right` for
+/// the eyes.
+pub const TEACHER_SCORE: [usize; 4] = [0, 1, 2, 0];
 
 impl TeacherMap {
     /// From (scores, detected measures) pairs; `None` with fewer than 2.
-    pub fn new(pairs: &[([f32; 3], [f32; 3])]) -> Option<Self> {
+    pub fn new(pairs: &[([f32; 3], [f32; 4])]) -> Option<Self> {
         if pairs.len() < 2 {
             return None;
         }
-        let col = |side: usize, c: usize| {
-            let mut v: Vec<f32> = pairs
-                .iter()
-                .map(|(s, m)| if side == 0 { s[c] } else { m[c] })
-                .collect();
+        let sorted = |v: Vec<f32>| {
+            let mut v = v;
             v.sort_by(f32::total_cmp);
             v
         };
         Some(TeacherMap {
-            scores: [0, 1, 2].map(|c| col(0, c)),
-            measures: [0, 1, 2].map(|c| col(1, c)),
+            scores: [0, 1, 2, 3]
+                .map(|c| sorted(pairs.iter().map(|(s, _)| s[TEACHER_SCORE[c]]).collect())),
+            measures: [0, 1, 2, 3].map(|c| sorted(pairs.iter().map(|(_, m)| m[c]).collect())),
         })
     }
 
@@ -485,11 +492,12 @@ impl TeacherMap {
     /// The target measures of an item with these scores: a score's rank among the training
     /// scores as a fraction (ties share their mean rank; between two scores, halfway), then the
     /// measures' quantile there (linear between order statistics).
-    pub fn target(&self, scores: [f32; 3]) -> [f32; 3] {
-        [0, 1, 2].map(|c| {
+    pub fn target(&self, scores: [f32; 3]) -> [f32; 4] {
+        [0, 1, 2, 3].map(|c| {
             let (s, m) = (&self.scores[c], &self.measures[c]);
-            let below = s.partition_point(|&x| x < scores[c]);
-            let upto = s.partition_point(|&x| x <= scores[c]);
+            let score = scores[TEACHER_SCORE[c]];
+            let below = s.partition_point(|&x| x < score);
+            let upto = s.partition_point(|&x| x <= score);
             // a training score's own order statistic; between two, halfway
             let rank = (below + upto) as f64 / 2.0 - 0.5;
             let frac = (rank / (s.len() - 1) as f64).clamp(0.0, 1.0);
@@ -768,7 +776,7 @@ pub struct Batch {
     pub names: Vec<String>,
     /// Index of the dataset each sample came from.
     pub datasets: Vec<usize>,
-    /// `len x 3`: the blendshape teacher's target measures ([`teacher_measure`],
+    /// `len x 4`: the blendshape teacher's target measures ([`teacher_measure`],
     /// [`TeacherMap`]); zeros where `teacher_valid` is false.
     pub teacher: Vec<f32>,
     pub teacher_valid: Vec<bool>,
@@ -780,7 +788,7 @@ struct Sample {
     mp: Vec<[f32; 2]>,
     fan: Option<Vec<[f32; 2]>>,
     mask: Vec<f32>,
-    teacher: Option<[f32; 3]>,
+    teacher: Option<[f32; 4]>,
     name: String,
     dataset: usize,
 }
@@ -1177,7 +1185,7 @@ impl Loader {
             len: n,
             names: Vec::with_capacity(n),
             datasets: Vec::with_capacity(n),
-            teacher: Vec::with_capacity(n * 3),
+            teacher: Vec::with_capacity(n * 4),
             teacher_valid: Vec::with_capacity(n),
         };
         for s in samples {
@@ -1205,26 +1213,27 @@ mod tests {
     #[test]
     fn teacher_targets_are_the_measures_at_the_scores_quantile() {
         // scores and measures are sorted separately: only their ranks pair up
-        let pairs: Vec<([f32; 3], [f32; 3])> = (0..5)
+        let pairs: Vec<([f32; 3], [f32; 4])> = (0..5)
             .map(|i| {
                 let s = (i + 1) as f32;
                 (
                     [s, 10.0 - s, s],
-                    [(5 - i) as f32, i as f32, 10.0 * i as f32],
+                    [(5 - i) as f32, i as f32, 10.0 * i as f32, 100.0 - i as f32],
                 )
             })
             .collect();
         let t = TeacherMap::new(&pairs).unwrap();
         assert_eq!(t.len(), 5);
         // 3 is the middle score of columns 0 and 2 → their middle measures 3 and 20; column 1's
-        // scores are 5..9, and 8 its fourth → its fourth measure, 3
-        assert_eq!(t.target([3.0, 8.0, 3.0]), [3.0, 3.0, 20.0]);
+        // scores are 5..9, and 8 its fourth → its fourth measure, 3; the jaw (column 3) is
+        // ordered by column 0's score → its middle measure, 98
+        assert_eq!(t.target([3.0, 8.0, 3.0]), [3.0, 3.0, 20.0, 98.0]);
         // beyond the range: the extremes; between two scores: halfway between their measures
-        assert_eq!(t.target([-1.0, 99.0, 99.0]), [1.0, 4.0, 40.0]);
-        assert_eq!(t.target([2.5, 5.5, 4.5]), [2.5, 0.5, 35.0]);
+        assert_eq!(t.target([-1.0, 99.0, 99.0]), [1.0, 4.0, 40.0, 96.0]);
+        assert_eq!(t.target([2.5, 5.5, 4.5]), [2.5, 0.5, 35.0, 97.5]);
         // ties share their mean rank
-        let tied = TeacherMap::new(&[([0.0; 3], [0.0; 3]), ([0.0; 3], [1.0; 3])]).unwrap();
-        assert_eq!(tied.target([0.0; 3]), [0.5; 3]);
+        let tied = TeacherMap::new(&[([0.0; 3], [0.0; 4]), ([0.0; 3], [1.0; 4])]).unwrap();
+        assert_eq!(tied.target([0.0; 3]), [0.5; 4]);
         assert!(TeacherMap::new(&pairs[..1]).is_none());
     }
 

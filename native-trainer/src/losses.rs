@@ -56,44 +56,54 @@ pub fn gap_loss(pred: Tensor<3>, gt: Tensor<3>, pairs: &[[usize; 2]]) -> Option<
 }
 
 /// The blendshape teacher's ratios as MediaPipe point quadruples `(gap a, gap b, norm c,
-/// norm d)`, ratio `|p_a − p_b| / |p_c − p_d|`, in `smirk::evaluate::BLENDSHAPE_COLUMNS` order:
-/// inner-lip gap over the eye corners, then the left and the right eye's lid gap over its width
-/// (`smirk evaluate`'s points; `data::teacher_measure` is `[mouth, 1 − left, 1 − right]`).
-pub const TEACHER_RATIOS: [[usize; 4]; 3] = {
-    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS as LIP, OUTER_EYE_CORNERS as IOD};
+/// norm d)`, ratio `|p_a − p_b| / |p_c − p_d|`, in `data::teacher_measure`'s order: inner-lip
+/// gap over the eye corners, the left and the right eye's lid gap over its width, and the jaw
+/// opening (nose base to lower inner lip) over the eye corners (`smirk evaluate`'s points;
+/// `data::teacher_measure` is `[mouth, 1 − left, 1 − right, jaw]`).
+pub const TEACHER_RATIOS: [[usize; 4]; 4] = {
+    use smirk::evaluate::{
+        EYES, INNER_LIP_MIDPOINTS as LIP, JAW_POINTS as JAW, OUTER_EYE_CORNERS as IOD,
+    };
     let ((lg, ln), (rg, rn)) = (EYES[1], EYES[0]);
     [
         [LIP[0], LIP[1], IOD[0], IOD[1]],
         [lg[0], lg[1], ln[0], ln[1]],
         [rg[0], rg[1], rn[0], rn[1]],
+        [JAW[0], JAW[1], IOD[0], IOD[1]],
     ]
 };
 
-/// Where [`TEACHER_RATIOS`]' points sit in a model's landmark list; `None` if one is missing.
-pub fn teacher_points(indices: &[u32]) -> Option<[[usize; 4]; 3]> {
+/// Which columns of [`TEACHER_RATIOS`] are eye closures (targets `1 − ratio`).
+const TEACHER_CLOSURES: [bool; 4] = [false, true, true, false];
+
+/// Where each of [`TEACHER_RATIOS`]' points sits in a model's landmark list, per ratio;
+/// `None` for a ratio whose points the model lacks.
+pub fn teacher_points(indices: &[u32]) -> [Option<[usize; 4]>; 4] {
     let at = |mp: usize| indices.iter().position(|&i| i as usize == mp);
-    let mut out = [[0usize; 4]; 3];
-    for (o, q) in out.iter_mut().zip(TEACHER_RATIOS) {
+    TEACHER_RATIOS.map(|q| {
+        let mut o = [0usize; 4];
         for (x, mp) in o.iter_mut().zip(q) {
             *x = at(mp)?;
         }
-    }
-    Some(out)
+        Some(o)
+    })
 }
 
-/// The blendshape teacher's loss: mean `w_c |ratio − target ratio|` over the rows in `rows`
-/// and the three [`TEACHER_RATIOS`] `c` of the projected landmarks `pred` (`[N, K, 2]`, `points`
-/// from [`teacher_points`]), `w = [1, eye_scale, eye_scale]`; `targets` are the batch's `N x 3`
-/// `data::teacher_measure`s, host side (eyes as closures, `1 − ratio`). `None` without rows.
-/// Distances are `sqrt(d² + 1e-8)`, so a shut eye has a finite gradient.
+/// The blendshape teacher's loss: `Σ_c w_c · mean_rows |ratio_c − target_c| / n`, over the
+/// columns `c` of [`TEACHER_RATIOS`] with `w_c > 0` (`n` of them, so that equal weights give
+/// the plain mean), the rows in `rows` and the projected landmarks `pred` (`[N, K, 2]`, `points`
+/// from [`teacher_points`]: each used column's must be there); `targets` are the batch's `N x 4`
+/// `data::teacher_measure`s, host side (eyes as closures, `1 − ratio`). `None` without rows or
+/// used columns. Distances are `sqrt(d² + 1e-8)`, so a shut eye has a finite gradient.
 pub fn teacher_loss(
     pred: Tensor<3>,
     targets: &[f32],
     rows: &[usize],
-    points: &[[usize; 4]; 3],
-    eye_scale: f32,
+    points: &[Option<[usize; 4]>; 4],
+    weights: [f32; 4],
 ) -> Option<Tensor<1>> {
-    if rows.is_empty() {
+    let used: Vec<usize> = (0..4).filter(|&c| weights[c] > 0.0).collect();
+    if rows.is_empty() || used.is_empty() {
         return None;
     }
     let device = pred.device();
@@ -102,7 +112,11 @@ pub fn teacher_loss(
         Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
     };
     let p = pred.select(0, ints(rows.iter().map(|&r| r as i64).collect()));
-    let col = |k: usize| ints(points.iter().map(|q| q[k] as i64).collect());
+    let quads: Vec<[usize; 4]> = used
+        .iter()
+        .map(|&c| points[c].expect("the used teacher columns' points"))
+        .collect();
+    let col = |k: usize| ints(quads.iter().map(|q| q[k] as i64).collect());
     let dist = |a: usize, b: usize| {
         (p.clone().select(1, col(a)) - p.clone().select(1, col(b)))
             .powi_scalar(2)
@@ -110,23 +124,23 @@ pub fn teacher_loss(
             .add_scalar(1e-8)
             .sqrt()
     };
-    let r = rows.len();
-    let ratio = (dist(0, 1) / dist(2, 3)).reshape([r, 3]);
+    let (r, u) = (rows.len(), used.len());
+    let ratio = (dist(0, 1) / dist(2, 3)).reshape([r, u]);
     let want: Vec<f32> = rows
         .iter()
         .flat_map(|&i| {
-            let t = &targets[3 * i..3 * i + 3];
-            [t[0], 1.0 - t[1], 1.0 - t[2]]
+            used.iter().map(move |&c| {
+                let t = targets[4 * i + c];
+                if TEACHER_CLOSURES[c] { 1.0 - t } else { t }
+            })
         })
         .collect();
-    let want = Tensor::<2>::from_data(TensorData::new(want, [r, 3]), &device);
-    if eye_scale == 1.0 {
+    let want = Tensor::<2>::from_data(TensorData::new(want, [r, u]), &device);
+    let w: Vec<f32> = used.iter().map(|&c| weights[c]).collect();
+    if w.iter().all(|&x| x == 1.0) {
         return Some(l1(ratio, want));
     }
-    let w = Tensor::<2>::from_data(
-        TensorData::new(vec![1.0, eye_scale, eye_scale], [1, 3]),
-        &device,
-    );
+    let w = Tensor::<2>::from_data(TensorData::new(w, [1, u]), &device);
     Some(((ratio - want).abs() * w).mean())
 }
 
@@ -247,8 +261,8 @@ mod tests {
     #[test]
     fn teacher_loss_is_zero_on_the_points_own_measures_and_l1_off_them() {
         let device = Device::default();
-        let idx = [13u32, 14, 33, 263, 386, 374, 362, 159, 145, 133];
-        let pts: [[f32; 2]; 10] = [
+        let idx = [13u32, 14, 33, 263, 386, 374, 362, 159, 145, 133, 2];
+        let pts: [[f32; 2]; 11] = [
             [0.0, 0.5],
             [0.0, 0.6],
             [-0.4, -0.2],
@@ -259,6 +273,7 @@ mod tests {
             [-0.25, -0.21],
             [-0.25, -0.19],
             [-0.1, -0.2],
+            [0.0, 0.0],
         ];
         // the host measure on the 478-point layout, as the data loader computes targets
         let mut all = vec![[0.0f32; 2]; 478];
@@ -266,26 +281,50 @@ mod tests {
             all[i as usize] = *p;
         }
         let m = crate::data::teacher_measure(&all).unwrap();
-        // by hand: mouth 0.1 / 0.8; left eye 1 − 0.05 / 0.3; right eye 1 − 0.02 / 0.3
-        for (a, b) in m.iter().zip([0.125, 1.0 - 0.05 / 0.3, 1.0 - 0.02 / 0.3]) {
+        // by hand: mouth 0.1 / 0.8; left eye 1 − 0.05 / 0.3; right eye 1 − 0.02 / 0.3; jaw
+        // 0.6 / 0.8
+        for (a, b) in m
+            .iter()
+            .zip([0.125, 1.0 - 0.05 / 0.3, 1.0 - 0.02 / 0.3, 0.75])
+        {
             assert!((a - b).abs() < 1e-5, "{m:?}");
         }
-        let points = teacher_points(&idx).unwrap();
-        assert!(teacher_points(&idx[1..]).is_none());
+        let points = teacher_points(&idx);
+        assert!(points.iter().all(|p| p.is_some()));
+        // without point 2 only the jaw's ratio is missing; without 13 only the lip gap's
+        let no_jaw = teacher_points(&idx[..10]);
+        assert_eq!(no_jaw.map(|p| p.is_some()), [true, true, true, false]);
+        assert_eq!(
+            teacher_points(&idx[1..]).map(|p| p.is_some()),
+            [false, true, true, true]
+        );
         // two samples; row 1 is left out by `rows`
         let flat: Vec<f32> = pts.iter().chain(&pts).flatten().copied().collect();
-        let pred = Tensor::<3>::from_data(TensorData::new(flat, [2, 10, 2]), &device);
-        let mut targets = [m, [9.0; 3]].concat();
-        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 1.0).unwrap());
-        assert!(l.abs() < 1e-5, "{l}");
+        let pred = Tensor::<3>::from_data(TensorData::new(flat, [2, 11, 2]), &device);
+        let loss = |t: &[f32], w: [f32; 4]| {
+            scalar(teacher_loss(pred.clone(), t, &[0], &points, w).unwrap())
+        };
+        let three = [1.0, 1.0, 1.0, 0.0];
+        let mut targets = [m, [9.0; 4]].concat();
+        assert!(loss(&targets, three).abs() < 1e-5);
+        assert!(loss(&targets, [1.0; 4]).abs() < 1e-5);
         targets[0] += 0.3; // mouth target 0.3 wider, right eye 0.06 more closed
         targets[2] += 0.06;
-        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 1.0).unwrap());
+        let l = loss(&targets, three);
         assert!((l - 0.12).abs() < 1e-5, "{l}");
-        // the eyes' column weighted 5x: (0.3 + 5 * 0.06) / 3
-        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &points, 5.0).unwrap());
+        // the eyes' columns weighted 5x: (0.3 + 5 * 0.06) / 3
+        let l = loss(&targets, [1.0, 5.0, 5.0, 0.0]);
         assert!((l - 0.2).abs() < 1e-5, "{l}");
-        assert!(teacher_loss(pred, &targets, &[], &points, 1.0).is_none());
+        targets[3] += 0.4; // jaw target 0.4 longer
+        let l = loss(&targets, [0.0, 0.0, 0.0, 2.0]);
+        assert!((l - 0.8).abs() < 1e-5, "{l}");
+        let l = loss(&targets, [1.0; 4]);
+        assert!((l - 0.19).abs() < 1e-5, "{l}");
+        // the jaw's column runs on a model without point 2 only when unused
+        let l = scalar(teacher_loss(pred.clone(), &targets, &[0], &no_jaw, three).unwrap());
+        assert!((l - 0.12).abs() < 1e-5, "{l}");
+        assert!(teacher_loss(pred.clone(), &targets, &[], &points, three).is_none());
+        assert!(teacher_loss(pred, &targets, &[0], &points, [0.0; 4]).is_none());
     }
 
     #[test]

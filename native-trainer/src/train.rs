@@ -80,8 +80,9 @@ pub struct Trainer {
     /// Positions of `losses::EYE_PAIRS` / `LIP_PAIRS` in the model's landmarks.
     eye_pairs: Vec<[usize; 2]>,
     lip_pairs: Vec<[usize; 2]>,
-    /// The blendshape teacher's points among the model's landmarks (`None`: the model lacks one).
-    teacher_points: Option<[[usize; 4]; 3]>,
+    /// The blendshape teacher's points among the model's landmarks, per ratio (`None`: the
+    /// model lacks one of its points).
+    teacher_points: [Option<[usize; 4]>; 4],
     /// Iterations done.
     pub iteration: u64,
 }
@@ -350,13 +351,17 @@ impl Trainer {
             None
         };
         let teacher_points = losses::teacher_points(&bundle.assets.mediapipe_indices);
-        if cfg.train.loss_weights.teacher > 0.0 && teacher_points.is_none() {
+        let w = &cfg.train.loss_weights;
+        let lacking: Vec<usize> = (0..4)
+            .filter(|&c| w.teacher_columns()[c] > 0.0 && teacher_points[c].is_none())
+            .collect();
+        if w.teacher > 0.0 && !lacking.is_empty() {
             return Err(SmirkError::missing(
                 "the model's MediaPipe landmarks (for train.loss_weights.teacher)",
-                losses::TEACHER_RATIOS
+                lacking
                     .iter()
-                    .flatten()
-                    .filter(|&&mp| !bundle.assets.mediapipe_indices.contains(&(mp as u32)))
+                    .flat_map(|&c| losses::TEACHER_RATIOS[c])
+                    .filter(|&mp| !bundle.assets.mediapipe_indices.contains(&(mp as u32)))
                     .map(|mp| format!("point {mp}"))
                     .collect(),
             ));
@@ -646,21 +651,20 @@ impl Trainer {
                     .flatten()
                     .map(|l| (name, weight, l))
             });
-            let teacher = match (w.teacher > 0.0, &self.teacher_points) {
-                (true, Some(points)) => {
-                    let rows: Vec<usize> = (0..m)
-                        .filter(|&j| batch.teacher_valid[r.start + j])
-                        .collect();
-                    let targets = &batch.teacher[3 * r.start..3 * r.end];
-                    losses::teacher_loss(
-                        lmk.clone(),
-                        targets,
-                        &rows,
-                        points,
-                        w.teacher_eye_scale as f32,
-                    )
-                }
-                _ => None,
+            let teacher = if w.teacher > 0.0 {
+                let rows: Vec<usize> = (0..m)
+                    .filter(|&j| batch.teacher_valid[r.start + j])
+                    .collect();
+                let targets = &batch.teacher[4 * r.start..4 * r.end];
+                losses::teacher_loss(
+                    lmk.clone(),
+                    targets,
+                    &rows,
+                    &self.teacher_points,
+                    w.teacher_columns(),
+                )
+            } else {
+                None
             };
             let lmk_mp = losses::mse(lmk, gt_mp);
             add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
