@@ -89,6 +89,11 @@ pub struct Run {
     pub loader: Loader,
     pub validation: Vec<Dataset>,
     pub out: PathBuf,
+    /// Whether the networks came from a checkpoint (`resume`).
+    resumed: bool,
+    /// Whether `out` has been checked and set up for this run's logs (by the first
+    /// [`Run::train_until`]; opening a run, to export or time it, writes nothing there).
+    started: bool,
 }
 
 impl Run {
@@ -153,13 +158,6 @@ impl Run {
             load_checkpoint(&mut trainer, dir)?;
         }
         let out = PathBuf::from(&cfg.output_dir);
-        match resume {
-            None => refuse_used_output_dir(&out)?,
-            Some(_) => trim_log(&out.join("losses.jsonl"), trainer.iteration)?,
-        }
-        std::fs::create_dir_all(out.join("checkpoints")).map_err(io_err(&out))?;
-        std::fs::create_dir_all(out.join("grids")).map_err(io_err(&out))?;
-        fs::write(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
         Ok(Run {
             cfg,
             bundle,
@@ -167,7 +165,29 @@ impl Run {
             loader,
             validation,
             out,
+            resumed: resume.is_some(),
+            started: false,
         })
+    }
+
+    /// Before the first iteration: a fresh run refuses an `output_dir` holding another run's
+    /// log or checkpoints; a resumed one drops the log's lines from its iteration on. Then the
+    /// directories and `config.toml`.
+    fn start(&mut self) -> Result<()> {
+        if self.started {
+            return Ok(());
+        }
+        let out = &self.out;
+        if self.resumed {
+            trim_log(&out.join("losses.jsonl"), self.trainer.iteration)?;
+        } else {
+            refuse_used_output_dir(out)?;
+        }
+        std::fs::create_dir_all(out.join("checkpoints")).map_err(io_err(out))?;
+        std::fs::create_dir_all(out.join("grids")).map_err(io_err(out))?;
+        fs::write(&out.join("config.toml"), self.cfg.to_toml().as_bytes())?;
+        self.started = true;
+        Ok(())
     }
 
     /// Train until `train.iterations` (or Ctrl-C, which saves a checkpoint first).
@@ -177,6 +197,7 @@ impl Run {
 
     /// Train up to iteration `until` of the schedule (≤ `train.iterations`), then checkpoint.
     pub fn train_until(&mut self, stop: Arc<AtomicBool>, until: u64) -> Result<()> {
+        self.start()?;
         let t = self.cfg.train.clone();
         let until = until.min(t.iterations);
         let log_path = self.out.join("losses.jsonl");

@@ -102,8 +102,16 @@ fn tiny_run_learns_resumes_exactly_and_exports() {
     for (x, y) in la.iter().zip(&lb) {
         assert_eq!(x, y, "resumed run diverged");
     }
-    // Resumed again from the older checkpoint at 12: the log's lines from 12 on are replaced,
-    // not appended to, so it still reads as the uninterrupted run.
+    // Opened from the older checkpoint at 12 without training (as `export` does): the run's
+    // directory is left alone.
+    drop(Run::open(
+        config(&model, &out_b, 24),
+        Some(&out_b.join("checkpoints/iter_000012")),
+        &device,
+    ));
+    assert_eq!(losses(&out_b), la);
+    // Resumed again from it: the log's lines from 12 on are replaced, not appended to, so it
+    // still reads as the uninterrupted run.
     let mut b3 = Run::open(
         config(&model, &out_b, 24),
         Some(&out_b.join("checkpoints/iter_000012")),
@@ -111,13 +119,16 @@ fn tiny_run_learns_resumes_exactly_and_exports() {
     )
     .unwrap();
     assert_eq!(b3.trainer.iteration, 12);
+    b3.train_until(Arc::new(AtomicBool::new(false)), 12)
+        .unwrap();
     assert_eq!(losses(&out_b).len(), 12);
     b3.train(Arc::new(AtomicBool::new(false))).unwrap();
     assert_eq!(losses(&out_b), la);
     // A fresh run into a used output_dir is refused, naming it, and leaves the log alone.
-    let e = Run::open(config(&model, &out_a, 24), None, &device)
-        .err()
-        .expect("refused")
+    let mut again = Run::open(config(&model, &out_a, 24), None, &device).unwrap();
+    let e = again
+        .train(Arc::new(AtomicBool::new(false)))
+        .expect_err("refused")
         .to_string();
     assert!(
         e.contains("already holds a run") && e.contains(&out_a.display().to_string()),
