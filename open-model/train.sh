@@ -35,25 +35,33 @@ T="$CARGO_TARGET_DIR/release/smirk-trainer"
 [ -f "$WORK/open-face-model.bundle" ] || bash scripts/build-open-model.sh
 SETS=()
 for s in "$@"; do SETS+=(--set "$s"); done
+LICENCE="trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0), with MediaPipe's blendshape scores (Apache-2.0) as a teacher: non-commercial research use"
+mkdir -p assets open-model/results
+# stage RUN CONFIG FROM OUT NAME [--set ...]: a fresh run $WORK/runs/open-RUN of
+# open-model/configs/CONFIG.toml from the bundle FROM with the stage's settings (then the command
+# line's), its last checkpoint exported to OUT named NAME (with the options in F16; the
+# committed bundle with the weights' licence).
+F16=()
+stage() {
+  local run="$WORK/runs/open-$1" config="open-model/configs/$2.toml" from=$3 out=$4 name=$5
+  shift 5
+  local args=(--device "$DEVICE" --config "$config" --set "model=\"$from\""
+    --set "output_dir=\"$run\"" "$@" "${SETS[@]}")
+  local export=(--checkpoint "$run" --out "$out")
+  export+=("${F16[@]}" --weights-name "$name")
+  [ "$out" = assets/smirk-open.bundle ] && export+=(--weights-licence "$LICENCE")
+  rm -rf "$run"  # a fresh run (the trainer refuses a used output_dir)
+  "$T" train "${args[@]}"
+  "$T" export "${args[@]}" "${export[@]}"
+}
 WEIGHTS_NAME="smirk-rs open default v9: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher, then 500 with its jawOpen on the jaw opening"
 
 echo "== stage 1: pretraining the encoders" >&2
-rm -rf "$WORK/runs/open-pretrain"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/pretrain.toml \
-  --set "model=\"$WORK/open-face-model.bundle\"" --set "output_dir=\"$WORK/runs/open-pretrain\"" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/pretrain.toml \
-  --set "model=\"$WORK/open-face-model.bundle\"" --set "output_dir=\"$WORK/runs/open-pretrain\"" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-pretrain" --out "$WORK/open-pretrained.bundle" \
-  --weights-name "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"
+stage pretrain pretrain "$WORK/open-face-model.bundle" "$WORK/open-pretrained.bundle" "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"
 
 echo "== stage 2: core (reconstruction + cycle paths)" >&2
-rm -rf "$WORK/runs/open-core"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-pretrained.bundle\"" --set "output_dir=\"$WORK/runs/open-core\"" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-core" --out "$WORK/open-core.bundle" \
-  --weights-name "smirk-rs open default, stage 2 (core: reconstruction + cycle paths)"
+stage core core "$WORK/open-pretrained.bundle" "$WORK/open-core.bundle" "smirk-rs open default, stage 2 (core: reconstruction + cycle paths)"
+F16=(--f16)  # from here on the bundles are f16, as the committed one
 
 # Stage 3: the core stage again, short, from stage 2's bundle, with the eye-closure and lip-gap
 # terms (loss_weights.eye_closure / lip_gap): the mean landmark loss hardly sees an eye's
@@ -61,13 +69,7 @@ rm -rf "$WORK/runs/open-core"  # a fresh run (the trainer refuses a used output_
 GAPS=(--set train.iterations=450 --set train.save_every=50 --set train.validate_every=150
   --set train.lr=3e-4 --set train.loss_weights.eye_closure=20.0 --set train.loss_weights.lip_gap=20.0)
 echo "== stage 3: eye-closure and lip-gap fine-tuning" >&2
-rm -rf "$WORK/runs/open-gaps"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-core.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps\"" "${GAPS[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-core.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps\"" "${GAPS[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-gaps" --out "$WORK/open-gaps.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 3 (v3: eye-closure and lip-gap terms, 450 iterations)"
+stage gaps core "$WORK/open-core.bundle" "$WORK/open-gaps.bundle" "smirk-rs open default, stage 3 (v3: eye-closure and lip-gap terms, 450 iterations)" "${GAPS[@]}"
 
 # Stage 4: a longer run of the same core stage with the gap terms weighted up (150 / 100),
 # 1,500 iterations (~40 min here), from stage 3's f16 bundle.
@@ -75,26 +77,14 @@ GAPS4=(--set train.iterations=1500 --set train.save_every=250 --set train.valida
   --set train.visualize_every=250 --set train.lr=3e-4
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0)
 echo "== stage 4: gap terms 150 / 100" >&2
-rm -rf "$WORK/runs/open-gaps4"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-gaps.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps4\"" "${GAPS4[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-gaps.bundle\"" --set "output_dir=\"$WORK/runs/open-gaps4\"" "${GAPS4[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-gaps4" --out "$WORK/open-gaps4.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 4 (v4: gap terms 150 / 100, 1,500 iterations)"
+stage gaps4 core "$WORK/open-gaps.bundle" "$WORK/open-gaps4.bundle" "smirk-rs open default, stage 4 (v4: gap terms 150 / 100, 1,500 iterations)" "${GAPS4[@]}"
 
 # Stage 5: stage 4's settings for 1,500 more iterations from its f16 bundle, drawing rare
 # expressions more often (data.expression_balance = 0.5: on UTKFace closed eyes go from 1.5% to
 # 9% of the draws): a uniform draw hardly shows the networks a closed eye.
 BAL5=("${GAPS4[@]}" --set data.expression_balance=0.5)
 echo "== stage 5: expression-balanced draws" >&2
-rm -rf "$WORK/runs/open-balance5"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-gaps4.bundle\"" --set "output_dir=\"$WORK/runs/open-balance5\"" "${BAL5[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-gaps4.bundle\"" --set "output_dir=\"$WORK/runs/open-balance5\"" "${BAL5[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-balance5" --out "$WORK/open-balance5.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 5 (expression-balanced draws)"
+stage balance5 core "$WORK/open-gaps4.bundle" "$WORK/open-balance5.bundle" "smirk-rs open default, stage 5 (expression-balanced draws)" "${BAL5[@]}"
 
 # Stage 6: 1,000 iterations from stage 5's bundle with the expression encoder learning at the
 # translator's rate (encoder_lr_scale 1: 3e-4 instead of 7.5e-5); the encoder underfit (on its
@@ -104,13 +94,7 @@ BAL6=(--set train.iterations=1000 --set train.save_every=250 --set train.validat
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
   --set data.expression_balance=0.5)
 echo "== stage 6: the encoder at the translator's learning rate" >&2
-rm -rf "$WORK/runs/open-balance6"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-balance5.bundle\"" --set "output_dir=\"$WORK/runs/open-balance6\"" "${BAL6[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-balance6" --out "$WORK/open-balance6.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 6 (v5: the encoder at lr 3e-4)"
+stage balance6 core "$WORK/open-balance5.bundle" "$WORK/open-balance6.bundle" "smirk-rs open default, stage 6 (v5: the encoder at lr 3e-4)" "${BAL6[@]}"
 # Stage 7: 750 iterations at stage 6's settings from its bundle with 128 px crops for the
 # expression encoder, the translator and the renders (at 96 px an eye's aperture is ~4 px),
 # while the pose and shape encoders, frozen as in every core stage, see the crop resized to the
@@ -120,13 +104,7 @@ SPLIT7=(--set train.iterations=750 --set train.save_every=250 --set train.valida
   --set train.loss_weights.eye_closure=150.0 --set train.loss_weights.lip_gap=100.0
   --set data.expression_balance=0.5 --set data.image_size=128 --set data.pose_shape_image_size=96)
 echo "== stage 7: the expression encoder on 128 px crops" >&2
-rm -rf "$WORK/runs/open-split128"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-balance6.bundle\"" --set "output_dir=\"$WORK/runs/open-split128\"" "${SPLIT7[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-balance6.bundle\"" --set "output_dir=\"$WORK/runs/open-split128\"" "${SPLIT7[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-split128" --out "$WORK/open-split128.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 7 (v6: the expression encoder at 128 px)"
+stage split128 core "$WORK/open-balance6.bundle" "$WORK/open-split128.bundle" "smirk-rs open default, stage 7 (v6: the expression encoder at 128 px)" "${SPLIT7[@]}"
 
 # Stage 8: 750 iterations at stage 7's settings from its bundle with the blendshape teacher
 # (train.loss_weights.teacher): MediaPipe's jawOpen / eyeBlink scores of the training photos
@@ -136,33 +114,15 @@ bash open-model/blendshapes.sh
 SCORED="data.train=[{path=\"$SHARED/data/utkface\", exclude=[\"*9.jpg.chip.jpg\"], percentage=0.8, blendshapes=\"$WORK/utkface-blendshapes.npz\"}, {path=\"$SHARED/data/london\", include=[\"neutral_front_\", \"canada_\"], percentage=0.2, blendshapes=\"$WORK/london-blendshapes.npz\"}]"
 TEACH8=("${SPLIT7[@]}" --set train.loss_weights.teacher=60.0 --set "$SCORED")
 echo "== stage 8: the blendshape teacher" >&2
-rm -rf "$WORK/runs/open-teacher128"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-split128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128\"" "${TEACH8[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-split128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128\"" "${TEACH8[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-teacher128" --out "$WORK/open-teacher128.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 8 (the blendshape teacher, 750 iterations)"
+stage teacher128 core "$WORK/open-split128.bundle" "$WORK/open-teacher128.bundle" "smirk-rs open default, stage 8 (the blendshape teacher, 750 iterations)" "${TEACH8[@]}"
 # Stage 9: stage 8 again from its bundle (a second cosine schedule): the eyes kept improving.
 echo "== stage 9: the blendshape teacher, 750 more" >&2
-rm -rf "$WORK/runs/open-teacher128b"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128b\"" "${TEACH8[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128b\"" "${TEACH8[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-teacher128b" --out "$WORK/open-teacher128b.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 9 (v7: the blendshape teacher, 750 more)"
+stage teacher128b core "$WORK/open-teacher128.bundle" "$WORK/open-teacher128b.bundle" "smirk-rs open default, stage 9 (v7: the blendshape teacher, 750 more)" "${TEACH8[@]}"
 # Stage 10: 500 more from stage 9's bundle (a third, shorter schedule): the same expression
 # ranks as stage 9 with the landmarks closer (held-out NME 0.0527 -> 0.0514 and 0.0510 -> 0.0480).
 TEACH10=("${TEACH8[@]}" --set train.iterations=500)
 echo "== stage 10: the blendshape teacher, 500 more" >&2
-rm -rf "$WORK/runs/open-teacher128c"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128b.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128c\"" "${TEACH10[@]}" "${SETS[@]}"
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128b.bundle\"" --set "output_dir=\"$WORK/runs/open-teacher128c\"" "${TEACH10[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-teacher128c" --out "$WORK/open-teacher128c.bundle" --f16 \
-  --weights-name "smirk-rs open default, stage 10 (v8: the blendshape teacher, 500 more)"
+stage teacher128c core "$WORK/open-teacher128b.bundle" "$WORK/open-teacher128c.bundle" "smirk-rs open default, stage 10 (v8: the blendshape teacher, 500 more)" "${TEACH10[@]}"
 # Stage 11: 500 more from stage 10's bundle with the teacher's jawOpen ordering the jaw opening
 # (nose base to lower lip) instead of the inner-lip gap (teacher_mouth_scale 0, teacher_jaw_scale
 # 1): jawOpen scores the jaw's drop, so ordering lip gaps by it closed smiles' parted lips; the
@@ -170,15 +130,7 @@ rm -rf "$WORK/runs/open-teacher128c"  # a fresh run (the trainer refuses a used 
 JAW11=("${TEACH10[@]}" --set train.loss_weights.teacher_mouth_scale=0.0
   --set train.loss_weights.teacher_jaw_scale=1.0)
 echo "== stage 11: the jaw teacher" >&2
-rm -rf "$WORK/runs/open-jaw128"  # a fresh run (the trainer refuses a used output_dir)
-"$T" train --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128c.bundle\"" --set "output_dir=\"$WORK/runs/open-jaw128\"" "${JAW11[@]}" "${SETS[@]}"
-mkdir -p assets open-model/results
-"$T" export --device "$DEVICE" --config open-model/configs/core.toml \
-  --set "model=\"$WORK/open-teacher128c.bundle\"" --set "output_dir=\"$WORK/runs/open-jaw128\"" "${JAW11[@]}" "${SETS[@]}" \
-  --checkpoint "$WORK/runs/open-jaw128" --out assets/smirk-open.bundle --f16 \
-  --weights-name "$WEIGHTS_NAME" \
-  --weights-licence "trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0), with MediaPipe's blendshape scores (Apache-2.0) as a teacher: non-commercial research use"
+stage jaw128 core "$WORK/open-teacher128c.bundle" assets/smirk-open.bundle "$WEIGHTS_NAME" "${JAW11[@]}"
 for stage in pretrain core gaps gaps4 balance5 balance6 split128 teacher128 teacher128b teacher128c jaw128; do
   cp "$WORK/runs/open-$stage/losses.jsonl" "open-model/results/$stage-losses.jsonl"
   grid=$(ls "$WORK/runs/open-$stage/grids/"*.png 2>/dev/null | sort | tail -1 || true)
