@@ -468,8 +468,7 @@ impl TeacherMap {
         if pairs.len() < 2 {
             return None;
         }
-        let sorted = |v: Vec<f32>| {
-            let mut v = v;
+        let sorted = |mut v: Vec<f32>| {
             v.sort_by(f32::total_cmp);
             v
         };

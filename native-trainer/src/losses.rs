@@ -137,9 +137,6 @@ pub fn teacher_loss(
         .collect();
     let want = Tensor::<2>::from_data(TensorData::new(want, [r, u]), &device);
     let w: Vec<f32> = used.iter().map(|&c| weights[c]).collect();
-    if w.iter().all(|&x| x == 1.0) {
-        return Some(l1(ratio, want));
-    }
     let w = Tensor::<2>::from_data(TensorData::new(w, [1, u]), &device);
     Some(((ratio - want).abs() * w).mean())
 }

@@ -210,7 +210,7 @@ impl PointwiseHwc {
             out
         };
         // Expansions (few inputs, many outputs) run faster on the direct kernel than on gemm
-        // at every map size (the encoder 3% faster); projections' long reductions do not.
+        // at every map size (the encoder 1-3% faster); projections' long reductions do not.
         #[cfg(target_arch = "x86_64")]
         if self.cin < self.cout && std::is_x86_feature_detected!("avx512f") {
             let mut out = Hwc::scratch(x.h, x.w, self.cout);
