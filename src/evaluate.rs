@@ -216,9 +216,70 @@ pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
     pearson(&ranks(a), &ranks(b))
 }
 
+/// A 95% percentile-bootstrap interval of [`spearman`]: `resamples` draws of the pairs with
+/// replacement (ChaCha8 from `seed`, so the same pairs give the same interval), the 2.5th and
+/// 97.5th percentiles of the draws' correlations, so that two models' numbers on a few hundred
+/// photos can be told apart from sampling noise. Draws where a side is constant are skipped;
+/// `None` under 3 pairs or when fewer than half the draws give a correlation.
+pub fn spearman_interval(a: &[f64], b: &[f64], resamples: usize, seed: u64) -> Option<[f64; 2]> {
+    use rand_chacha::ChaCha8Rng;
+    use rand_core::{RngCore, SeedableRng};
+    let n = a.len();
+    if n != b.len() || n < 3 || resamples == 0 {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut x, mut y) = (vec![0.0; n], vec![0.0; n]);
+    let mut rhos: Vec<f64> = (0..resamples)
+        .filter_map(|_| {
+            for k in 0..n {
+                let i = (rng.next_u64() % n as u64) as usize;
+                (x[k], y[k]) = (a[i], b[i]);
+            }
+            spearman(&x, &y)
+        })
+        .collect();
+    if rhos.len() * 2 < resamples {
+        return None;
+    }
+    rhos.sort_by(f64::total_cmp);
+    let at = |q: f64| rhos[((q * (rhos.len() - 1) as f64).round() as usize).min(rhos.len() - 1)];
+    Some([at(0.025), at(0.975)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn spearman_intervals_hold_the_estimate_shrink_with_data_and_repeat() {
+        // a monotone relation: every draw ranks perfectly
+        let a: Vec<f64> = (0..40).map(f64::from).collect();
+        let sq: Vec<f64> = a.iter().map(|v| v * v).collect();
+        assert_eq!(spearman_interval(&a, &sq, 200, 1), Some([1.0, 1.0]));
+        // a noisy one (x plus a fixed pseudo-random term): the interval brackets the estimate,
+        // is the same for the same seed, and narrows with ten times the pairs
+        let noisy = |n: usize| -> (Vec<f64>, Vec<f64>) {
+            let x: Vec<f64> = (0..n).map(|i| i as f64 / n as f64).collect();
+            let y = x
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + ((i * 7919 % 1000) as f64 / 1000.0 - 0.5))
+                .collect();
+            (x, y)
+        };
+        let (x, y) = noisy(60);
+        let rho = spearman(&x, &y).unwrap();
+        let [lo, hi] = spearman_interval(&x, &y, 500, 3).unwrap();
+        assert!(lo < rho && rho < hi && hi - lo > 0.05, "{lo} {rho} {hi}");
+        assert_eq!(spearman_interval(&x, &y, 500, 3), Some([lo, hi]));
+        let (x10, y10) = noisy(600);
+        let [lo10, hi10] = spearman_interval(&x10, &y10, 500, 3).unwrap();
+        assert!(hi10 - lo10 < 0.6 * (hi - lo), "{lo10} {hi10} vs {lo} {hi}");
+        // too few pairs, or a constant side in every draw
+        assert!(spearman_interval(&x[..2], &y[..2], 100, 1).is_none());
+        assert!(spearman_interval(&x, &vec![1.0; 60], 100, 1).is_none());
+    }
 
     #[test]
     fn landmark_ratio_by_hand_and_missing_points_named() {

@@ -564,6 +564,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     use smirk::evaluate::{
         EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, eye_closure, jaw_opening,
         landmark_ratio, masked_l1, mouth_opening, nme, read_blendshapes, spearman,
+        spearman_interval,
     };
     let (names, shape, lm) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
     if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
@@ -679,14 +680,21 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         fs::write(path, csv.as_bytes())?;
     }
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-    let rho = |a: usize, b: usize| {
-        let (x, y): (Vec<f64>, Vec<f64>) = ours
-            .iter()
+    let pairs = |a: usize, b: usize| -> (Vec<f64>, Vec<f64>) {
+        ours.iter()
             .zip(&theirs)
             .map(|(o, t)| (o[a], t[b]))
             .filter(|(o, t)| o.is_finite() && t.is_finite())
-            .unzip();
+            .unzip()
+    };
+    let rho = |a: usize, b: usize| {
+        let (x, y) = pairs(a, b);
         spearman(&x, &y)
+    };
+    // 95% bootstrap intervals of the headline correlations (1,000 draws, fixed seed).
+    let ci = |a: usize, b: usize| {
+        let (x, y) = pairs(a, b);
+        spearman_interval(&x, &y, 1000, 0)
     };
     let mut sorted = nmes.clone();
     sorted.sort_by(f64::total_cmp);
@@ -706,6 +714,12 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(4, 1),
         "eye_closure_right_vs_eyeBlinkLeft_spearman": rho(3, 1),
         "eye_closure_left_vs_eyeBlinkRight_spearman": rho(4, 2),
+        "mouth_vs_jawOpen_spearman_ci95": ci(0, 0),
+        "jaw_opening_vs_jawOpen_spearman_ci95": ci(8, 0),
+        "eyelid_left_vs_eyeBlinkLeft_spearman_ci95": ci(1, 1),
+        "eyelid_right_vs_eyeBlinkRight_spearman_ci95": ci(2, 2),
+        "eye_closure_left_vs_eyeBlinkLeft_spearman_ci95": ci(4, 1),
+        "eye_closure_right_vs_eyeBlinkRight_spearman_ci95": ci(3, 2),
         "detected_landmarks": {
             "mouth_vs_jawOpen_spearman": rho(5, 0),
             "jaw_opening_vs_jawOpen_spearman": rho(9, 0),
@@ -719,19 +733,29 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         Some(x) => format!("{x:.3}"),
         None => "n/a".into(),
     };
+    // a correlation with its interval: "0.633 [0.50, 0.74]"
+    let show_ci = |k: &str| match report[format!("{k}_ci95")].as_array() {
+        Some(iv) if iv.len() == 2 => format!(
+            "{} [{:.2}, {:.2}]",
+            show(&report[k]),
+            iv[0].as_f64().unwrap_or(f64::NAN),
+            iv[1].as_f64().unwrap_or(f64::NAN)
+        ),
+        _ => show(&report[k]),
+    };
     eprintln!(
-        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
+        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman [95% bootstrap interval]): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
         keep.len(),
         args.data.display(),
         show(&report["nme_mean"]),
         show(&report["nme_median"]),
-        show(&report["mouth_vs_jawOpen_spearman"]),
-        show(&report["jaw_opening_vs_jawOpen_spearman"]),
-        show(&report["eyelid_left_vs_eyeBlinkLeft_spearman"]),
-        show(&report["eyelid_right_vs_eyeBlinkRight_spearman"]),
+        show_ci("mouth_vs_jawOpen_spearman"),
+        show_ci("jaw_opening_vs_jawOpen_spearman"),
+        show_ci("eyelid_left_vs_eyeBlinkLeft_spearman"),
+        show_ci("eyelid_right_vs_eyeBlinkRight_spearman"),
         ours.len(),
-        show(&report["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
-        show(&report["eye_closure_right_vs_eyeBlinkRight_spearman"]),
+        show_ci("eye_closure_left_vs_eyeBlinkLeft_spearman"),
+        show_ci("eye_closure_right_vs_eyeBlinkRight_spearman"),
         show(&report["detected_landmarks"]["mouth_vs_jawOpen_spearman"]),
         show(&report["detected_landmarks"]["jaw_opening_vs_jawOpen_spearman"]),
         show(&report["detected_landmarks"]["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
