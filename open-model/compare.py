@@ -63,8 +63,11 @@ def main():
     names = sorted(set(a) & set(b))
     if len(names) < 3:
         raise SystemExit(f"only {len(names)} photo(s) in both {args.a} and {args.b}: nothing to compare")
-    rng = np.random.default_rng(args.seed)
-    draws = rng.integers(0, len(names), size=(args.resamples, len(names)))
+
+    def draws(m):
+        # the same seed for every metric: the same resampled photos wherever none is left out
+        return np.random.default_rng(args.seed).integers(0, m, size=(args.resamples, m))
+
     print(f"{len(names)} photos in both ({len(a)} in A, {len(b)} in B); {args.resamples} paired resamples")
     print(f"{'':32} {'A':>8} {'B':>8} {'B - A':>8}  95% interval of B - A")
     for label, col, score in METRICS:
@@ -78,14 +81,14 @@ def main():
         xa, xb = values(a, col), values(b, col)
         if score is None:
             ok = np.isfinite(xa) & np.isfinite(xb)
-            xa, xb, d = xa[ok], xb[ok], draws[:, : ok.sum()] % ok.sum()
+            xa, xb, d = xa[ok], xb[ok], draws(ok.sum())
             va, vb = xa.mean(), xb.mean()
             diffs = xb[d].mean(-1) - xa[d].mean(-1)
         else:
             s = values(a, score)
             ok = np.isfinite(xa) & np.isfinite(xb) & np.isfinite(s)
             xa, xb, s = xa[ok], xb[ok], s[ok]
-            d = draws[:, : ok.sum()] % ok.sum()
+            d = draws(ok.sum())
             va, vb = spearman(xa[None], s[None])[0], spearman(xb[None], s[None])[0]
             diffs = spearman(xb[d], s[d]) - spearman(xa[d], s[d])
         diffs = diffs[np.isfinite(diffs)]
