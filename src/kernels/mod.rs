@@ -376,6 +376,35 @@ fn relu(v: f32) -> f32 {
     if v > 0.0 { v } else { 0.0 }
 }
 
+/// `1 / (1 + e^−v)` on [`exp_poly`]: libm's `expf` is a call per value that no loop
+/// vectorises (in wasm the fixture translator's final 1x1 + sigmoid took 1.3 ms of its 41).
+#[inline(always)]
+fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + exp_poly(-v))
+}
+
+/// `e^x` without a call or a branch, so that loops over planes vectorise: `x` clamped to
+/// [−87, 88] (the normal range), `k = round(x / ln 2)` by the 1.5·2²³ rounding trick,
+/// `r = x − k ln 2` in two parts (Cody & Waite), a degree-7 Taylor polynomial of `e^r` on
+/// |r| ≤ ln 2 / 2 (truncation under 1e-8), times `2^k` built in the exponent bits. Relative
+/// error within a few ulp of f32 (tested against f64's `exp`).
+#[inline(always)]
+fn exp_poly(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³
+    const LN2_HI: f32 = 0.693_359_4; // ln 2's leading bits (exact in f32, k·LN2_HI exact)
+    const LN2_LO: f32 = -2.121_944_4e-4; // ln 2 − LN2_HI
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - k * LN2_HI - k * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((k as i32 + 127) << 23) as u32)
+}
+
 /// The larger of two values (either one when they compare equal), as a compare and select.
 #[inline(always)]
 fn max(a: f32, b: f32) -> f32 {
@@ -547,9 +576,7 @@ multiversion! {
         match act {
             Act::None => v.iter_mut().for_each(|x| *x += bias),
             Act::Relu => v.iter_mut().for_each(|x| *x = relu(*x + bias)),
-            Act::Sigmoid => v
-                .iter_mut()
-                .for_each(|x| *x = 1.0 / (1.0 + (-(*x + bias)).exp())),
+            Act::Sigmoid => v.iter_mut().for_each(|x| *x = sigmoid(*x + bias)),
         }
         if let Some(s) = skip {
             v.iter_mut().zip(s).for_each(|(x, s)| *x += s);
@@ -610,7 +637,7 @@ multiversion! {
                 Act::Sigmoid => chunk
                     .iter_mut()
                     .zip(bias)
-                    .for_each(|(x, b)| *x = 1.0 / (1.0 + (-(*x + b)).exp())),
+                    .for_each(|(x, b)| *x = sigmoid(*x + b)),
             }
         }
     }
@@ -1327,14 +1354,22 @@ mod tests {
         let got = Winograd3x3::new(&k, b.clone(), cin, Act::Relu, Pad::Zero).forward(&x);
         let want = relu(reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Zero, 1));
         assert_close(&got, &want, 1e-4);
-        // U (16·cin·cout floats) past the cache budget: one block as large as U.
-        let (cin, cout, h, w) = (224, 232, 13, 14);
-        let x = fmap(cin, h, w, 17);
-        let k = rand(cout * cin * 9, 18);
-        let b = rand(cout, 19);
-        let got = Winograd3x3::new(&k, b.clone(), cin, Act::None, Pad::Reflect).forward(&x);
-        let want = reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Reflect, 1);
-        assert_close(&got, &want, 1e-4);
+        // U (16·cin·cout floats) past the cache budget: one block as large as U, with
+        // channel-major products (232 outputs) and tile-major ones (256).
+        for (cin, cout, h, w, act, pad) in [
+            (224, 232, 13, 14, Act::None, Pad::Reflect),
+            (256, 256, 9, 10, Act::Relu, Pad::Zero),
+        ] {
+            let x = fmap(cin, h, w, 17);
+            let k = rand(cout * cin * 9, 18);
+            let b = rand(cout, 19);
+            let got = Winograd3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
+            let mut want = reference_conv(&x, &k, &b, 3, 1, [1; 4], pad, 1);
+            if act == Act::Relu {
+                want = relu(want);
+            }
+            assert_close(&got, &want, 1e-4);
+        }
     }
 
     #[test]
@@ -1364,6 +1399,27 @@ mod tests {
             }
         }
         assert_close(&got, &want, 1e-5);
+    }
+
+    #[test]
+    fn exp_and_sigmoid_match_f64_to_a_few_ulp() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
+            let (got, want) = (exp_poly(x as f32) as f64, (x as f32 as f64).exp());
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 5e-7, "exp relative error {worst}");
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let v = -120.0 + 240.0 * i as f64 / 200_000.0;
+            let want = 1.0 / (1.0 + (-(v as f32 as f64)).exp());
+            worst = worst.max((sigmoid(v as f32) as f64 - want).abs());
+        }
+        assert!(worst < 2e-7, "sigmoid error {worst}");
+        assert_eq!(sigmoid(0.0), 0.5);
+        assert_eq!((sigmoid(200.0), sigmoid(-200.0) < 1e-37), (1.0, true));
+        assert!(sigmoid(f32::NAN).is_nan());
     }
 
     #[test]
