@@ -16,6 +16,7 @@ METRICS = [
     ("NME", "nme", None),
     ("mouth vs jawOpen", "mouth_opening", "jawOpen"),
     ("jaw vs jawOpen", "jaw_opening", "jawOpen"),
+    ("jaw parameter vs jawOpen", "jaw_param", "jawOpen"),
     ("eyelid L vs eyeBlinkLeft", "eyelid_left", "eyeBlinkLeft"),
     ("eyelid R vs eyeBlinkRight", "eyelid_right", "eyeBlinkRight"),
     ("mesh closure L vs eyeBlinkLeft", "eye_closure_left", "eyeBlinkLeft"),

@@ -597,10 +597,10 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
     }
     let idx = &b.assets.mediapipe_indices;
     let mut csv = String::from(
-        "name,nme,mouth_opening,jaw_opening,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
+        "name,nme,mouth_opening,jaw_opening,jaw_param,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n",
     );
     let (mut nmes, mut l1s) = (vec![], vec![]);
-    let (mut ours, mut theirs): (Vec<[f64; 10]>, Vec<[f64; 3]>) = (vec![], vec![]);
+    let (mut ours, mut theirs): (Vec<[f64; 11]>, Vec<[f64; 3]>) = (vec![], vec![]);
     // The same measures on the detected landmarks: how far landmark geometry alone can go.
     let all: Vec<u32> = (0..478).collect();
     let t0 = Instant::now();
@@ -620,6 +620,9 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         let mouth = mouth_opening(&rec, idx)?;
         // NaN where the model lacks the nose base (then that correlation is n/a).
         let jaw = jaw_opening(&rec, idx).unwrap_or(f32::NAN);
+        // The jaw parameter's opening: the model's own mouth opening, free of the face's
+        // proportions that the landmark ratios also carry.
+        let jaw_param = rec.params.jaw.first().copied().unwrap_or(f32::NAN);
         let l1 = rec
             .synth
             .as_ref()
@@ -652,12 +655,13 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
                 det[2],
                 jaw as f64,
                 det[3],
+                jaw_param as f64,
             ]);
             theirs.push(s.map(|x| x as f64));
         }
         let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
         csv.push_str(&format!(
-            "{name},{e:.5},{mouth:.5},{jaw:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
+            "{name},{e:.5},{mouth:.5},{jaw:.5},{jaw_param:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
             lids[0],
             lids[1],
             closure[0],
@@ -706,6 +710,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "nme_median": sorted[sorted.len() / 2],
         "mouth_vs_jawOpen_spearman": rho(0, 0),
         "jaw_opening_vs_jawOpen_spearman": rho(8, 0),
+        "jaw_param_vs_jawOpen_spearman": rho(10, 0),
         "eyelid_left_vs_eyeBlinkLeft_spearman": rho(1, 1),
         "eyelid_right_vs_eyeBlinkRight_spearman": rho(2, 2),
         "eyelid_left_vs_eyeBlinkRight_spearman": rho(1, 2),
@@ -716,6 +721,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "eye_closure_left_vs_eyeBlinkRight_spearman": rho(4, 2),
         "mouth_vs_jawOpen_spearman_ci95": ci(0, 0),
         "jaw_opening_vs_jawOpen_spearman_ci95": ci(8, 0),
+        "jaw_param_vs_jawOpen_spearman_ci95": ci(10, 0),
         "eyelid_left_vs_eyeBlinkLeft_spearman_ci95": ci(1, 1),
         "eyelid_right_vs_eyeBlinkRight_spearman_ci95": ci(2, 2),
         "eye_closure_left_vs_eyeBlinkLeft_spearman_ci95": ci(4, 1),
@@ -744,13 +750,14 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         _ => show(&report[k]),
     };
     eprintln!(
-        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman [95% bootstrap interval]): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
+        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman [95% bootstrap interval]): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  jaw parameter (opening) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
         keep.len(),
         args.data.display(),
         show(&report["nme_mean"]),
         show(&report["nme_median"]),
         show_ci("mouth_vs_jawOpen_spearman"),
         show_ci("jaw_opening_vs_jawOpen_spearman"),
+        show_ci("jaw_param_vs_jawOpen_spearman"),
         show_ci("eyelid_left_vs_eyeBlinkLeft_spearman"),
         show_ci("eyelid_right_vs_eyeBlinkRight_spearman"),
         ours.len(),

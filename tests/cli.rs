@@ -495,8 +495,27 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(
-        &header[..4],
-        &["name", "nme", "mouth_opening", "jaw_opening"]
+        &header[..5],
+        &["name", "nme", "mouth_opening", "jaw_opening", "jaw_param"]
     );
-    assert_eq!(lines.count(), keep.len());
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .skip(1)
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    assert_eq!(rows.len(), keep.len());
+    // the jaw parameter's correlation is the CSV's jaw_param column against its jawOpen one
+    let col = |name: &str| {
+        let i = header.iter().position(|h| *h == name).unwrap() - 1;
+        rows.iter().map(|r| r[i]).collect::<Vec<f64>>()
+    };
+    let want = smirk::evaluate::spearman(&col("jaw_param"), &col("jawOpen"));
+    match (want, r["jaw_param_vs_jawOpen_spearman"].as_f64()) {
+        (Some(a), Some(b)) => assert!((a - b).abs() < 1e-3, "{a} vs {b}"),
+        (None, None) => assert!(r["jaw_param_vs_jawOpen_spearman"].is_null()),
+        (a, b) => panic!("CSV {a:?} vs JSON {b:?}"),
+    }
 }
