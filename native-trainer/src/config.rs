@@ -84,6 +84,11 @@ pub struct LossWeights {
     pub teacher_mouth_scale: f64,
     pub teacher_eye_scale: f64,
     pub teacher_jaw_scale: f64,
+    /// Not in the official config: the teacher's *order* on the model's own jaw-opening and
+    /// eyelid parameters (`losses::teacher_rank_loss`, 1 − their correlation within the batch
+    /// with the blendshape scores' ranks); needs `blendshapes` like `teacher`. 0 (off) by
+    /// default.
+    pub teacher_rank: f64,
 }
 
 impl LossWeights {
@@ -116,6 +121,7 @@ impl Default for LossWeights {
             teacher_mouth_scale: 1.0,
             teacher_eye_scale: 1.0,
             teacher_jaw_scale: 0.0,
+            teacher_rank: 0.0,
         }
     }
 }
@@ -331,6 +337,7 @@ impl Config {
             w.teacher_mouth_scale,
             w.teacher_eye_scale,
             w.teacher_jaw_scale,
+            w.teacher_rank,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
@@ -347,11 +354,16 @@ impl Config {
             "train.loss_weights.teacher > 0 but teacher_mouth_scale, teacher_eye_scale and \
              teacher_jaw_scale are all 0",
         )?;
-        check(
-            w.teacher == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
-            "train.loss_weights.teacher > 0 needs blendshape scores: set blendshapes on a \
-             training dataset (an .npz from open-model/blendshapes.py), or set teacher = 0",
-        )?;
+        for (name, weight) in [("teacher", w.teacher), ("teacher_rank", w.teacher_rank)] {
+            check(
+                weight == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
+                &format!(
+                    "train.loss_weights.{name} > 0 needs blendshape scores: set blendshapes on \
+                     a training dataset (an .npz from open-model/blendshapes.py), or set {name} \
+                     = 0"
+                ),
+            )?;
+        }
         check(
             self.emotion_network.as_ref().is_none_or(|p| !p.is_empty()),
             "emotion_network is an empty path",
@@ -445,6 +457,11 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.contains("all 0"), "{e}");
+        let e = Config::from_toml("[train.loss_weights]\nteacher_rank = 1.0\n").unwrap_err();
+        assert!(
+            e.contains("teacher_rank") && e.contains("blendshapes"),
+            "{e}"
+        );
         let e = Config::from_toml("[train.loss_weights]\nteacher_jaw_scale = -1.0\n").unwrap_err();
         assert!(e.contains("≥ 0"), "{e}");
         let c = Config::from_toml("vgg16_weights = \"vgg16-397923af.pth\"\n").unwrap();

@@ -493,18 +493,33 @@ impl TeacherMap {
     /// measures' quantile there (linear between order statistics).
     pub fn target(&self, scores: [f32; 3]) -> [f32; 4] {
         [0, 1, 2, 3].map(|c| {
-            let (s, m) = (&self.scores[c], &self.measures[c]);
-            let score = scores[TEACHER_SCORE[c]];
-            let below = s.partition_point(|&x| x < score);
-            let upto = s.partition_point(|&x| x <= score);
-            // a training score's own order statistic; between two, halfway
-            let rank = (below + upto) as f64 / 2.0 - 0.5;
-            let frac = (rank / (s.len() - 1) as f64).clamp(0.0, 1.0);
+            let m = &self.measures[c];
+            let frac = self.rank(c, scores[TEACHER_SCORE[c]]);
             let pos = frac * (m.len() - 1) as f64;
             let (lo, t) = (pos.floor() as usize, pos.fract() as f32);
             let hi = (lo + 1).min(m.len() - 1);
             m[lo] + (m[hi] - m[lo]) * t
         })
+    }
+}
+
+impl TeacherMap {
+    /// A score's rank among column `c`'s training scores as a fraction in [0, 1] (ties share
+    /// their mean rank; between two scores, halfway).
+    fn rank(&self, c: usize, score: f32) -> f64 {
+        let s = &self.scores[c];
+        let below = s.partition_point(|&x| x < score);
+        let upto = s.partition_point(|&x| x <= score);
+        // a training score's own order statistic; between two, halfway
+        let rank = (below + upto) as f64 / 2.0 - 0.5;
+        (rank / (s.len() - 1) as f64).clamp(0.0, 1.0)
+    }
+
+    /// The scores' ranks among the training scores (`jawOpen`, `eyeBlinkLeft`,
+    /// `eyeBlinkRight`), as fractions: what `losses::teacher_rank_loss` orders the parameters by.
+    pub fn ranks(&self, scores: [f32; 3]) -> [f32; 3] {
+        // columns 0, 1, 2 hold the jawOpen, eyeBlinkLeft and eyeBlinkRight scores, sorted
+        [0, 1, 2].map(|c| self.rank(c, scores[TEACHER_SCORE[c]]) as f32)
     }
 }
 
@@ -779,6 +794,9 @@ pub struct Batch {
     /// [`TeacherMap`]); zeros where `teacher_valid` is false.
     pub teacher: Vec<f32>,
     pub teacher_valid: Vec<bool>,
+    /// `len x 3`: the scores' training ranks ([`TeacherMap::ranks`]); zeros where
+    /// `teacher_valid` is false.
+    pub teacher_ranks: Vec<f32>,
 }
 
 /// One processed sample.
@@ -787,7 +805,7 @@ struct Sample {
     mp: Vec<[f32; 2]>,
     fan: Option<Vec<[f32; 2]>>,
     mask: Vec<f32>,
-    teacher: Option<[f32; 4]>,
+    teacher: Option<([f32; 4], [f32; 3])>,
     name: String,
     dataset: usize,
 }
@@ -1156,7 +1174,7 @@ impl Loader {
         let teacher = item
             .scores
             .zip(self.teacher.as_ref())
-            .map(|(s, t)| t.target(s));
+            .map(|(s, t)| (t.target(s), t.ranks(s)));
         Ok(Sample {
             image,
             mp,
@@ -1186,6 +1204,7 @@ impl Loader {
             datasets: Vec::with_capacity(n),
             teacher: Vec::with_capacity(n * 4),
             teacher_valid: Vec::with_capacity(n),
+            teacher_ranks: Vec::with_capacity(n * 3),
         };
         for s in samples {
             b.images.extend_from_slice(&s.image);
@@ -1196,7 +1215,9 @@ impl Loader {
             }
             b.fan_valid.push(s.fan.is_some());
             b.hull_masks.extend_from_slice(&s.mask);
-            b.teacher.extend(s.teacher.unwrap_or_default());
+            let (targets, ranks) = s.teacher.unwrap_or_default();
+            b.teacher.extend(targets);
+            b.teacher_ranks.extend(ranks);
             b.teacher_valid.push(s.teacher.is_some());
             b.names.push(s.name);
             b.datasets.push(s.dataset);
@@ -1230,9 +1251,13 @@ mod tests {
         // beyond the range: the extremes; between two scores: halfway between their measures
         assert_eq!(t.target([-1.0, 99.0, 99.0]), [1.0, 4.0, 40.0, 96.0]);
         assert_eq!(t.target([2.5, 5.5, 4.5]), [2.5, 0.5, 35.0, 97.5]);
+        // the ranks: jawOpen's, eyeBlinkLeft's, eyeBlinkRight's, as fractions of the 4 steps
+        assert_eq!(t.ranks([3.0, 8.0, 3.0]), [0.5, 0.75, 0.5]);
+        assert_eq!(t.ranks([-1.0, 99.0, 2.5]), [0.0, 1.0, 0.375]);
         // ties share their mean rank
         let tied = TeacherMap::new(&[([0.0; 3], [0.0; 4]), ([0.0; 3], [1.0; 4])]).unwrap();
         assert_eq!(tied.target([0.0; 3]), [0.5; 4]);
+        assert_eq!(tied.ranks([0.0; 3]), [0.5; 3]);
         assert!(TeacherMap::new(&pairs[..1]).is_none());
     }
 

@@ -141,6 +141,72 @@ pub fn teacher_loss(
     Some(((ratio - want).abs() * w).mean())
 }
 
+/// The blendshape teacher's order on the model's own parameters: per column of `params`
+/// (`[N, 3]`: jaw opening, left and right eyelid) `1 − r`, with `r` the Pearson correlation over
+/// `rows` between the column and the scores' training ranks `ranks` (`len x 3`, `jawOpen`,
+/// `eyeBlinkLeft`, `eyeBlinkRight`; `data::TeacherMap::ranks`), averaged over the columns whose
+/// ranks vary. Scale- and shift-free, so it orders the photos like MediaPipe's blendshape model
+/// without asking for other openings than the landmarks do, and the parameters carry no face's
+/// proportions (the landmark ratios of [`teacher_loss`] do). A parameter spread under
+/// [`RANK_SPREAD_FLOOR`] hardly counts (its square, times the rows, is added to the column's sum
+/// of squares), so a batch of near-equal values gets a bounded push.
+/// `None` under 3 rows or when no column's ranks vary.
+pub fn teacher_rank_loss(params: Tensor<2>, ranks: &[f32], rows: &[usize]) -> Option<Tensor<1>> {
+    let r = rows.len();
+    if r < 3 {
+        return None;
+    }
+    let device = params.device();
+    // centred ranks per column, and which columns vary
+    let mut q = vec![0f32; r * 3];
+    let mut used = [false; 3];
+    for c in 0..3 {
+        let mean = rows.iter().map(|&i| ranks[3 * i + c]).sum::<f32>() / r as f32;
+        let mut ss = 0.0;
+        for (k, &i) in rows.iter().enumerate() {
+            let d = ranks[3 * i + c] - mean;
+            q[3 * k + c] = d;
+            ss += d * d;
+        }
+        used[c] = ss > 1e-8;
+        let norm = ss.sqrt().max(1e-12);
+        for k in 0..r {
+            q[3 * k + c] /= norm;
+        }
+    }
+    let cols: Vec<i64> = (0..3).filter(|&c| used[c]).map(|c| c as i64).collect();
+    if cols.is_empty() {
+        return None;
+    }
+    let u = cols.len();
+    let ints = |v: Vec<i64>| {
+        let n = v.len();
+        Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
+    };
+    let q: Vec<f32> = (0..r)
+        .flat_map(|k| cols.iter().map(move |&c| (k, c as usize)))
+        .map(|(k, c)| q[3 * k + c])
+        .collect();
+    let q = Tensor::<2>::from_data(TensorData::new(q, [r, u]), &device);
+    let p = params
+        .select(0, ints(rows.iter().map(|&i| i as i64).collect()))
+        .select(1, ints(cols));
+    let pc = p.clone() - p.mean_dim(0);
+    let floor = r as f32 * RANK_SPREAD_FLOOR * RANK_SPREAD_FLOOR;
+    let norm = pc
+        .clone()
+        .powi_scalar(2)
+        .sum_dim(0)
+        .add_scalar(floor)
+        .sqrt();
+    let corr = (pc * q).sum_dim(0) / norm;
+    Some(corr.mean().neg().add_scalar(1.0))
+}
+
+/// The parameter spread (standard deviation over a batch) below which [`teacher_rank_loss`]
+/// stops dividing by it: a hundredth of an eyelid's range.
+pub const RANK_SPREAD_FLOOR: f32 = 0.01;
+
 /// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
 /// `use_base_model_for_regularization: False`).
 pub fn regularizer(x: Tensor<2>) -> Tensor<1> {
@@ -322,6 +388,84 @@ mod tests {
         assert!((l - 0.12).abs() < 1e-5, "{l}");
         assert!(teacher_loss(pred.clone(), &targets, &[], &points, three).is_none());
         assert!(teacher_loss(pred, &targets, &[0], &points, [0.0; 4]).is_none());
+    }
+
+    #[test]
+    fn teacher_rank_loss_by_hand_and_rows_and_flat_columns() {
+        let d = Device::default();
+        // 4 items; ranks: column 0 rising, column 1 falling, column 2 constant (skipped).
+        let ranks = [
+            0.1f32, 0.9, 0.5, 0.2, 0.7, 0.5, 0.6, 0.3, 0.5, 0.9, 0.1, 0.5,
+        ];
+        let params = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [4, 3]), &d);
+        // column 0 = 20 rank − 1 (r = 1), column 1 = −20 rank + 19 of column 1's ranks, so
+        // rising with column 0 (r = −1 against its own): loss (0 + 2) / 2.
+        let p = params(vec![
+            1.0, 1.0, 7.0, 3.0, 5.0, 7.0, 11.0, 13.0, 7.0, 17.0, 17.0, 7.0,
+        ]);
+        let all = [0, 1, 2, 3];
+        let l = scalar(teacher_rank_loss(p.clone(), &ranks, &all).unwrap());
+        assert!((l - 1.0).abs() < 1e-5, "{l}");
+        // rows 0, 2, 3 alone, by hand: column 0 ranks 0.1, 0.6, 0.9 vs params 1, 11, 17.
+        let rows = [0, 2, 3];
+        let (x, y) = ([0.1f64, 0.6, 0.9], [1.0f64, 11.0, 17.0]);
+        let (mx, my) = (x.iter().sum::<f64>() / 3.0, y.iter().sum::<f64>() / 3.0);
+        let sxy: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum();
+        let sxx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+        let syy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
+        let r0 = sxy / (sxx * syy).sqrt();
+        // column 1 on those rows: ranks 0.9, 0.3, 0.1 vs params 1, 13, 17 (an affine map: −1)
+        let r1 = -1.0;
+        let want = ((1.0 - r0) + (1.0 - r1)) / 2.0;
+        let l = scalar(teacher_rank_loss(p.clone(), &ranks, &rows).unwrap()) as f64;
+        assert!((l - want).abs() < 1e-4, "{l} vs {want}");
+        // under 3 rows, or no varying column: nothing to correlate
+        assert!(teacher_rank_loss(p.clone(), &ranks, &[0, 1]).is_none());
+        let flat = [0.5f32; 12];
+        assert!(teacher_rank_loss(p, &flat, &all).is_none());
+        // near-equal parameters: the floor keeps the loss near 1, not ±1
+        let tiny = params(vec![
+            0.0, 0.0, 0.0, 1e-6, 0.0, 0.0, 2e-6, 0.0, 0.0, 3e-6, 0.0, 0.0,
+        ]);
+        let l = scalar(teacher_rank_loss(tiny, &ranks, &all).unwrap());
+        assert!((l - 1.0).abs() < 1e-3, "{l}");
+    }
+
+    #[test]
+    fn teacher_rank_loss_gradient_matches_finite_differences() {
+        let d = Device::default().autodiff();
+        let ranks: Vec<f32> = (0..8 * 3).map(|i| ((i * 37) % 11) as f32 / 10.0).collect();
+        let v: Vec<f32> = (0..8 * 3)
+            .map(|i| ((i * 13) % 7) as f32 * 0.05 + 0.01)
+            .collect();
+        let rows = [0, 1, 3, 4, 5, 7];
+        let x = Tensor::<2>::from_data(TensorData::new(v.clone(), [8, 3]), &d).require_grad();
+        let grads = teacher_rank_loss(x.clone(), &ranks, &rows)
+            .unwrap()
+            .backward();
+        let g = x.grad(&grads).expect("a gradient").into_data();
+        let g = g.convert::<f32>().try_into_vec::<f32>().unwrap();
+        let at = |k: usize, h: f32| {
+            let mut w = v.clone();
+            w[k] += h;
+            let t = Tensor::<2>::from_data(TensorData::new(w, [8, 3]), &d);
+            scalar(teacher_rank_loss(t, &ranks, &rows).unwrap()) as f64
+        };
+        let mut checked = 0;
+        for (k, &gk) in g.iter().enumerate() {
+            let numeric = (at(k, 1e-3) - at(k, -1e-3)) / 2e-3;
+            assert!(
+                (gk as f64 - numeric).abs() <= 2e-3 + 0.02 * numeric.abs(),
+                "element {k}: analytic {gk} numeric {numeric}"
+            );
+            // rows 2 and 6 are not used: no gradient
+            if [2, 6].contains(&(k / 3)) {
+                assert_eq!(gk, 0.0);
+            } else if numeric.abs() > 1e-2 {
+                checked += 1;
+            }
+        }
+        assert!(checked >= 6, "{checked}");
     }
 
     #[test]

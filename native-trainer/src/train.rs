@@ -651,10 +651,11 @@ impl Trainer {
                     .flatten()
                     .map(|l| (name, weight, l))
             });
+            // the shard's rows with blendshape scores
+            let rows: Vec<usize> = (0..m)
+                .filter(|&j| batch.teacher_valid[r.start + j])
+                .collect();
             let teacher = if w.teacher > 0.0 {
-                let rows: Vec<usize> = (0..m)
-                    .filter(|&j| batch.teacher_valid[r.start + j])
-                    .collect();
                 let targets = &batch.teacher[4 * r.start..4 * r.end];
                 losses::teacher_loss(
                     lmk.clone(),
@@ -666,11 +667,26 @@ impl Trainer {
             } else {
                 None
             };
+            let rank = (w.teacher_rank > 0.0)
+                .then(|| {
+                    // jaw opening, left and right eyelid: the scores' order (jawOpen, blinks)
+                    let params = Tensor::cat(
+                        vec![
+                            out.jaw_params.clone().slice([0..m, 0..1]),
+                            out.eyelid_params.clone(),
+                        ],
+                        1,
+                    );
+                    let ranks = &batch.teacher_ranks[3 * r.start..3 * r.end];
+                    losses::teacher_rank_loss(params, ranks, &rows)
+                })
+                .flatten()
+                .map(|l| ("teacher_rank_loss", w.teacher_rank, l));
             let lmk_mp = losses::mse(lmk, gt_mp);
             add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
             let mut total = lmk_mp * w.landmark_loss;
             let teacher = teacher.map(|l| ("teacher_loss", w.teacher, l));
-            for (name, weight, l) in gaps.into_iter().flatten().chain(teacher) {
+            for (name, weight, l) in gaps.into_iter().flatten().chain(teacher).chain(rank) {
                 add(&mut losses, name, scalar(&l)?, r);
                 total = total + l * weight;
             }

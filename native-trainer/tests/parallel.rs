@@ -59,6 +59,7 @@ fn doubled(b: &smirk_trainer::data::Batch) -> smirk_trainer::data::Batch {
         datasets: [b.datasets.clone(), b.datasets.clone()].concat(),
         teacher: twice(&b.teacher),
         teacher_valid: [b.teacher_valid.clone(), b.teacher_valid.clone()].concat(),
+        teacher_ranks: twice(&b.teacher_ranks),
     }
 }
 

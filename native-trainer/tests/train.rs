@@ -286,10 +286,12 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
     assert!(e.contains("blendshapes"), "{e}");
     let mut c = config(&model, &out, 2);
     c.data.train[0].blendshapes = Some(table.clone());
+    // with the rank term too: a batch of 6 so that some hold the 3 scored photos it needs
     let c = c
         .with_overrides(&[
             "train.loss_weights.teacher=10.0".into(),
-            "train.batch_size=2".into(),
+            "train.loss_weights.teacher_rank=1.0".into(),
+            "train.batch_size=6".into(),
         ])
         .unwrap();
     let mut run = Run::open(c.clone(), None, &device).unwrap();
@@ -299,12 +301,19 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
         .expect("a teacher from the scored items");
     assert!(t.len() > 10 && t.len() < 200, "{}", t.len());
     run.train(Arc::new(AtomicBool::new(false))).unwrap();
+    let mut ranked = 0;
     for x in losses(&out) {
         let v = x["teacher_loss"]
             .as_f64()
             .unwrap_or_else(|| panic!("not logged: {x}"));
         assert!(v.is_finite() && v >= 0.0, "{x}");
+        // 1 − a correlation
+        if let Some(r) = x["teacher_rank_loss"].as_f64() {
+            assert!((0.0..=2.0).contains(&r), "{x}");
+            ranked += 1;
+        }
     }
+    assert!(ranked > 0, "teacher_rank_loss never logged");
     // a table whose names match none of the training photos
     let mut other = c.clone();
     other.data.train[0].include = vec!["smiling_front_".into()];
