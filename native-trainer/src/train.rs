@@ -669,11 +669,16 @@ impl Trainer {
             };
             let rank = (w.teacher_rank > 0.0)
                 .then(|| {
-                    // jaw opening, left and right eyelid: the scores' order (jawOpen, blinks)
+                    // jaw opening, left and right eyelid: the scores' order (jawOpen, blinks).
+                    // The eyelids before their clamp: a clamped value passes no gradient, so
+                    // the pushes down on open eyes would be lost and the rest drift up
+                    // (London's mean eyelid 0.09 -> 0.19 in 500 iterations, at a cost in
+                    // landmark error); the clamp penalty keeps them near 0 instead. The jaw
+                    // after its floor: before it, the closed jaws sank below and tied at 0.
                     let params = Tensor::cat(
                         vec![
                             out.jaw_params.clone().slice([0..m, 0..1]),
-                            out.eyelid_params.clone(),
+                            out.eyelid_raw.clone(),
                         ],
                         1,
                     );

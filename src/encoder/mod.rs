@@ -95,6 +95,9 @@ pub struct EncoderOutput {
     /// (0 inside): the clamps pass no gradient there, so the trainer penalises this to bring
     /// them back.
     pub clamp_excess: Tensor<2>,
+    /// The expression head's eyelid outputs before their clamp to [0, 1], `[N, 2]`: for losses
+    /// that must reach a clamped value (the trainer's rank term).
+    pub eyelid_raw: Tensor<2>,
     /// Pooled backbone features (debugging and the fixtures): 576, 960, 960.
     pub features_pose: Tensor<2>,
     pub features_shape: Tensor<2>,
@@ -241,6 +244,7 @@ pub(crate) fn outputs(
     let clamp_excess = relu(raw.clone() - bound(hi)) + relu(bound(lo) - raw);
     EncoderOutput {
         clamp_excess,
+        eyelid_raw: e.clone().slice([0..n, n_exp..n_exp + 2]),
         pose_params: pose_cam.clone().slice([0..n, 0..3]),
         cam: pose_cam.slice([0..n, 3..6]),
         shape_params,
@@ -250,5 +254,39 @@ pub(crate) fn outputs(
         features_pose,
         features_shape,
         features_expression,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heads_are_clamped_and_the_excess_and_raw_eyelids_kept() {
+        let d = Device::default();
+        // 2 expression coefficients, then eyelids L/R, jaw opening, jaw sides
+        let e = Tensor::<2>::from_data(
+            TensorData::new(
+                vec![
+                    0.1f32, 0.2, -0.3, 1.4, -0.5, 0.3, -0.1, //
+                    0.0, 0.0, 0.5, 0.25, 0.7, 0.1, 0.15,
+                ],
+                [2, 7],
+            ),
+            &d,
+        );
+        let z = |n| Tensor::<2>::zeros([2, n], &d);
+        let o = outputs(2, z(6), z(3), e, [z(1), z(1), z(1)]);
+        let v = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        assert_eq!(v(o.eyelid_params), [0.0, 1.0, 0.5, 0.25]);
+        assert_eq!(v(o.eyelid_raw), [-0.3, 1.4, 0.5, 0.25]);
+        assert_eq!(v(o.jaw_params), [0.0, 0.2, -0.1, 0.7, 0.1, 0.15]);
+        let x = v(o.clamp_excess);
+        let want = [0.3, 0.4, 0.5, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        assert!(
+            x.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{x:?}"
+        );
+        assert_eq!(v(o.expression_params), [0.1, 0.2, 0.0, 0.0]);
     }
 }
