@@ -89,6 +89,12 @@ pub fn teacher_points(indices: &[u32]) -> [Option<[usize; 4]>; 4] {
     })
 }
 
+/// `v` as an index tensor for `select`.
+fn indices(v: Vec<i64>, device: &burn::tensor::Device) -> Tensor<1, Int> {
+    let n = v.len();
+    Tensor::<1, Int>::from_data(TensorData::new(v, [n]), device)
+}
+
 /// The blendshape teacher's loss: `Σ_c w_c · mean_rows |ratio_c − target_c| / n`, over the
 /// columns `c` of [`TEACHER_RATIOS`] with `w_c > 0` (`n` of them, so that equal weights give
 /// the plain mean), the rows in `rows` and the projected landmarks `pred` (`[N, K, 2]`, `points`
@@ -107,10 +113,7 @@ pub fn teacher_loss(
         return None;
     }
     let device = pred.device();
-    let ints = |v: Vec<i64>| {
-        let n = v.len();
-        Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
-    };
+    let ints = |v: Vec<i64>| indices(v, &device);
     let p = pred.select(0, ints(rows.iter().map(|&r| r as i64).collect()));
     let quads: Vec<[usize; 4]> = used
         .iter()
@@ -157,35 +160,25 @@ pub fn teacher_rank_loss(params: Tensor<2>, ranks: &[f32], rows: &[usize]) -> Op
         return None;
     }
     let device = params.device();
-    // centred ranks per column, and which columns vary
-    let mut q = vec![0f32; r * 3];
-    let mut used = [false; 3];
+    // per column whose ranks vary, the ranks centred and scaled to unit norm
+    let mut cols = vec![];
+    let mut q: Vec<Vec<f32>> = vec![];
     for c in 0..3 {
         let mean = rows.iter().map(|&i| ranks[3 * i + c]).sum::<f32>() / r as f32;
-        let mut ss = 0.0;
-        for (k, &i) in rows.iter().enumerate() {
-            let d = ranks[3 * i + c] - mean;
-            q[3 * k + c] = d;
-            ss += d * d;
-        }
-        used[c] = ss > 1e-8;
-        let norm = ss.sqrt().max(1e-12);
-        for k in 0..r {
-            q[3 * k + c] /= norm;
+        let d: Vec<f32> = rows.iter().map(|&i| ranks[3 * i + c] - mean).collect();
+        let ss: f32 = d.iter().map(|x| x * x).sum();
+        if ss > 1e-8 {
+            cols.push(c as i64);
+            q.push(d.iter().map(|x| x / ss.sqrt()).collect());
         }
     }
-    let cols: Vec<i64> = (0..3).filter(|&c| used[c]).map(|c| c as i64).collect();
     if cols.is_empty() {
         return None;
     }
     let u = cols.len();
-    let ints = |v: Vec<i64>| {
-        let n = v.len();
-        Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
-    };
+    let ints = |v: Vec<i64>| indices(v, &device);
     let q: Vec<f32> = (0..r)
-        .flat_map(|k| cols.iter().map(move |&c| (k, c as usize)))
-        .map(|(k, c)| q[3 * k + c])
+        .flat_map(|k| q.iter().map(move |col| col[k]))
         .collect();
     let q = Tensor::<2>::from_data(TensorData::new(q, [r, u]), &device);
     let p = params
@@ -203,8 +196,8 @@ pub fn teacher_rank_loss(params: Tensor<2>, ranks: &[f32], rows: &[usize]) -> Op
     Some(corr.mean().neg().add_scalar(1.0))
 }
 
-/// The parameter spread (standard deviation over a batch) below which [`teacher_rank_loss`]
-/// stops dividing by it: a hundredth of an eyelid's range.
+/// A parameter spread (standard deviation over a batch) whose square [`teacher_rank_loss`] adds
+/// to each column's variance: a hundredth of an eyelid's range.
 pub const RANK_SPREAD_FLOOR: f32 = 0.01;
 
 /// mean(x²): the expression / jaw / shape regularisers (towards zero, as the official
