@@ -277,7 +277,12 @@ mod tests {
         );
         let z = |n| Tensor::<2>::zeros([2, n], &d);
         let o = outputs(2, z(6), z(3), e, [z(1), z(1), z(1)]);
-        let v = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let v = |t: Tensor<2>| {
+            t.into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap()
+        };
         assert_eq!(v(o.eyelid_params), [0.0, 1.0, 0.5, 0.25]);
         assert_eq!(v(o.eyelid_raw), [-0.3, 1.4, 0.5, 0.25]);
         assert_eq!(v(o.jaw_params), [0.0, 0.2, -0.1, 0.7, 0.1, 0.15]);
