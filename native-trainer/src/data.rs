@@ -501,9 +501,7 @@ impl TeacherMap {
             m[lo] + (m[hi] - m[lo]) * t
         })
     }
-}
 
-impl TeacherMap {
     /// A score's rank among column `c`'s training scores as a fraction in [0, 1] (ties share
     /// their mean rank; between two scores, halfway).
     fn rank(&self, c: usize, score: f32) -> f64 {

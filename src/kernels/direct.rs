@@ -189,7 +189,7 @@ impl Direct3x3 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{assert_close, fmap, rand, reference_conv, relu};
+    use super::super::tests::{assert_close, fmap, rand, reference_3x3};
     use super::*;
 
     #[test]
@@ -210,11 +210,7 @@ mod tests {
             let k = rand(cout * cin * 9, 32);
             let b = rand(cout, 33);
             let got = Direct3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
-            let mut want = reference_conv(&x, &k, &b, 3, 1, [1; 4], pad, 1);
-            if act == Act::Relu {
-                want = relu(want);
-            }
-            assert_close(&got, &want, 5e-5);
+            assert_close(&got, &reference_3x3(&x, &k, &b, act, pad), 5e-5);
         }
     }
 }

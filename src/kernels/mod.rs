@@ -1285,6 +1285,13 @@ mod tests {
         assert!(worst <= tol, "worst difference {worst}");
     }
 
+    /// The definition of a stride-1 3x3 convolution with one pixel of padding, then `act`
+    /// (None or ReLU).
+    pub(crate) fn reference_3x3(x: &Fmap, k: &[f32], b: &[f32], act: Act, pad: Pad) -> Fmap {
+        let want = reference_conv(x, k, b, 3, 1, [1; 4], pad, 1);
+        if act == Act::Relu { relu(want) } else { want }
+    }
+
     pub(crate) fn relu(mut f: Fmap) -> Fmap {
         f.data.iter_mut().for_each(|v| *v = v.max(0.0));
         f
@@ -1364,11 +1371,7 @@ mod tests {
             let k = rand(cout * cin * 9, 18);
             let b = rand(cout, 19);
             let got = Winograd3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
-            let mut want = reference_conv(&x, &k, &b, 3, 1, [1; 4], pad, 1);
-            if act == Act::Relu {
-                want = relu(want);
-            }
-            assert_close(&got, &want, 1e-4);
+            assert_close(&got, &reference_3x3(&x, &k, &b, act, pad), 1e-4);
         }
     }
 
