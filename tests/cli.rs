@@ -39,9 +39,7 @@ fn fails(args: &[&str]) -> String {
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("smirk-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+    scratch::file(name)
 }
 
 fn s(p: &Path) -> &str {

@@ -195,11 +195,7 @@ fn renamed_key_checkpoint(from: &str, to: &str) -> PathBuf {
     assert_eq!(from.len(), to.len());
     let src = std::fs::File::open(checkpoint_path()).unwrap();
     let mut zin = zip::ZipArchive::new(src).unwrap();
-    let out = std::env::temp_dir().join(format!(
-        "smirk_renamed_{}_{}.pt",
-        std::process::id(),
-        to.len()
-    ));
+    let out = scratch::file(&format!("renamed_{}.pt", to.len()));
     let mut zout = zip::ZipWriter::new(std::fs::File::create(&out).unwrap());
     let opts =
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);

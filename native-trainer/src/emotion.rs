@@ -511,9 +511,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn tmp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("smirk-emotion-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+        crate::scratch::file(&format!("emotion-{name}"))
     }
 
     fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -239,9 +239,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn tmp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("smirk-vgg-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+        crate::scratch::file(&format!("vgg-{name}"))
     }
 
     fn host(t: Tensor<1>) -> Vec<f32> {

@@ -413,12 +413,9 @@ fn expression_balance_draws_rare_expressions_more_often() {
     assert!(e.to_string().contains("expression balance 1.5"), "{e}");
 }
 
-/// A fresh empty folder under the temp directory.
+/// A fresh empty folder in this test process's scratch root.
 fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("smirk-trainer-data-{}-{tag}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmp("data", tag)
 }
 
 /// A 64 x 64 test photo (a colour gradient) as PNG.

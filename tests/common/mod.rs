@@ -12,6 +12,9 @@ use smirk::flame::{Flame, FlameConfig, FlameParams};
 use smirk::io::{ASSET_FILE_NAMES, AssetFiles, NdArray, load_assets, load_flame, read_npz};
 use smirk::model_data::{FlameData, SmirkAssets};
 
+#[cfg(not(target_arch = "wasm32"))]
+pub mod scratch;
+
 /// The device the parity tests run on: `$SMIRK_TEST_DEVICE` (`cpu`, the default, or `wgpu` in
 /// a build with the `wgpu` feature — `scripts/test-wgpu.sh` runs them on lavapipe).
 pub fn device() -> Device {

@@ -15,12 +15,12 @@ pub fn shared(p: &str) -> PathBuf {
         .join(p)
 }
 
-/// An empty folder `smirk-{prefix}-{pid}-{name}` in the temp dir.
+#[path = "../../../tests/common/scratch.rs"]
+pub mod scratch;
+
+/// An empty folder `{prefix}-{name}` in this test process's scratch root.
 pub fn tmp(prefix: &str, name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("smirk-{prefix}-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch::dir(&format!("{prefix}-{name}"))
 }
 
 /// Write a bundle of the synthetic FLAME model and SMIRK's assets, no weights, to `path`.
