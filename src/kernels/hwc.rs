@@ -973,8 +973,9 @@ impl StemConv {
     }
 }
 
-/// [`stem_row`] for 16 output channels with AVX-512: four pixels at a time, each tap's weights
-/// loaded once for the four.
+/// [`stem_row`] for 16 output channels with AVX-512: eight pixels at a time (eight
+/// independent sums; with four the stem took 0.17 ms a branch, with eight 0.14), each tap's
+/// weights loaded once for the eight; the row's last pixels four, then one, at a time.
 ///
 /// # Safety
 /// The CPU has AVX-512F; `b` has 16 values, `wt` 16 per tap, and every
@@ -992,29 +993,60 @@ unsafe fn stem_row16_avx512(
     b: &[f32],
     relu: bool,
 ) {
-    use std::arch::x86_64::*;
     let ow = row.len() / 16;
-    let (xp, wp, op) = (padded.as_ptr(), wt.as_ptr(), row.as_mut_ptr());
+    let mut ox = 0;
+    // SAFETY: as the function's contract bounds them (each call writes pixels ox..ox+N).
+    unsafe {
+        while ox + 8 <= ow {
+            stem_pixels16::<8>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            ox += 8;
+        }
+        while ox + 4 <= ow {
+            stem_pixels16::<4>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            ox += 4;
+        }
+        while ox < ow {
+            stem_pixels16::<1>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            ox += 1;
+        }
+    }
+}
+
+/// `N` pixels of [`stem_row16_avx512`] from pixel `ox` on, whose first tap is at `at`.
+///
+/// # Safety
+/// As [`stem_row16_avx512`], for pixels `ox..ox + N` of the row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn stem_pixels16<const N: usize>(
+    row: &mut [f32],
+    padded: &[f32],
+    at: usize,
+    s: usize,
+    offs: &[usize],
+    wt: &[f32],
+    b: &[f32],
+    relu: bool,
+    ox: usize,
+) {
+    use std::arch::x86_64::*;
+    let (xp, wp, op) = (padded[at..].as_ptr(), wt.as_ptr(), row.as_mut_ptr());
     // SAFETY: as the function's contract bounds them.
     unsafe {
-        let bv = _mm512_loadu_ps(b.as_ptr());
+        let mut acc = [_mm512_loadu_ps(b.as_ptr()); N];
+        for (t, &o) in offs.iter().enumerate() {
+            let w = _mm512_loadu_ps(wp.add(t * 16));
+            for (j, a) in acc.iter_mut().enumerate() {
+                let v = _mm512_set1_ps(*xp.add(j * s + o));
+                *a = _mm512_fmadd_ps(v, w, *a);
+            }
+        }
         let zero = _mm512_setzero_ps();
-        let mut ox = 0;
-        while ox < ow {
-            let n = (ow - ox).min(4);
-            let mut acc = [bv; 4];
-            for (t, &o) in offs.iter().enumerate() {
-                let w = _mm512_loadu_ps(wp.add(t * 16));
-                for (j, a) in acc.iter_mut().enumerate().take(n) {
-                    let v = _mm512_set1_ps(*xp.add(base + (ox + j) * s + o));
-                    *a = _mm512_fmadd_ps(v, w, *a);
-                }
-            }
-            for (j, a) in acc.iter().enumerate().take(n) {
-                let v = if relu { _mm512_max_ps(*a, zero) } else { *a };
-                _mm512_storeu_ps(op.add((ox + j) * 16), v);
-            }
-            ox += n;
+        for (j, a) in acc.iter().enumerate() {
+            let v = if relu { _mm512_max_ps(*a, zero) } else { *a };
+            _mm512_storeu_ps(op.add((ox + j) * 16), v);
         }
     }
 }
@@ -1153,14 +1185,17 @@ mod tests {
 
     #[test]
     fn direct_stem_matches_the_definition() {
-        // 16 outputs take the AVX-512 path where the CPU has it (rows of 1-3 pixels left over
-        // after fours included), 4 and 17 the portable one.
+        // 16 outputs take the AVX-512 path where the CPU has it (rows of eights, then a four,
+        // then ones: 15 = 8 + 4 + 3·1, 21 = 2·8 + 4 + 1, and rows under eight), 4 and 17 the
+        // portable one.
         for (cout, h, w, s, act) in [
             (4, 10, 12, 2, Act::Relu),
             (4, 9, 7, 2, Act::None),
             (16, 10, 13, 2, Act::Relu),
             (16, 9, 7, 2, Act::None),
             (16, 5, 6, 1, Act::Relu),
+            (16, 6, 30, 2, Act::Relu),
+            (16, 4, 21, 1, Act::None),
             (17, 9, 11, 2, Act::Relu),
         ] {
             let x = fmap(3, h, w, 8);
