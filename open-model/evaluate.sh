@@ -20,6 +20,10 @@ smirk="$CARGO_TARGET_DIR/release/smirk"
 mkdir -p "$WORK" open-model/results
 
 bash open-model/blendshapes.sh
+# The edit grid's smile direction comes from the face model's build (build_info.json), whose
+# script also makes $VENV: on a machine that has not built it, build it (deterministic, ~10 min).
+[ -f "$WORK/build/build_info.json" ] && "$VENV/bin/python" -c "import numpy, PIL" 2>/dev/null ||
+  bash scripts/build-open-model.sh
 
 {
   "$smirk" evaluate --bundle "$BUNDLE" --data "$SHARED/data/london" --include smiling_front_ \
