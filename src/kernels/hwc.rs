@@ -383,6 +383,28 @@ unsafe fn pointwise_avx512(
             relu,
         };
         let full = px / NP * NP;
+        // The next block's weights (cin·16·vectors floats after this block's), fetched towards
+        // L2 a share per tile while this block runs: in the network the weights come from L3
+        // (tens of MB a forward pass), and the small deep maps have few tiles to hide that in.
+        let next = (c0 + 64 < cout).then(|| {
+            let lanes = (cout - c0 - 64).div_ceil(16).min(4) * 16;
+            (w[(c0 + 64) * cin..].as_ptr(), (cin * lanes).div_ceil(16))
+        });
+        let tiles = (full / NP).max(1);
+        let mut fetched = 0;
+        let mut prefetch = |tile: usize| {
+            if let Some((ptr, lines)) = next {
+                let upto = lines * (tile + 1) / tiles;
+                while fetched < upto {
+                    // SAFETY: a prefetch has no effect on memory; the address is inside `w`.
+                    unsafe {
+                        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+                        _mm_prefetch::<_MM_HINT_T1>(ptr.add(fetched * 16) as *const i8);
+                    }
+                    fetched += 1;
+                }
+            }
+        };
         // SAFETY: pixels `p0..p0+P` < px, channels `c0..c0 + 16·nv` inside the packed
         // weights and bias (stores past cout masked off), as the contract bounds.
         unsafe {
@@ -391,6 +413,7 @@ unsafe fn pointwise_avx512(
                     let mut p0 = 0;
                     while p0 < full {
                         t.tile::<NP, $v>(p0);
+                        prefetch(p0 / NP);
                         p0 += NP;
                     }
                     match px - full {
