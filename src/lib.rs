@@ -2,6 +2,7 @@
 //! Rust. One photo in → FLAME parameters, mesh and shaded render; edited parameters in → a
 //! re-synthesised photo. The core works on bytes so it runs natively and in WebAssembly.
 
+pub mod alloc;
 pub mod bundle;
 pub mod camera;
 pub mod crop;

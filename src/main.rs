@@ -21,6 +21,11 @@ use smirk::pipeline::{FaceHint, MaskOptions, Smirk, Summary};
 use smirk::render;
 use smirk::weights::{Networks, checkpoint};
 
+/// Cache-line-aligned large allocations: the CPU kernels' vector loads and stores stay
+/// within one line (see `smirk::alloc`).
+#[global_allocator]
+static ALLOC: smirk::alloc::CacheAligned = smirk::alloc::CacheAligned;
+
 mod bench;
 
 #[derive(Parser)]

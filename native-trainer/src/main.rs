@@ -16,6 +16,11 @@ use smirk::io::fs;
 use smirk_trainer::config::Config;
 use smirk_trainer::run::Run;
 
+/// Cache-line-aligned large allocations: the CPU kernels' vector loads and stores stay
+/// within one line (see `smirk::alloc`).
+#[global_allocator]
+static ALLOC: smirk::alloc::CacheAligned = smirk::alloc::CacheAligned;
+
 #[derive(Parser)]
 #[command(
     name = "smirk-trainer",
