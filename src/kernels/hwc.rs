@@ -1021,21 +1021,21 @@ unsafe fn stem_row16_avx512(
     // SAFETY: as the function's contract bounds them (each call writes pixels ox..ox+N).
     unsafe {
         while ox + 8 <= ow {
-            stem_pixels16::<8>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            stem_pixels16::<8>(row, padded, base, s, offs, wt, b, relu, ox);
             ox += 8;
         }
         while ox + 4 <= ow {
-            stem_pixels16::<4>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            stem_pixels16::<4>(row, padded, base, s, offs, wt, b, relu, ox);
             ox += 4;
         }
         while ox < ow {
-            stem_pixels16::<1>(row, padded, base + ox * s, s, offs, wt, b, relu, ox);
+            stem_pixels16::<1>(row, padded, base, s, offs, wt, b, relu, ox);
             ox += 1;
         }
     }
 }
 
-/// `N` pixels of [`stem_row16_avx512`] from pixel `ox` on, whose first tap is at `at`.
+/// `N` pixels of [`stem_row16_avx512`] from pixel `ox` on.
 ///
 /// # Safety
 /// As [`stem_row16_avx512`], for pixels `ox..ox + N` of the row.
@@ -1046,7 +1046,7 @@ unsafe fn stem_row16_avx512(
 unsafe fn stem_pixels16<const N: usize>(
     row: &mut [f32],
     padded: &[f32],
-    at: usize,
+    base: usize,
     s: usize,
     offs: &[usize],
     wt: &[f32],
@@ -1055,7 +1055,11 @@ unsafe fn stem_pixels16<const N: usize>(
     ox: usize,
 ) {
     use std::arch::x86_64::*;
-    let (xp, wp, op) = (padded[at..].as_ptr(), wt.as_ptr(), row.as_mut_ptr());
+    let (xp, wp, op) = (
+        padded[base + ox * s..].as_ptr(),
+        wt.as_ptr(),
+        row.as_mut_ptr(),
+    );
     // SAFETY: as the function's contract bounds them.
     unsafe {
         let mut acc = [_mm512_loadu_ps(b.as_ptr()); N];
