@@ -976,15 +976,26 @@ impl StemConv {
             let last = ((oh - 1) * wp + ow - 1) * s + offs.last().copied().unwrap_or(0);
             assert!(last < padded.len() && self.wt.len() == offs.len() * cout);
             #[cfg(target_arch = "x86_64")]
-            let fast = cout == 16 && std::is_x86_feature_detected!("avx512f");
+            let (avx512, avx2) = (
+                cout == 16 && std::is_x86_feature_detected!("avx512f"),
+                cout == 16
+                    && std::is_x86_feature_detected!("avx2")
+                    && std::is_x86_feature_detected!("fma"),
+            );
             for (oy, row) in out.data.chunks_exact_mut(ow * cout).enumerate() {
                 let base = oy * s * wp;
                 #[cfg(target_arch = "x86_64")]
-                if fast {
+                if avx512 {
                     // SAFETY: AVX-512F is present, cout is 16 and the assert above bounds
                     // every tap of every pixel of the row.
                     unsafe {
                         stem_row16_avx512(row, &padded, base, s, &offs, &self.wt, &self.b, relu)
+                    };
+                    continue;
+                } else if avx2 {
+                    // SAFETY: AVX2 and FMA are present, the rest as above.
+                    unsafe {
+                        stem_row16_avx2(row, &padded, base, s, &offs, &self.wt, &self.b, relu)
                     };
                     continue;
                 }
@@ -1074,6 +1085,96 @@ unsafe fn stem_pixels16<const N: usize>(
         for (j, a) in acc.iter().enumerate() {
             let v = if relu { _mm512_max_ps(*a, zero) } else { *a };
             _mm512_storeu_ps(op.add((ox + j) * 16), v);
+        }
+    }
+}
+
+/// [`stem_row16_avx512`] with AVX2 and FMA (CPUs without AVX-512: AMD before Zen 4, most
+/// Intel laptops): a pixel's 16 outputs in two 8-lane vectors, four pixels at a time (eight
+/// independent sums, two weight vectors and a broadcast in the sixteen registers), then one.
+/// The compiler's vectorised [`stem_row`] broadcast every tap of every pixel through memory:
+/// 1.5 ms a branch on a Zen 3 core, a fifth of the encoder.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; otherwise as [`stem_row16_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn stem_row16_avx2(
+    row: &mut [f32],
+    padded: &[f32],
+    base: usize,
+    s: usize,
+    offs: &[usize],
+    wt: &[f32],
+    b: &[f32],
+    relu: bool,
+) {
+    let ow = row.len() / 16;
+    let mut ox = 0;
+    // SAFETY: as the function's contract bounds them (each call writes pixels ox..ox+N).
+    unsafe {
+        while ox + 4 <= ow {
+            stem_pixels16_avx2::<4>(row, padded, base, s, offs, wt, b, relu, ox);
+            ox += 4;
+        }
+        while ox < ow {
+            stem_pixels16_avx2::<1>(row, padded, base, s, offs, wt, b, relu, ox);
+            ox += 1;
+        }
+    }
+}
+
+/// `N` pixels of [`stem_row16_avx2`] from pixel `ox` on.
+///
+/// # Safety
+/// As [`stem_row16_avx2`], for pixels `ox..ox + N` of the row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn stem_pixels16_avx2<const N: usize>(
+    row: &mut [f32],
+    padded: &[f32],
+    base: usize,
+    s: usize,
+    offs: &[usize],
+    wt: &[f32],
+    b: &[f32],
+    relu: bool,
+    ox: usize,
+) {
+    use std::arch::x86_64::*;
+    let (xp, wp, op) = (
+        padded[base + ox * s..].as_ptr(),
+        wt.as_ptr(),
+        row.as_mut_ptr(),
+    );
+    // SAFETY: as the function's contract bounds them.
+    unsafe {
+        let (b0, b1) = (
+            _mm256_loadu_ps(b.as_ptr()),
+            _mm256_loadu_ps(b.as_ptr().add(8)),
+        );
+        let mut acc = [(b0, b1); N];
+        for (t, &o) in offs.iter().enumerate() {
+            let w0 = _mm256_loadu_ps(wp.add(t * 16));
+            let w1 = _mm256_loadu_ps(wp.add(t * 16 + 8));
+            for (j, (a0, a1)) in acc.iter_mut().enumerate() {
+                let v = _mm256_broadcast_ss(&*xp.add(j * s + o));
+                *a0 = _mm256_fmadd_ps(v, w0, *a0);
+                *a1 = _mm256_fmadd_ps(v, w1, *a1);
+            }
+        }
+        let zero = _mm256_setzero_ps();
+        for (j, (a0, a1)) in acc.iter().enumerate() {
+            let (v0, v1) = if relu {
+                (_mm256_max_ps(*a0, zero), _mm256_max_ps(*a1, zero))
+            } else {
+                (*a0, *a1)
+            };
+            _mm256_storeu_ps(op.add((ox + j) * 16), v0);
+            _mm256_storeu_ps(op.add((ox + j) * 16 + 8), v1);
         }
     }
 }
@@ -1235,6 +1336,38 @@ mod tests {
                 want = relu_map(want);
             }
             assert_close(&got.to_chw(), &want, 1e-5);
+        }
+    }
+
+    /// The AVX2 stem rows against the portable ones, on CPUs that have AVX2 (so that an
+    /// AVX-512 machine, whose forward takes its own path, still checks them).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_stem_rows_match_the_portable_ones() {
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        // Rows of 4s and 1s: 1, 3, 4, 9 pixels; both strides.
+        for (ow, s, relu) in [(1, 1, true), (3, 2, false), (4, 1, false), (9, 2, true)] {
+            let (k, cin) = (3, 3);
+            let wp = ow * s + k;
+            let hp = k;
+            let padded = rand(cin * hp * wp, 11);
+            let offs: Vec<usize> = (0..cin)
+                .flat_map(|c| {
+                    (0..k).flat_map(move |ky| (0..k).map(move |kx| (c * hp + ky) * wp + kx))
+                })
+                .collect();
+            let (wt, b) = (rand(27 * 16, 12), rand(16, 13));
+            let mut want = vec![0.0; ow * 16];
+            stem_row(&mut want, &padded, 0, s, &offs, &wt, &b, relu);
+            let mut got = vec![f32::NAN; ow * 16];
+            // SAFETY: AVX2 and FMA checked above; the last tap of the last pixel,
+            // (ow - 1)·s + (2·hp + 2)·wp + 2, is inside `padded`.
+            unsafe { stem_row16_avx2(&mut got, &padded, 0, s, &offs, &wt, &b, relu) };
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{g} vs {w}");
+            }
         }
     }
 }
