@@ -137,13 +137,15 @@ impl PointwiseHwc {
         }
     }
 
-    /// The weights and bias packed for [`pointwise_avx512`], from gemm's `wᵀ`.
+    /// The weights and bias packed for `isa`'s kernel, from gemm's `wᵀ`: per block of
+    /// [`PwIsa::block`] output channels `[cin][lanes]`, lanes rounded up to whole vectors
+    /// (zero past cout), the bias zero-padded to whole vectors.
     #[cfg(target_arch = "x86_64")]
-    fn pack(&self) -> (Vec<f32>, Vec<f32>) {
-        let (cin, cout) = (self.cin, self.cout);
-        let mut p = vec![0.0; cin * cout.div_ceil(16) * 16];
-        for c0 in (0..cout).step_by(64) {
-            let lanes = (cout - c0).div_ceil(16).min(4) * 16;
+    fn pack(&self, isa: PwIsa) -> (Vec<f32>, Vec<f32>) {
+        let (cin, cout, vl, bw) = (self.cin, self.cout, isa.lanes(), isa.block());
+        let mut p = vec![0.0; cin * cout.div_ceil(vl) * vl];
+        for c0 in (0..cout).step_by(bw) {
+            let lanes = (cout - c0).div_ceil(vl).min(bw / vl) * vl;
             for ci in 0..cin {
                 for j in 0..lanes.min(cout - c0) {
                     p[c0 * cin + ci * lanes + j] = self.wt[ci * cout + c0 + j];
@@ -151,36 +153,50 @@ impl PointwiseHwc {
             }
         }
         let mut bp = self.b.clone();
-        bp.resize(cout.div_ceil(16) * 16, 0.0);
+        bp.resize(cout.div_ceil(vl) * vl, 0.0);
         (p, bp)
     }
 
     /// [`Self::forward`] on raw channels-last pixels (`x`: `px·cin`, `out` and `skip`:
-    /// `px·cout`) with the AVX-512 kernel: a band of rows inside [`fused_block`].
+    /// `px·cout`) with this CPU's direct kernel ([`PwIsa::detect`], which must be `Some`): a
+    /// band of rows inside [`fused_block`], or a whole map.
     #[cfg(target_arch = "x86_64")]
     fn forward_band(&self, x: &[f32], out: &mut [f32], skip: Option<&[f32]>) {
+        let isa = PwIsa::detect().expect("a direct 1x1 kernel for this CPU");
+        let (w, b) = self.packed.get_or_init(|| self.pack(isa));
+        self.forward_direct(isa, (w, b), x, out, skip);
+    }
+
+    /// [`Self::forward_band`] on `isa`'s kernel (which the CPU must have) with its packing.
+    #[cfg(target_arch = "x86_64")]
+    fn forward_direct(
+        &self,
+        isa: PwIsa,
+        (w, b): (&[f32], &[f32]),
+        x: &[f32],
+        out: &mut [f32],
+        skip: Option<&[f32]>,
+    ) {
+        assert!(isa.available(), "{isa:?} on this CPU");
         let px = x.len() / self.cin;
-        let (w, b) = self.packed.get_or_init(|| self.pack());
+        let vl = isa.lanes();
         assert!(
             x.len() == px * self.cin
                 && out.len() == px * self.cout
                 && skip.is_none_or(|s| s.len() == out.len())
-                && w.len() == self.cin * self.cout.div_ceil(16) * 16
-                && b.len() == self.cout.div_ceil(16) * 16
-                && std::is_x86_feature_detected!("avx512f"),
+                && w.len() == self.cin * self.cout.div_ceil(vl) * vl
+                && b.len() == self.cout.div_ceil(vl) * vl,
             "1x1 conv band"
         );
-        // SAFETY: AVX-512F is present and the assert bounds every operand.
+        let dims = [px, self.cin, self.cout];
+        let relu = self.act == Act::Relu;
+        // SAFETY: the CPU has the kernel's features (asserted) and the assert bounds every
+        // operand.
         unsafe {
-            pointwise_avx512(
-                out,
-                x,
-                w,
-                b,
-                skip,
-                [px, self.cin, self.cout],
-                self.act == Act::Relu,
-            )
+            match isa {
+                PwIsa::Avx512 => pointwise_avx512(out, x, w, b, skip, dims, relu),
+                PwIsa::Avx2 => pointwise_avx2(out, x, w, b, skip, dims, relu),
+            }
         }
     }
 
@@ -212,7 +228,7 @@ impl PointwiseHwc {
         // Expansions (few inputs, many outputs) run faster on the direct kernel than on gemm
         // at every map size (the encoder 1-3% faster); projections' long reductions do not.
         #[cfg(target_arch = "x86_64")]
-        if self.cin < self.cout && std::is_x86_feature_detected!("avx512f") {
+        if self.cin < self.cout && PwIsa::detect().is_some() {
             let mut out = Hwc::scratch(x.h, x.w, self.cout);
             self.forward_band(&x.data[..px * self.cin], &mut out.data, skip);
             return out;
@@ -269,7 +285,7 @@ pub fn fused_block(
 ) -> Option<Hwc> {
     // Bands of 128 KiB of expanded rows: 128 and 256 timed alike here (2 MiB of L2), and
     // smaller leaves room on CPUs with less.
-    (x.h * x.w >= 784 && std::is_x86_feature_detected!("avx512f"))
+    (x.h * x.w >= 784 && PwIsa::detect().is_some())
         .then(|| fused_bands(expand, dw, project, x, skip, 128 << 10))
 }
 
@@ -345,6 +361,79 @@ fn fused_bands(
     out
 }
 
+/// The direct 1x1 kernel a CPU runs: AVX-512 where it has it, else AVX2 with FMA (AMD
+/// before Zen 4, most Intel laptops); `None` leaves the products to gemm.
+#[cfg(target_arch = "x86_64")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PwIsa {
+    Avx512,
+    Avx2,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PwIsa {
+    /// The fastest kernel this CPU has.
+    fn detect() -> Option<PwIsa> {
+        [PwIsa::Avx512, PwIsa::Avx2]
+            .into_iter()
+            .find(|isa| isa.available())
+    }
+
+    fn available(self) -> bool {
+        match self {
+            PwIsa::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            PwIsa::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            }
+        }
+    }
+
+    /// Floats per vector.
+    fn lanes(self) -> usize {
+        match self {
+            PwIsa::Avx512 => 16,
+            PwIsa::Avx2 => 8,
+        }
+    }
+
+    /// Output channels per block: as many vectors as six pixels' sums keep in registers.
+    fn block(self) -> usize {
+        match self {
+            PwIsa::Avx512 => 64,
+            PwIsa::Avx2 => 16,
+        }
+    }
+}
+
+/// Prefetches, a share per tile, the next block's weights (`lines` cache lines from `next`)
+/// towards L2 while this block runs: in the network the weights come from L3 (tens of MB a
+/// forward pass), and the small deep maps have few tiles to hide that in.
+#[cfg(target_arch = "x86_64")]
+struct NextWeights {
+    next: Option<(*const f32, usize)>,
+    tiles: usize,
+    fetched: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl NextWeights {
+    /// After tile `tile` of `tiles`.
+    fn after(&mut self, tile: usize) {
+        if let Some((ptr, lines)) = self.next {
+            let upto = lines * (tile + 1) / self.tiles;
+            while self.fetched < upto {
+                // SAFETY: a prefetch has no effect on memory; the address is inside the
+                // weights (`lines` lines from `ptr`).
+                unsafe {
+                    use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+                    _mm_prefetch::<_MM_HINT_T1>(ptr.add(self.fetched * 16) as *const i8);
+                }
+                self.fetched += 1;
+            }
+        }
+    }
+}
+
 /// `out[p, co] = relu?(b[co] + Σ_k x[p, k]·w[k, co]) + skip[p, co]` with AVX-512, reading
 /// the pixels in place: 64 output channels (four vectors) by six pixels a step, each weight
 /// row loaded once for the six and each input broadcast from memory; the channel block
@@ -383,27 +472,13 @@ unsafe fn pointwise_avx512(
             relu,
         };
         let full = px / NP * NP;
-        // The next block's weights (cin·16·vectors floats after this block's), fetched towards
-        // L2 a share per tile while this block runs: in the network the weights come from L3
-        // (tens of MB a forward pass), and the small deep maps have few tiles to hide that in.
-        let next = (c0 + 64 < cout).then(|| {
-            let lanes = (cout - c0 - 64).div_ceil(16).min(4) * 16;
-            (w[(c0 + 64) * cin..].as_ptr(), (cin * lanes).div_ceil(16))
-        });
-        let tiles = (full / NP).max(1);
-        let mut fetched = 0;
-        let mut prefetch = |tile: usize| {
-            if let Some((ptr, lines)) = next {
-                let upto = lines * (tile + 1) / tiles;
-                while fetched < upto {
-                    // SAFETY: a prefetch has no effect on memory; the address is inside `w`.
-                    unsafe {
-                        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
-                        _mm_prefetch::<_MM_HINT_T1>(ptr.add(fetched * 16) as *const i8);
-                    }
-                    fetched += 1;
-                }
-            }
+        let mut prefetch = NextWeights {
+            next: (c0 + 64 < cout).then(|| {
+                let lanes = (cout - c0 - 64).div_ceil(16).min(4) * 16;
+                (w[(c0 + 64) * cin..].as_ptr(), (cin * lanes).div_ceil(16))
+            }),
+            tiles: (full / NP).max(1),
+            fetched: 0,
         };
         // SAFETY: pixels `p0..p0+P` < px, channels `c0..c0 + 16·nv` inside the packed
         // weights and bias (stores past cout masked off), as the contract bounds.
@@ -413,7 +488,7 @@ unsafe fn pointwise_avx512(
                     let mut p0 = 0;
                     while p0 < full {
                         t.tile::<NP, $v>(p0);
-                        prefetch(p0 / NP);
+                        prefetch.after(p0 / NP);
                         p0 += NP;
                     }
                     match px - full {
@@ -497,6 +572,144 @@ impl PwTile {
                         r = _mm512_add_ps(r, _mm512_maskz_loadu_ps(masks[v], sp.add(o)));
                     }
                     _mm512_mask_storeu_ps(self.out.add(o), masks[v], r);
+                }
+            }
+        }
+    }
+}
+
+/// [`pointwise_avx512`] with AVX2 and FMA: 16 output channels (two vectors) by six pixels a
+/// step (twelve sums, two weight vectors and a broadcast in the sixteen registers). Against
+/// gemm it reads the pixels in place instead of packing them, and fuses bias, ReLU and skip.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x` has `px·cin` values, `out` and `skip` `px·cout`; `w` and `b`
+/// are [`PointwiseHwc::pack`]'s for [`PwIsa::Avx2`] and these sizes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pointwise_avx2(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    skip: Option<&[f32]>,
+    [px, cin, cout]: [usize; 3],
+    relu: bool,
+) {
+    const NP: usize = 6;
+    const BW: usize = 16;
+    if px == 0 {
+        return;
+    }
+    let mut c0 = 0;
+    while c0 < cout {
+        let nv = (cout - c0).div_ceil(8).min(2);
+        let t = PwTile {
+            x: x.as_ptr(),
+            w: w[c0 * cin..].as_ptr(),
+            b: b[c0..].as_ptr(),
+            skip: skip.map(|s| s[c0..].as_ptr()),
+            out: out[c0..].as_mut_ptr(),
+            cin,
+            cout,
+            lanes_left: cout - c0,
+            relu,
+        };
+        let full = px / NP * NP;
+        let mut prefetch = NextWeights {
+            next: (c0 + BW < cout).then(|| {
+                let lanes = (cout - c0 - BW).div_ceil(8).min(2) * 8;
+                (w[(c0 + BW) * cin..].as_ptr(), (cin * lanes).div_ceil(16))
+            }),
+            tiles: (full / NP).max(1),
+            fetched: 0,
+        };
+        // SAFETY: pixels `p0..p0+P` < px, channels `c0..c0 + 8·nv` inside the packed
+        // weights and bias (stores past cout masked off), as the contract bounds.
+        unsafe {
+            macro_rules! run {
+                ($v:literal) => {{
+                    let mut p0 = 0;
+                    while p0 < full {
+                        t.tile_avx2::<NP, $v>(p0);
+                        prefetch.after(p0 / NP);
+                        p0 += NP;
+                    }
+                    match px - full {
+                        1 => t.tile_avx2::<1, $v>(p0),
+                        2 => t.tile_avx2::<2, $v>(p0),
+                        3 => t.tile_avx2::<3, $v>(p0),
+                        4 => t.tile_avx2::<4, $v>(p0),
+                        5 => t.tile_avx2::<5, $v>(p0),
+                        _ => {}
+                    }
+                }};
+            }
+            match nv {
+                2 => run!(2),
+                _ => run!(1),
+            }
+        }
+        c0 += BW;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PwTile {
+    /// [`Self::tile`] with AVX2: the block's `8·V` channels.
+    ///
+    /// # Safety
+    /// As [`pointwise_avx2`], with `p0 + P ≤ px`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn tile_avx2<const P: usize, const V: usize>(&self, p0: usize) {
+        use std::arch::x86_64::*;
+        let (cin, cout) = (self.cin, self.cout);
+        // SAFETY: as the caller's contract bounds the offsets.
+        unsafe {
+            let left: [usize; V] =
+                std::array::from_fn(|v| self.lanes_left.saturating_sub(v * 8).min(8));
+            let masks: [__m256i; V] = std::array::from_fn(|v| {
+                let l = left[v] as i32;
+                _mm256_cmpgt_epi32(
+                    _mm256_set1_epi32(l),
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                )
+            });
+            let bias: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(self.b.add(v * 8)));
+            let mut acc = [bias; P];
+            let xrow: [*const f32; P] = std::array::from_fn(|j| self.x.add((p0 + j) * cin));
+            let mut wrow = self.w;
+            for k in 0..cin {
+                let w: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(wrow.add(v * 8)));
+                for j in 0..P {
+                    let xv = _mm256_broadcast_ss(&*xrow[j].add(k));
+                    for v in 0..V {
+                        acc[j][v] = _mm256_fmadd_ps(xv, w[v], acc[j][v]);
+                    }
+                }
+                wrow = wrow.add(8 * V);
+            }
+            let zero = _mm256_setzero_ps();
+            for (j, a) in acc.iter().enumerate() {
+                for v in 0..V {
+                    let o = (p0 + j) * cout + v * 8;
+                    let mut r = if self.relu {
+                        _mm256_max_ps(a[v], zero)
+                    } else {
+                        a[v]
+                    };
+                    if left[v] == 8 {
+                        if let Some(sp) = self.skip {
+                            r = _mm256_add_ps(r, _mm256_loadu_ps(sp.add(o)));
+                        }
+                        _mm256_storeu_ps(self.out.add(o), r);
+                    } else {
+                        if let Some(sp) = self.skip {
+                            r = _mm256_add_ps(r, _mm256_maskload_ps(sp.add(o), masks[v]));
+                        }
+                        _mm256_maskstore_ps(self.out.add(o), masks[v], r);
+                    }
                 }
             }
         }
@@ -1238,6 +1451,60 @@ mod tests {
         }
     }
 
+    /// Each direct 1x1 kernel the CPU has (not only the one it picks): partial channel blocks
+    /// and vectors (cout 17, 24, 184), every count of pixels left after the six-pixel tiles.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn every_direct_pointwise_kernel_of_this_cpu_matches_the_definition() {
+        let isas: Vec<PwIsa> = [PwIsa::Avx512, PwIsa::Avx2]
+            .into_iter()
+            .filter(|i| i.available())
+            .collect();
+        for (cin, cout, h, wd) in [
+            (3, 17, 5, 7),
+            (16, 24, 6, 7),
+            (24, 72, 2, 1),
+            (80, 184, 7, 9),
+            (8, 40, 1, 4),
+            (8, 40, 1, 3),
+        ] {
+            let x = fmap(cin, h, wd, 1);
+            let w = rand(cout * cin, 2);
+            let b = rand(cout, 3);
+            let skip = Hwc::from_chw(&fmap(cout, h, wd, 4));
+            for &isa in &isas {
+                for act in [Act::Relu, Act::None] {
+                    for with_skip in [false, true] {
+                        let conv = PointwiseHwc::new(&w, b.clone(), act);
+                        let (pw, pb) = conv.pack(isa);
+                        let mut got = Hwc::from_chw(&Fmap::zeros(cout, h, wd));
+                        got.data.fill(f32::NAN);
+                        let s = with_skip.then_some(&skip.data[..]);
+                        conv.forward_direct(
+                            isa,
+                            (&pw, &pb),
+                            &Hwc::from_chw(&x).data,
+                            &mut got.data,
+                            s,
+                        );
+                        let mut want = reference_conv(&x, &w, &b, 1, 1, [0; 4], Pad::Zero, 1);
+                        if act == Act::Relu {
+                            want = relu_map(want);
+                        }
+                        let mut want = Hwc::from_chw(&want);
+                        if with_skip {
+                            want.data
+                                .iter_mut()
+                                .zip(&skip.data)
+                                .for_each(|(a, s)| *a += s);
+                        }
+                        assert_close(&got.to_chw(), &want.to_chw(), 1e-5);
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn depthwise_matches_the_definition_for_both_strides_odd_sizes_and_channel_counts() {
         for (c, h, w, s) in [
@@ -1270,7 +1537,7 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn fused_blocks_match_the_layers_one_by_one() {
-        if !std::is_x86_feature_detected!("avx512f") {
+        if PwIsa::detect().is_none() {
             eprintln!("no AVX-512 on this CPU: the fused blocks never run here");
             return;
         }
