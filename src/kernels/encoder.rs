@@ -31,6 +31,9 @@ struct CpuBlock {
 struct CpuMobileNet {
     stem: StemConv,
     blocks: Vec<CpuBlock>,
+    /// Multiply-adds per input pixel: the stem's, then each block's (a proxy for their time,
+    /// by which [`CpuEncoder::forward`] shares the pose branch between two threads).
+    costs: Vec<f64>,
 }
 
 fn conv_parts(conv: &Conv2d) -> Result<(Vec<f32>, Vec<f32>)> {
@@ -64,10 +67,29 @@ fn layer(conv: &Conv2d, relu: bool) -> Result<Layer> {
     }
 }
 
+/// `conv`'s multiply-adds per input pixel, and its output's pixels per input pixel, for an
+/// input at `px` pixels per network-input pixel.
+fn conv_cost(conv: &Conv2d, px: f64) -> (f64, f64) {
+    let [cout, cin_g, kh, kw] = conv.weight.dims();
+    let out = px / (conv.stride[0] * conv.stride[1]) as f64;
+    ((cout * cin_g * kh * kw) as f64 * out, out)
+}
+
 impl CpuMobileNet {
     fn new(net: &FoldedMobileNetV3) -> Result<Self> {
         let [_, cin, k, _] = net.stem.weight.dims();
         let (w, b) = conv_parts(&net.stem)?;
+        let (stem_cost, mut px) = conv_cost(&net.stem, 1.0);
+        let mut costs = vec![stem_cost];
+        for b in &net.blocks {
+            let mut cost = 0.0;
+            for (c, _) in &b.layers {
+                let (m, p) = conv_cost(c, px);
+                cost += m;
+                px = p;
+            }
+            costs.push(cost);
+        }
         let blocks = net
             .blocks
             .iter()
@@ -92,12 +114,36 @@ impl CpuMobileNet {
         Ok(CpuMobileNet {
             stem: StemConv::new(w, b, cin, k, net.stem.stride[0], Act::Relu),
             blocks,
+            costs,
         })
     }
 
     fn pooled_features(&self, x: &Fmap) -> Vec<f32> {
-        let mut x = self.stem.forward(x);
-        for block in &self.blocks {
+        self.blocks(self.stem.forward(x), 0..self.blocks.len())
+            .mean_pool()
+    }
+
+    /// Multiply-adds of the whole branch for an input of `px` pixels.
+    fn cost(&self, px: usize) -> f64 {
+        self.costs.iter().sum::<f64>() * px as f64
+    }
+
+    /// The number of blocks, from the first, whose cost with the stem's reaches `target`
+    /// multiply-adds for an input of `px` pixels.
+    fn blocks_costing(&self, target: f64, px: usize) -> usize {
+        let mut sum = 0.0;
+        for (i, c) in self.costs.iter().enumerate() {
+            sum += c * px as f64;
+            if sum >= target {
+                return i;
+            }
+        }
+        self.blocks.len()
+    }
+
+    /// The blocks in `range` on `x` (the stem's output for a range from 0).
+    fn blocks(&self, mut x: Hwc, range: std::ops::Range<usize>) -> Hwc {
+        for block in &self.blocks[range] {
             let input = x;
             #[cfg(target_arch = "x86_64")]
             {
@@ -129,7 +175,7 @@ impl CpuMobileNet {
             }
             x = h.unwrap_or(input);
         }
-        x.mean_pool()
+        x
     }
 }
 
@@ -194,16 +240,7 @@ impl CpuEncoder {
             let x = fmap(&data, [c, h, w], i);
             let xs = small.as_ref().map(|(d, dims)| fmap(d, *dims, i));
             let xs = xs.as_ref().unwrap_or(&x);
-            // The three branches side by side with the `threads` feature.
-            let (fp, (fs, fe)) = super::join(
-                || self.pose.pooled_features(xs),
-                || {
-                    super::join(
-                        || self.shape.pooled_features(xs),
-                        || self.expression.pooled_features(&x),
-                    )
-                },
-            );
+            let (fp, fs, fe) = self.branches(xs, &x);
             cols[0].extend(self.pose_cam.forward(&fp));
             cols[1].extend(self.shape_head.forward(&fs));
             cols[2].extend(self.expression_head.forward(&fe));
@@ -216,5 +253,41 @@ impl CpuEncoder {
             Tensor::<2>::from_data(TensorData::new(v, [n, d]), &device)
         });
         Ok(outputs(n_exp, pc, sh, ex, [fp, fs, fe]))
+    }
+
+    /// The pooled features of the pose, shape (both on `xs`) and expression (on `x`) branches.
+    /// With the `threads` feature on two threads: one runs the pose branch's first blocks and
+    /// then the expression branch, the other the shape branch and then the pose branch's
+    /// remaining blocks, cut where the two threads' multiply-adds balance. The cut map is sent
+    /// over a channel long before the shape branch ends (a fifth of a branch against a whole
+    /// one); run in order (no `threads`, or one worker) the sender's side runs first.
+    fn branches(&self, xs: &Fmap, x: &Fmap) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let px_s = xs.h * xs.w;
+        let (pose, shape, expr) = (
+            self.pose.cost(px_s),
+            self.shape.cost(px_s),
+            self.expression.cost(x.h * x.w),
+        );
+        // head + expression = shape + (pose - head).
+        let cut = self.pose.blocks_costing((pose + shape - expr) / 2.0, px_s);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Hwc>(1);
+        let (fe, (fs, fp)) = super::join(
+            move || {
+                let head = self.pose.blocks(self.pose.stem.forward(xs), 0..cut);
+                // The receiver lives until it has received.
+                let _ = tx.send(head);
+                self.expression.pooled_features(x)
+            },
+            move || {
+                let fs = self.shape.pooled_features(xs);
+                let head = rx.recv().expect("the pose branch's first blocks");
+                let fp = self
+                    .pose
+                    .blocks(head, cut..self.pose.blocks.len())
+                    .mean_pool();
+                (fs, fp)
+            },
+        );
+        (fp, fs, fe)
     }
 }
