@@ -6,6 +6,8 @@
 //! AVX-512 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]): layer by
 //! layer, those are bound by moving maps of up to 3 MiB, not by arithmetic.
 
+#[cfg(target_arch = "x86_64")]
+use super::Isa;
 use super::{Act, Fmap, recycle, relu, same_padding, scratch};
 #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
 use super::{bias_act, matmul_raw, scratch_written};
@@ -138,11 +140,11 @@ impl PointwiseHwc {
     }
 
     /// The weights and bias packed for `isa`'s kernel, from gemm's `wᵀ`: per block of
-    /// [`PwIsa::block`] output channels `[cin][lanes]`, lanes rounded up to whole vectors
+    /// [`pw_block`] output channels `[cin][lanes]`, lanes rounded up to whole vectors
     /// (zero past cout), the bias zero-padded to whole vectors.
     #[cfg(target_arch = "x86_64")]
-    fn pack(&self, isa: PwIsa) -> (Vec<f32>, Vec<f32>) {
-        let (cin, cout, vl, bw) = (self.cin, self.cout, isa.lanes(), isa.block());
+    fn pack(&self, isa: Isa) -> (Vec<f32>, Vec<f32>) {
+        let (cin, cout, vl, bw) = (self.cin, self.cout, isa.lanes(), pw_block(isa));
         let mut p = vec![0.0; cin * cout.div_ceil(vl) * vl];
         for c0 in (0..cout).step_by(bw) {
             let lanes = (cout - c0).div_ceil(vl).min(bw / vl) * vl;
@@ -158,11 +160,11 @@ impl PointwiseHwc {
     }
 
     /// [`Self::forward`] on raw channels-last pixels (`x`: `px·cin`, `out` and `skip`:
-    /// `px·cout`) with this CPU's direct kernel ([`PwIsa::detect`], which must be `Some`): a
+    /// `px·cout`) with this CPU's direct kernel ([`Isa::detect`], which must be `Some`): a
     /// band of rows inside [`fused_block`], or a whole map.
     #[cfg(target_arch = "x86_64")]
     fn forward_band(&self, x: &[f32], out: &mut [f32], skip: Option<&[f32]>) {
-        let isa = PwIsa::detect().expect("a direct 1x1 kernel for this CPU");
+        let isa = Isa::detect().expect("a direct 1x1 kernel for this CPU");
         let (w, b) = self.packed.get_or_init(|| self.pack(isa));
         self.forward_direct(isa, (w, b), x, out, skip);
     }
@@ -171,7 +173,7 @@ impl PointwiseHwc {
     #[cfg(target_arch = "x86_64")]
     fn forward_direct(
         &self,
-        isa: PwIsa,
+        isa: Isa,
         (w, b): (&[f32], &[f32]),
         x: &[f32],
         out: &mut [f32],
@@ -194,8 +196,8 @@ impl PointwiseHwc {
         // operand.
         unsafe {
             match isa {
-                PwIsa::Avx512 => pointwise_avx512(out, x, w, b, skip, dims, relu),
-                PwIsa::Avx2 => pointwise_avx2(out, x, w, b, skip, dims, relu),
+                Isa::Avx512 => pointwise_avx512(out, x, w, b, skip, dims, relu),
+                Isa::Avx2 => pointwise_avx2(out, x, w, b, skip, dims, relu),
             }
         }
     }
@@ -228,7 +230,7 @@ impl PointwiseHwc {
         // Expansions (few inputs, many outputs) run faster on the direct kernel than on gemm
         // at every map size (the encoder 1-3% faster); projections' long reductions do not.
         #[cfg(target_arch = "x86_64")]
-        if self.cin < self.cout && PwIsa::detect().is_some() {
+        if self.cin < self.cout && Isa::detect().is_some() {
             let mut out = Hwc::scratch(x.h, x.w, self.cout);
             self.forward_band(&x.data[..px * self.cin], &mut out.data, skip);
             return out;
@@ -285,7 +287,7 @@ pub fn fused_block(
 ) -> Option<Hwc> {
     // Bands of 128 KiB of expanded rows: 128 and 256 timed alike here (2 MiB of L2), and
     // smaller leaves room on CPUs with less.
-    (x.h * x.w >= 784 && PwIsa::detect().is_some())
+    (x.h * x.w >= 784 && Isa::detect().is_some())
         .then(|| fused_bands(expand, dw, project, x, skip, 128 << 10))
 }
 
@@ -361,47 +363,13 @@ fn fused_bands(
     out
 }
 
-/// The direct 1x1 kernel a CPU runs: AVX-512 where it has it, else AVX2 with FMA (AMD
-/// before Zen 4, most Intel laptops); `None` leaves the products to gemm.
+/// Output channels per block of the direct 1x1 kernels: as many vectors as six pixels' sums
+/// keep in registers.
 #[cfg(target_arch = "x86_64")]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum PwIsa {
-    Avx512,
-    Avx2,
-}
-
-#[cfg(target_arch = "x86_64")]
-impl PwIsa {
-    /// The fastest kernel this CPU has.
-    fn detect() -> Option<PwIsa> {
-        [PwIsa::Avx512, PwIsa::Avx2]
-            .into_iter()
-            .find(|isa| isa.available())
-    }
-
-    fn available(self) -> bool {
-        match self {
-            PwIsa::Avx512 => std::is_x86_feature_detected!("avx512f"),
-            PwIsa::Avx2 => {
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-            }
-        }
-    }
-
-    /// Floats per vector.
-    fn lanes(self) -> usize {
-        match self {
-            PwIsa::Avx512 => 16,
-            PwIsa::Avx2 => 8,
-        }
-    }
-
-    /// Output channels per block: as many vectors as six pixels' sums keep in registers.
-    fn block(self) -> usize {
-        match self {
-            PwIsa::Avx512 => 64,
-            PwIsa::Avx2 => 16,
-        }
+fn pw_block(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => 64,
+        Isa::Avx2 => 16,
     }
 }
 
@@ -584,7 +552,7 @@ impl PwTile {
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; `x` has `px·cin` values, `out` and `skip` `px·cout`; `w` and `b`
-/// are [`PointwiseHwc::pack`]'s for [`PwIsa::Avx2`] and these sizes.
+/// are [`PointwiseHwc::pack`]'s for [`Isa::Avx2`] and these sizes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pointwise_avx2(
@@ -1456,7 +1424,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn every_direct_pointwise_kernel_of_this_cpu_matches_the_definition() {
-        let isas: Vec<PwIsa> = [PwIsa::Avx512, PwIsa::Avx2]
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
             .into_iter()
             .filter(|i| i.available())
             .collect();
@@ -1537,7 +1505,7 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn fused_blocks_match_the_layers_one_by_one() {
-        if PwIsa::detect().is_none() {
+        if Isa::detect().is_none() {
             eprintln!("no AVX-512 on this CPU: the fused blocks never run here");
             return;
         }
