@@ -755,6 +755,8 @@ impl DepthwiseHwc {
             0
         };
         let hi = hi.max(lo);
+        #[cfg(target_arch = "x86_64")]
+        let isa = Isa::detect();
         let oy0 = oys.start;
         for oy in oys {
             let y0 = (oy * s) as isize - pt as isize;
@@ -799,10 +801,17 @@ impl DepthwiseHwc {
                 }
                 let o = &mut orow[ox * c..(ox + 1) * c];
                 #[cfg(target_arch = "x86_64")]
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: AVX-512F is present; every tap's slices have c values.
-                    unsafe { depthwise_pixel_avx512(o, &taps[..n], &self.b, self.relu) };
-                    continue;
+                match isa {
+                    // SAFETY: the CPU has the extension; every tap's slices have c values.
+                    Some(Isa::Avx512) => {
+                        unsafe { depthwise_pixel_avx512(o, &taps[..n], &self.b, self.relu) };
+                        continue;
+                    }
+                    Some(Isa::Avx2) => {
+                        unsafe { depthwise_pixel_avx2(o, &taps[..n], &self.b, self.relu) };
+                        continue;
+                    }
+                    None => {}
                 }
                 depthwise_pixel(o, &taps[..n], &self.b, self.relu);
             }
@@ -842,6 +851,41 @@ unsafe fn depthwise_pixel_avx512(
                 acc = _mm512_max_ps(acc, zero);
             }
             _mm512_mask_storeu_ps(out.as_mut_ptr().add(c0), m, acc);
+        }
+    }
+}
+
+/// [`depthwise_pixel_avx512`] with AVX2 (channels past the last whole vector masked).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; otherwise as [`depthwise_pixel_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn depthwise_pixel_avx2(
+    out: &mut [f32],
+    taps: &[(&[f32], &[f32])],
+    bias: &[f32],
+    relu: bool,
+) {
+    use std::arch::x86_64::*;
+    let c = out.len();
+    debug_assert!(bias.len() == c && taps.iter().all(|(x, w)| x.len() == c && w.len() == c));
+    // SAFETY: lanes past c masked off, as the contract bounds the slices.
+    unsafe {
+        let zero = _mm256_setzero_ps();
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        for c0 in (0..c).step_by(8) {
+            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32((c - c0).min(8) as i32), lane);
+            let mut acc = _mm256_maskload_ps(bias.as_ptr().add(c0), m);
+            for (x, w) in taps {
+                let xv = _mm256_maskload_ps(x.as_ptr().add(c0), m);
+                let wv = _mm256_maskload_ps(w.as_ptr().add(c0), m);
+                acc = _mm256_add_ps(acc, _mm256_mul_ps(wv, xv));
+            }
+            if relu {
+                acc = _mm256_max_ps(acc, zero);
+            }
+            _mm256_maskstore_ps(out.as_mut_ptr().add(c0), m, acc);
         }
     }
 }
@@ -1469,6 +1513,31 @@ mod tests {
                         assert_close(&got.to_chw(), &want.to_chw(), 1e-5);
                     }
                 }
+            }
+        }
+    }
+
+    /// The AVX2 border pixel against the portable one where the CPU has AVX2 (an AVX-512
+    /// machine's forward takes its own): channel counts off the 8-lane vectors, 1 to 9 taps.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_depthwise_border_pixels_match_the_portable_ones() {
+        if !Isa::Avx2.available() {
+            return;
+        }
+        for (c, n, relu) in [(5, 4, true), (16, 6, false), (21, 9, true), (8, 1, false)] {
+            let xs: Vec<Vec<f32>> = (0..n).map(|t| rand(c, 20 + t as u64)).collect();
+            let ws: Vec<Vec<f32>> = (0..n).map(|t| rand(c, 40 + t as u64)).collect();
+            let taps: Vec<(&[f32], &[f32])> =
+                xs.iter().zip(&ws).map(|(x, w)| (&x[..], &w[..])).collect();
+            let b = rand(c, 5);
+            let mut want = vec![0.0; c];
+            depthwise_pixel(&mut want, &taps, &b, relu);
+            let mut got = vec![f32::NAN; c];
+            // SAFETY: AVX2 and FMA checked above; every slice has c values.
+            unsafe { depthwise_pixel_avx2(&mut got, &taps, &b, relu) };
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{g} vs {w}");
             }
         }
     }
