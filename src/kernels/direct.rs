@@ -3,10 +3,13 @@
 //! transforms (16 values per 2x2 tile, each written and read back) outweigh its saving in
 //! multiplications — the open default's whole U-Net and the released one's first layer.
 //! Each step: eight output channels by up to 48 pixels of one row (24 accumulators), each input
-//! vector loaded once for the eight, each weight broadcast from memory. x86_64 only (wasm and
-//! CPUs without AVX-512 keep Winograd).
+//! vector loaded once for the eight, each weight broadcast from memory. With AVX2 (sixteen
+//! registers) four channels by up to 16 pixels (8 accumulators). x86_64 only (wasm and CPUs
+//! with neither keep Winograd).
 
-use super::{Act, Fmap, Pad, Shared, for_each_index_with, pad_plane_strided, recycle, scratch};
+use super::{
+    Act, Fmap, Isa, Pad, Shared, for_each_index_with, pad_plane_strided, recycle, scratch,
+};
 
 /// Output channels per step.
 const CB: usize = 8;
@@ -25,9 +28,9 @@ pub struct Direct3x3 {
 }
 
 impl Direct3x3 {
-    /// Whether this CPU runs the kernel (natively with AVX-512F).
+    /// Whether this CPU runs the kernel (natively with AVX-512F, or AVX2 and FMA).
     pub fn available() -> bool {
-        std::is_x86_feature_detected!("avx512f")
+        Isa::detect().is_some()
     }
 
     /// `w`: `[cout, cin, 3, 3]` (PyTorch layout); `act` ReLU or none.
@@ -62,8 +65,14 @@ impl Direct3x3 {
     }
 
     pub fn forward(&self, x: &Fmap) -> Fmap {
+        let isa = Isa::detect().expect("the direct 3x3 kernel needs AVX-512F or AVX2");
+        self.forward_on(x, isa)
+    }
+
+    /// [`Self::forward`] on `isa`'s kernel, which the CPU must have.
+    fn forward_on(&self, x: &Fmap, isa: Isa) -> Fmap {
         assert_eq!(x.c, self.cin, "3x3 conv input channels");
-        assert!(Self::available(), "the direct 3x3 kernel needs AVX-512F");
+        assert!(isa.available(), "{isa:?} on this CPU");
         let (h, w, cin) = (x.h, x.w, self.cin);
         assert!(
             self.pad == Pad::Zero || (h >= 2 && w >= 2),
@@ -84,8 +93,13 @@ impl Direct3x3 {
             || (),
             |_, band| {
                 let rows = [band * ROWS, ((band + 1) * ROWS).min(h)];
-                // SAFETY: AVX-512F (asserted); the band's output rows are its own.
-                unsafe { self.rows_avx512(o, &xp, [h, w, pw], rows) };
+                // SAFETY: the CPU has `isa` (asserted); the band's output rows are its own.
+                unsafe {
+                    match isa {
+                        Isa::Avx512 => self.rows_avx512(o, &xp, [h, w, pw], rows),
+                        Isa::Avx2 => self.rows_avx2(o, &xp, [h, w, pw], rows),
+                    }
+                }
             },
         );
         recycle(xp);
@@ -187,6 +201,114 @@ impl Direct3x3 {
     }
 }
 
+impl Direct3x3 {
+    /// [`Self::rows_avx512`] with AVX2 and FMA.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; otherwise as [`Self::rows_avx512`].
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_avx2(
+        &self,
+        out: Shared,
+        xp: &[f32],
+        [h, w, pw]: [usize; 3],
+        [y0, y1]: [usize; 2],
+    ) {
+        let vecs = w.div_ceil(8);
+        assert!(xp.len() >= self.cin * (h + 2) * pw && pw >= 8 * vecs + 2);
+        let halves = self.cout.div_ceil(CB / 2);
+        for y in y0..y1 {
+            // Steps of 16 pixels, every group of four channels on each (each 8-channel block's
+            // weights in two halves): eight sums, two input vectors and a weight broadcast
+            // leave registers spare (four channels by 24 pixels filled all sixteen and ran
+            // at half the speed; eight by 8 loaded a broadcast per multiply-add).
+            let mut v0 = 0;
+            while v0 < vecs {
+                let nv = (vecs - v0).min(2);
+                for half in 0..halves {
+                    // SAFETY: vectors v0..v0 + nv ≤ vecs, so every load stays in the padded
+                    // rows (pw ≥ 8·vecs + 2) and every store is masked to the row.
+                    unsafe {
+                        if nv == 2 {
+                            self.step_avx2::<2>(out, xp, [h, w, pw], y, half, v0);
+                        } else {
+                            self.step_avx2::<1>(out, xp, [h, w, pw], y, half, v0);
+                        }
+                    }
+                }
+                v0 += nv;
+            }
+        }
+    }
+
+    /// Output row `y`, channels `4·half..4·half + 4`, vectors `v0..v0 + NV` of 8 pixels.
+    ///
+    /// # Safety
+    /// As [`Self::rows_avx2`], `v0 + NV ≤ ⌈w / 8⌉`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn step_avx2<const NV: usize>(
+        &self,
+        out: Shared,
+        xp: &[f32],
+        [h, w, pw]: [usize; 3],
+        y: usize,
+        half: usize,
+        v0: usize,
+    ) {
+        use std::arch::x86_64::*;
+        const C: usize = CB / 2;
+        let (cin, hp) = (self.cin, h + 2);
+        let (blk, c0) = (half / 2, (half % 2) * C);
+        let x0 = 8 * v0;
+        // SAFETY: offsets inside xp, the packed weights and bias (the caller's contract).
+        unsafe {
+            let bias: [__m256; C] =
+                std::array::from_fn(|c| _mm256_set1_ps(*self.b.get_unchecked(blk * CB + c0 + c)));
+            let mut acc: [[__m256; NV]; C] = std::array::from_fn(|c| [bias[c]; NV]);
+            let mut wt = self.w.as_ptr().add(blk * cin * 9 * CB + c0);
+            for ci in 0..cin {
+                let base = xp.as_ptr().add((ci * hp + y) * pw + x0);
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let r = base.add(dy * pw + dx);
+                        let xv: [__m256; NV] =
+                            std::array::from_fn(|v| _mm256_loadu_ps(r.add(8 * v)));
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            let wv = _mm256_broadcast_ss(&*wt.add(c));
+                            for v in 0..NV {
+                                a[v] = _mm256_fmadd_ps(wv, xv[v], a[v]);
+                            }
+                        }
+                        wt = wt.add(CB);
+                    }
+                }
+            }
+            let zero = _mm256_setzero_ps();
+            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            for (c, a) in acc.iter().enumerate() {
+                let co = blk * CB + c0 + c;
+                if co >= self.cout {
+                    break;
+                }
+                for (v, &r) in a.iter().enumerate() {
+                    let xs = x0 + 8 * v;
+                    let n = (w - xs).min(8);
+                    let r = if self.relu { _mm256_max_ps(r, zero) } else { r };
+                    let dst = out.slice((co * h + y) * w + xs, n);
+                    if n == 8 {
+                        _mm256_storeu_ps(dst.as_mut_ptr(), r);
+                    } else {
+                        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lane);
+                        _mm256_maskstore_ps(dst.as_mut_ptr(), mask, r);
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::tests::{assert_close, fmap, rand, reference_3x3};
@@ -194,11 +316,15 @@ mod tests {
 
     #[test]
     fn direct_matches_the_definition() {
-        if !Direct3x3::available() {
-            eprintln!("no AVX-512F: the direct 3x3 kernel is not used here");
-            return;
+        // Every kernel the CPU has, not only the one it picks.
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.available())
+            .collect();
+        if isas.is_empty() {
+            eprintln!("neither AVX-512F nor AVX2: the direct 3x3 kernel is not used here");
         }
-        // Channel counts off the 8-channel steps, widths off the 16- and 48-pixel steps.
+        // Channel counts off the 8- and 4-channel steps, widths off the 8-, 16- and 48-pixel steps.
         for (cin, cout, h, w, pad, act) in [
             (6, 8, 9, 37, Pad::Zero, Act::Relu),
             (3, 13, 5, 16, Pad::Reflect, Act::None),
@@ -209,8 +335,11 @@ mod tests {
             let x = fmap(cin, h, w, 31);
             let k = rand(cout * cin * 9, 32);
             let b = rand(cout, 33);
-            let got = Direct3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
-            assert_close(&got, &reference_3x3(&x, &k, &b, act, pad), 5e-5);
+            let conv = Direct3x3::new(&k, b.clone(), cin, act, pad);
+            for &isa in &isas {
+                let got = conv.forward_on(&x, isa);
+                assert_close(&got, &reference_3x3(&x, &k, &b, act, pad), 5e-5);
+            }
         }
     }
 }
