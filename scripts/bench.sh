@@ -3,8 +3,9 @@
 # against onnxruntime natively (Python, 1 thread and its default) and in Node (onnxruntime-web's
 # wasm backend, 1 thread) on the same networks and weights; FLAME, renderer and the pipeline;
 # the wgpu path natively (lavapipe where there is no GPU) with first-run cost apart from the
-# steady state; peak resident size of every process. Writes bench/RESULTS.md (and the raw JSON
-# lines to out/bench/results.jsonl).
+# steady state; peak resident size of every process. Writes bench/RESULTS.md, or the file
+# BENCH_RESULTS names (another machine's table beside it), and the raw JSON lines to
+# out/bench/results.jsonl.
 #
 #   scripts/bench.sh                      # everything
 #   BENCH_PAUSE_TRAINER=1 scripts/bench.sh  # SIGSTOP a running `smirk-trainer` while timing, SIGCONT after
@@ -31,6 +32,7 @@ big="${BENCH_ITERS_BIG:-5}"
 wgpu="${BENCH_WGPU:-1}"
 variants="${BENCH_VARIANTS:-1}"
 scalar="${BENCH_SCALAR:-0}"
+results_md="${BENCH_RESULTS:-bench/RESULTS.md}"
 venv="${BENCH_VENV:-$HOME/.cache/smirk-rs/bench-venv}"
 native_target="${CARGO_TARGET_DIR:-$HOME/.cache/smirk-rs/target}"
 wasm_target="${WASM_TARGET_DIR:-$HOME/.cache/smirk-wasm-target}"
@@ -206,5 +208,5 @@ resume
 
 step "report"
 "$py" bench/report.py --results "$results" --dir "$out" --seconds $((t_end - t_start)) \
-  --paused "$was_paused" >bench/RESULTS.md
-echo "wrote bench/RESULTS.md" >&2
+  --paused "$was_paused" >"$results_md"
+echo "wrote $results_md" >&2
