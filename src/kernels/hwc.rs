@@ -3,7 +3,7 @@
 //! borders and set-up; channels-last, a depthwise convolution is one vector loop over the
 //! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
 //! is the same matrix product as in CHW with the operands' strides swapped. Natively with
-//! AVX-512 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]): layer by
+//! AVX-512 or AVX2 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]): layer by
 //! layer, those are bound by moving maps of up to 3 MiB, not by arithmetic.
 
 #[cfg(target_arch = "x86_64")]
@@ -95,10 +95,9 @@ pub struct PointwiseHwc {
     /// `[cout]`; tiled: zero-padded to whole tiles.
     b: Vec<f32>,
     act: Act,
-    /// [`pointwise_avx512`]'s weights: per block of 64 output channels `[cin][16·vectors]`,
-    /// the last block's lanes past cout zero; and the bias zero-padded to whole vectors.
-    /// Packed on first use: layers that never run fused (the small deep maps, CPUs without
-    /// AVX-512) keep one copy of their weights.
+    /// The direct kernels' weights and bias ([`Self::pack`] for this CPU's [`Isa`]). Packed
+    /// on first use: layers that never run on them (the small deep maps' projections, CPUs
+    /// with neither extension) keep one copy of their weights.
     #[cfg(target_arch = "x86_64")]
     packed: std::sync::OnceLock<(Vec<f32>, Vec<f32>)>,
 }
@@ -276,7 +275,8 @@ impl PointwiseHwc {
 /// depthwise maps (3 MiB at 112x112x64) only ever exist a band at a time, in L2: at the
 /// encoder's large maps each layer alone is bound by memory traffic. Consecutive bands share
 /// the expanded rows their taps overlap on (kept, not recomputed). `None` where it does not
-/// pay or cannot run (no AVX-512, maps under 28x28): the caller runs the layers one by one.
+/// pay or cannot run (neither AVX-512 nor AVX2, maps under 28x28): the caller runs the layers
+/// one by one.
 #[cfg(target_arch = "x86_64")]
 pub fn fused_block(
     expand: Option<&PointwiseHwc>,

@@ -2,7 +2,7 @@
 //! the translator (dense 3x3 by Winograd F(2x2, 3x3), 2x2 transposed) spend their time in, on
 //! one image at a time, with bias, activation and skip fused into each convolution's output
 //! pass: the translator's in CHW here, the encoder's channels-last in [`hwc`] (natively with
-//! AVX-512 its large inverted-residual blocks fused over bands of rows). Hand-written
+//! AVX-512 or AVX2 its large inverted-residual blocks fused over bands of rows). Hand-written
 //! because burn flex's convolutions are general purpose (an NHWC copy per call, separate bias
 //! and activation passes, no Winograd); these are the specialised kernels issue 6 asks for.
 //! Matrix products go to the `gemm` crate natively (AVX-512 / AVX2+FMA picked at run time) and
