@@ -1575,7 +1575,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn fused_blocks_match_the_layers_one_by_one() {
         if Isa::detect().is_none() {
-            eprintln!("no AVX-512 on this CPU: the fused blocks never run here");
+            eprintln!("neither AVX-512 nor AVX2 on this CPU: the fused blocks never run here");
             return;
         }
         // (cin, expanded, cout, h, w, stride, expand, skip): channel counts off the 16-lane
