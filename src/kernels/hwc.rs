@@ -3,8 +3,8 @@
 //! borders and set-up; channels-last, a depthwise convolution is one vector loop over the
 //! channels of each pixel with the nine taps' weights held in registers, and a pointwise one
 //! is the same matrix product as in CHW with the operands' strides swapped. Natively with
-//! AVX-512 or AVX2 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]): layer by
-//! layer, those are bound by moving maps of up to 3 MiB, not by arithmetic.
+//! AVX-512 or AVX2 the blocks at 28x28 and up run fused over bands of rows ([`fused_block`]):
+//! layer by layer, those are bound by moving maps of up to 3 MiB, not by arithmetic.
 
 #[cfg(target_arch = "x86_64")]
 use super::Isa;
