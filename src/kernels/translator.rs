@@ -22,11 +22,11 @@ fn bias_of(bias: &Option<burn::module::Param<Tensor<1>>>, n: usize) -> Result<Ve
     }
 }
 
-/// Layers with `cin · cout` up to this run direct (where the CPU has AVX-512 or AVX2), the others by
-/// Winograd. Measured per layer at 224 px on a 2-core Xeon (ms, Winograd → direct): 6x8
-/// 1.33 → 0.67, 8x8 1.41 → 0.76, 16x16 0.90 → 0.60, 16x32 0.39 → 0.30, 6x32 4.11 → 1.76; from
-/// 32x32 Winograd's fewer products win (32x32 at 224 px 8.9 vs 9.5, 64x64 5.7 vs 8.5). The
-/// AVX2 kernel on a Zen 3 core: 6x8 1.15 → 0.63, 8x8 1.29 → 0.79, 16x8 2.10 → 1.55, 6x32
+/// Layers with `cin · cout` up to this run direct (where the CPU has AVX-512 or AVX2), the
+/// others by Winograd. Measured per layer at 224 px on a 2-core Xeon (ms, Winograd → direct):
+/// 6x8 1.33 → 0.67, 8x8 1.41 → 0.76, 16x16 0.90 → 0.60, 16x32 0.39 → 0.30, 6x32 4.11 → 1.76;
+/// from 32x32 Winograd's fewer products win (32x32 at 224 px 8.9 vs 9.5, 64x64 5.7 vs 8.5).
+/// The AVX2 kernel on a Zen 3 core: 6x8 1.15 → 0.63, 8x8 1.29 → 0.79, 16x8 2.10 → 1.55, 6x32
 /// 3.40 → 2.41, 16x16 at 112 px 0.81 → 0.70, 32x16 at 112 1.38 → 1.37; 32x32 at 56 px 0.64
 /// vs 0.74, so the same bound.
 #[cfg(target_arch = "x86_64")]
