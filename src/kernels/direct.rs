@@ -317,10 +317,7 @@ mod tests {
     #[test]
     fn direct_matches_the_definition() {
         // Every kernel the CPU has, not only the one it picks.
-        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
-            .into_iter()
-            .filter(|i| i.available())
-            .collect();
+        let isas: Vec<Isa> = Isa::all_available().collect();
         if isas.is_empty() {
             eprintln!("neither AVX-512F nor AVX2: the direct 3x3 kernel is not used here");
         }

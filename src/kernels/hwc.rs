@@ -1468,10 +1468,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn every_direct_pointwise_kernel_of_this_cpu_matches_the_definition() {
-        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
-            .into_iter()
-            .filter(|i| i.available())
-            .collect();
+        let isas: Vec<Isa> = Isa::all_available().collect();
         for (cin, cout, h, wd) in [
             (3, 17, 5, 7),
             (16, 24, 6, 7),

@@ -32,9 +32,14 @@ pub(crate) enum Isa {
 impl Isa {
     /// The widest extension this CPU has.
     pub(crate) fn detect() -> Option<Isa> {
+        Isa::all_available().next()
+    }
+
+    /// Every extension this CPU has, widest first (the tests run each kernel form on it).
+    pub(crate) fn all_available() -> impl Iterator<Item = Isa> {
         [Isa::Avx512, Isa::Avx2]
             .into_iter()
-            .find(|isa| isa.available())
+            .filter(|isa| isa.available())
     }
 
     pub(crate) fn available(self) -> bool {
