@@ -81,9 +81,16 @@ impl Direct3x3 {
         // Padded planes, rows `pw` wide: one pixel each side, zeros to a whole vector past it.
         let (hp, pw) = (h + 2, w.div_ceil(16) * 16 + 2);
         let mut xp = scratch(cin * hp * pw);
-        for (ci, plane) in xp.chunks_exact_mut(hp * pw).enumerate() {
-            pad_plane_strided(x.plane(ci), h, w, [1; 4], self.pad, plane, pw);
-        }
+        let planes = Shared::new(&mut xp);
+        for_each_index_with(
+            cin,
+            || (),
+            |_, ci| {
+                // SAFETY: padded plane ci is this task's alone.
+                let plane = unsafe { planes.slice(ci * hp * pw, hp * pw) };
+                pad_plane_strided(x.plane(ci), h, w, [1; 4], self.pad, plane, pw);
+            },
+        );
         let mut out = Fmap::scratch(self.cout, h, w);
         let o = Shared::new(&mut out.data);
         // Bands of rows: every step of a row reuses its three input rows from cache.

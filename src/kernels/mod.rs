@@ -249,6 +249,17 @@ pub(crate) fn join<RA: Send, RB: Send>(
     (a(), b())
 }
 
+/// `f()` run on one of rayon's workers with the `threads` feature, so that the caller's thread
+/// does not sit blocked beside the pool's: between parallel layers the serial work (padding,
+/// pooling, concatenation) then runs where the next layer's tasks start, and on a machine with
+/// as many cores as workers no third thread competes with the pool's spinning ones.
+pub(crate) fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    return rayon::scope(|_| f());
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    f()
+}
+
 /// How many threads [`for_each_index`] spreads over.
 fn workers() -> usize {
     #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
@@ -713,8 +724,9 @@ impl Weights {
         Weights { m, k, a }
     }
 
-    /// `a · b` as a new row-major `[m, n]` (CHW planes when `b` is one).
-    fn product(&self, b: &[f32], n: usize) -> Vec<f32> {
+    /// `a · b` for the first `n` columns of `b`, whose rows are `ldb` apart (a band of rows of
+    /// CHW planes when `b` starts at the band), as a new row-major `[m, n]`.
+    fn product_cols(&self, b: &[f32], ldb: usize, n: usize) -> Vec<f32> {
         #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
         {
             let mut out = scratch(self.m * n);
@@ -723,7 +735,7 @@ impl Weights {
                 out: &mut out,
                 out_ld: Some(n),
                 x: b,
-                xs: [1, n],
+                xs: [1, ldb],
                 w: &self.a,
                 bias: &zero,
                 skip: None,
@@ -735,7 +747,16 @@ impl Weights {
             out
         }
         #[cfg(not(all(target_arch = "wasm32", target_feature = "simd128")))]
-        matmul_new(self.m, n, self.k, &self.a, self.k, b, n)
+        matmul_new(self.m, n, self.k, &self.a, self.k, b, ldb)
+    }
+}
+
+/// Rows per task for per-row work on an `h`-row map: a few tasks per worker (one with a
+/// single worker), so that a late worker does not hold the layer up.
+fn row_bands(h: usize) -> usize {
+    match workers() {
+        1 => h.max(1),
+        n => h.div_ceil(4 * n).max(1),
     }
 }
 
@@ -766,16 +787,28 @@ impl Conv1x1 {
 
     pub fn forward(&self, x: &Fmap, skip: Option<&Fmap>) -> Fmap {
         assert_eq!(x.c, self.cin, "1x1 conv input channels");
-        let hw = x.h * x.w;
-        let mut out = Fmap {
-            c: self.cout,
-            h: x.h,
-            w: x.w,
-            data: self.w.product(&x.data, hw),
-        };
-        for (c, v) in out.data.chunks_exact_mut(hw).enumerate() {
-            epilogue(v, self.b[c], self.act, skip.map(|s| s.plane(c)));
-        }
+        let (hw, w) = (x.h * x.w, x.w);
+        let mut out = Fmap::scratch(self.cout, x.h, x.w);
+        let o = Shared::new(&mut out.data);
+        let rows = row_bands(x.h);
+        // Bands of rows side by side: the product of each band's columns, then its epilogue.
+        for_each_index_with(
+            x.h.div_ceil(rows),
+            || (),
+            |_, band| {
+                let (y0, y1) = (band * rows, ((band + 1) * rows).min(x.h));
+                let n = (y1 - y0) * w;
+                let part = self.w.product_cols(&x.data[y0 * w..], hw, n);
+                for (c, v) in part.chunks_exact(n).enumerate() {
+                    // SAFETY: rows y0..y1 of plane c are this band's alone.
+                    let dst = unsafe { o.slice(c * hw + y0 * w, n) };
+                    dst.copy_from_slice(v);
+                    let s = skip.map(|s| &s.plane(c)[y0 * w..y1 * w]);
+                    epilogue(dst, self.b[c], self.act, s);
+                }
+                recycle(part);
+            },
+        );
         out
     }
 }
@@ -1144,7 +1177,7 @@ impl ConvTranspose2x2 {
 
     pub fn forward(&self, x: &Fmap) -> Fmap {
         let mut out = Fmap::scratch(self.cout, 2 * x.h, 2 * x.w);
-        self.forward_into(x, &mut out.data);
+        self.forward_into(x, &mut out.data, None);
         out
     }
 
@@ -1154,31 +1187,54 @@ impl ConvTranspose2x2 {
         let (oh, ow) = (2 * x.h, 2 * x.w);
         assert_eq!((skip.h, skip.w), (oh, ow), "concat of unequal maps");
         let mut out = Fmap::scratch(self.cout + skip.c, oh, ow);
-        let (up, rest) = out.data.split_at_mut(self.cout * oh * ow);
-        self.forward_into(x, up);
-        rest.copy_from_slice(&skip.data);
+        self.forward_into(x, &mut out.data, Some(skip));
         out
     }
 
-    fn forward_into(&self, x: &Fmap, out: &mut [f32]) {
+    /// Into the first `cout` planes of `out`, and `skip` (if any) into the planes after them.
+    fn forward_into(&self, x: &Fmap, out: &mut [f32], skip: Option<&Fmap>) {
         assert_eq!(x.c, self.cin, "transposed conv input channels");
         let (hw, cout) = (x.h * x.w, self.cout);
-        // The four phases stacked as one [4·cout, cin] · [cin, hw] product.
-        let phases = self.w.product(&x.data, hw);
         let (oh, ow) = (2 * x.h, 2 * x.w);
-        assert_eq!(out.len(), cout * oh * ow, "transposed conv output");
-        for co in 0..cout {
-            let bias = self.b[co];
-            for y in 0..x.h {
-                for dy in 0..2 {
-                    let a = &phases[((2 * dy) * cout + co) * hw + y * x.w..][..x.w];
-                    let b = &phases[((2 * dy + 1) * cout + co) * hw + y * x.w..][..x.w];
-                    let row = &mut out[(co * oh + 2 * y + dy) * ow..][..ow];
-                    interleave(row, a, b, bias);
+        let planes = cout + skip.map_or(0, |s| s.c);
+        assert_eq!(out.len(), planes * oh * ow, "transposed conv output");
+        let o = Shared::new(out);
+        let rows = row_bands(x.h);
+        // Bands of input rows side by side, each its own output rows of every plane: the four
+        // phases stacked as one [4·cout, cin] · [cin, band] product, interleaved, and the
+        // band's rows of the skip copied after them.
+        for_each_index_with(
+            x.h.div_ceil(rows),
+            || (),
+            |_, band| {
+                let (y0, y1) = (band * rows, ((band + 1) * rows).min(x.h));
+                let n = (y1 - y0) * x.w;
+                let phases = self.w.product_cols(&x.data[y0 * x.w..], hw, n);
+                for co in 0..cout {
+                    let bias = self.b[co];
+                    // SAFETY: output rows 2·y0..2·y1 of each plane are this band's alone.
+                    let dst = unsafe { o.slice((co * oh + 2 * y0) * ow, 2 * (y1 - y0) * ow) };
+                    for y in 0..y1 - y0 {
+                        for dy in 0..2 {
+                            let a = &phases[((2 * dy) * cout + co) * n + y * x.w..][..x.w];
+                            let b = &phases[((2 * dy + 1) * cout + co) * n + y * x.w..][..x.w];
+                            interleave(&mut dst[(2 * y + dy) * ow..][..ow], a, b, bias);
+                        }
+                    }
                 }
-            }
-        }
-        recycle(phases);
+                recycle(phases);
+                for (c, plane) in skip
+                    .map_or(&[][..], |s| &s.data[..])
+                    .chunks_exact(oh * ow)
+                    .enumerate()
+                {
+                    let span = 2 * y0 * ow..2 * y1 * ow;
+                    // SAFETY: as above.
+                    let dst = unsafe { o.slice((cout + c) * oh * ow + span.start, span.len()) };
+                    dst.copy_from_slice(&plane[span]);
+                }
+            },
+        );
     }
 }
 
@@ -1186,26 +1242,35 @@ impl ConvTranspose2x2 {
 pub fn max_pool2(x: &Fmap) -> Fmap {
     let (oh, ow) = (x.h / 2, x.w / 2);
     let mut out = Fmap::scratch(x.c, oh, ow);
-    let mut even = vec![0.0; ow];
-    let mut odd = vec![0.0; ow];
-    for c in 0..x.c {
-        let p = x.plane(c);
-        for y in 0..oh {
-            let o = &mut out.data[(c * oh + y) * ow..][..ow];
-            for dy in 0..2 {
-                deinterleave(&p[(2 * y + dy) * x.w..][..2 * ow], &mut even, &mut odd);
-                if dy == 0 {
-                    o.iter_mut()
-                        .zip(even.iter().zip(&odd))
-                        .for_each(|(o, (a, b))| *o = max(*a, *b));
-                } else {
-                    o.iter_mut()
-                        .zip(even.iter().zip(&odd))
-                        .for_each(|(o, (a, b))| *o = max(*o, max(*a, *b)));
+    let shared = Shared::new(&mut out.data);
+    // Channels side by side, a few a task.
+    let per = x.c.div_ceil(4 * workers()).max(1);
+    for_each_index_with(
+        x.c.div_ceil(per),
+        || (vec![0.0; ow], vec![0.0; ow]),
+        |(even, odd), t| {
+            for c in t * per..((t + 1) * per).min(x.c) {
+                let p = x.plane(c);
+                // SAFETY: plane c of the output is this task's alone.
+                let plane = unsafe { shared.slice(c * oh * ow, oh * ow) };
+                for y in 0..oh {
+                    let o = &mut plane[y * ow..][..ow];
+                    for dy in 0..2 {
+                        deinterleave(&p[(2 * y + dy) * x.w..][..2 * ow], even, odd);
+                        if dy == 0 {
+                            o.iter_mut()
+                                .zip(even.iter().zip(odd.iter()))
+                                .for_each(|(o, (a, b))| *o = max(*a, *b));
+                        } else {
+                            o.iter_mut()
+                                .zip(even.iter().zip(odd.iter()))
+                                .for_each(|(o, (a, b))| *o = max(*o, max(*a, *b)));
+                        }
+                    }
                 }
             }
-        }
-    }
+        },
+    );
     out
 }
 
@@ -1465,6 +1530,24 @@ mod tests {
         assert_eq!(sigmoid(0.0), 0.5);
         assert_eq!((sigmoid(200.0), sigmoid(-200.0) < 1e-37), (1.0, true));
         assert!(sigmoid(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn max_pool_matches_the_definition_on_every_channel() {
+        // Several channels (tasks of a few with `threads`), odd sizes (the last row and column
+        // dropped).
+        let x = fmap(11, 7, 9, 21);
+        let got = max_pool2(&x);
+        assert_eq!((got.c, got.h, got.w), (11, 3, 4));
+        for c in 0..11 {
+            for y in 0..3 {
+                for xx in 0..4 {
+                    let at = |dy: usize, dx: usize| x.plane(c)[(2 * y + dy) * 9 + 2 * xx + dx];
+                    let want = at(0, 0).max(at(0, 1)).max(at(1, 0)).max(at(1, 1));
+                    assert_eq!(got.plane(c)[y * 4 + xx], want);
+                }
+            }
+        }
     }
 
     #[test]

@@ -186,7 +186,7 @@ impl CpuGenerator {
                 w,
                 data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
             };
-            let y = self.forward_one(&img);
+            let y = super::on_pool(|| self.forward_one(&img));
             cout = y.c;
             out.extend_from_slice(&y.data);
         }
