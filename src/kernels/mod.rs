@@ -751,13 +751,18 @@ impl Weights {
     }
 }
 
-/// Rows per task for per-row work on an `h`-row map: a few tasks per worker (one with a
-/// single worker), so that a late worker does not hold the layer up.
-fn row_bands(h: usize) -> usize {
-    match workers() {
+/// `f(y0, y1)` for bands of rows `y0..y1` covering `0..h`: a few bands per worker (one band
+/// with a single worker), so that a late worker does not hold the layer up.
+fn for_each_row_band(h: usize, f: impl Fn(usize, usize) + Send + Sync) {
+    let rows = match workers() {
         1 => h.max(1),
         n => h.div_ceil(4 * n).max(1),
-    }
+    };
+    for_each_index_with(
+        h.div_ceil(rows),
+        || (),
+        |_, band| f(band * rows, ((band + 1) * rows).min(h)),
+    );
 }
 
 /// Pointwise convolution (+ bias, activation, skip): a matrix product over the plane.
@@ -790,25 +795,19 @@ impl Conv1x1 {
         let (hw, w) = (x.h * x.w, x.w);
         let mut out = Fmap::scratch(self.cout, x.h, x.w);
         let o = Shared::new(&mut out.data);
-        let rows = row_bands(x.h);
         // Bands of rows side by side: the product of each band's columns, then its epilogue.
-        for_each_index_with(
-            x.h.div_ceil(rows),
-            || (),
-            |_, band| {
-                let (y0, y1) = (band * rows, ((band + 1) * rows).min(x.h));
-                let n = (y1 - y0) * w;
-                let part = self.w.product_cols(&x.data[y0 * w..], hw, n);
-                for (c, v) in part.chunks_exact(n).enumerate() {
-                    // SAFETY: rows y0..y1 of plane c are this band's alone.
-                    let dst = unsafe { o.slice(c * hw + y0 * w, n) };
-                    dst.copy_from_slice(v);
-                    let s = skip.map(|s| &s.plane(c)[y0 * w..y1 * w]);
-                    epilogue(dst, self.b[c], self.act, s);
-                }
-                recycle(part);
-            },
-        );
+        for_each_row_band(x.h, |y0, y1| {
+            let n = (y1 - y0) * w;
+            let part = self.w.product_cols(&x.data[y0 * w..], hw, n);
+            for (c, v) in part.chunks_exact(n).enumerate() {
+                // SAFETY: rows y0..y1 of plane c are this band's alone.
+                let dst = unsafe { o.slice(c * hw + y0 * w, n) };
+                dst.copy_from_slice(v);
+                let s = skip.map(|s| &s.plane(c)[y0 * w..y1 * w]);
+                epilogue(dst, self.b[c], self.act, s);
+            }
+            recycle(part);
+        });
         out
     }
 }
@@ -1199,42 +1198,36 @@ impl ConvTranspose2x2 {
         let planes = cout + skip.map_or(0, |s| s.c);
         assert_eq!(out.len(), planes * oh * ow, "transposed conv output");
         let o = Shared::new(out);
-        let rows = row_bands(x.h);
         // Bands of input rows side by side, each its own output rows of every plane: the four
         // phases stacked as one [4·cout, cin] · [cin, band] product, interleaved, and the
         // band's rows of the skip copied after them.
-        for_each_index_with(
-            x.h.div_ceil(rows),
-            || (),
-            |_, band| {
-                let (y0, y1) = (band * rows, ((band + 1) * rows).min(x.h));
-                let n = (y1 - y0) * x.w;
-                let phases = self.w.product_cols(&x.data[y0 * x.w..], hw, n);
-                for co in 0..cout {
-                    let bias = self.b[co];
-                    // SAFETY: output rows 2·y0..2·y1 of each plane are this band's alone.
-                    let dst = unsafe { o.slice((co * oh + 2 * y0) * ow, 2 * (y1 - y0) * ow) };
-                    for y in 0..y1 - y0 {
-                        for dy in 0..2 {
-                            let a = &phases[((2 * dy) * cout + co) * n + y * x.w..][..x.w];
-                            let b = &phases[((2 * dy + 1) * cout + co) * n + y * x.w..][..x.w];
-                            interleave(&mut dst[(2 * y + dy) * ow..][..ow], a, b, bias);
-                        }
+        for_each_row_band(x.h, |y0, y1| {
+            let n = (y1 - y0) * x.w;
+            let phases = self.w.product_cols(&x.data[y0 * x.w..], hw, n);
+            for co in 0..cout {
+                let bias = self.b[co];
+                // SAFETY: output rows 2·y0..2·y1 of each plane are this band's alone.
+                let dst = unsafe { o.slice((co * oh + 2 * y0) * ow, 2 * (y1 - y0) * ow) };
+                for y in 0..y1 - y0 {
+                    for dy in 0..2 {
+                        let a = &phases[((2 * dy) * cout + co) * n + y * x.w..][..x.w];
+                        let b = &phases[((2 * dy + 1) * cout + co) * n + y * x.w..][..x.w];
+                        interleave(&mut dst[(2 * y + dy) * ow..][..ow], a, b, bias);
                     }
                 }
-                recycle(phases);
-                for (c, plane) in skip
-                    .map_or(&[][..], |s| &s.data[..])
-                    .chunks_exact(oh * ow)
-                    .enumerate()
-                {
-                    let span = 2 * y0 * ow..2 * y1 * ow;
-                    // SAFETY: as above.
-                    let dst = unsafe { o.slice((cout + c) * oh * ow + span.start, span.len()) };
-                    dst.copy_from_slice(&plane[span]);
-                }
-            },
-        );
+            }
+            recycle(phases);
+            for (c, plane) in skip
+                .map_or(&[][..], |s| &s.data[..])
+                .chunks_exact(oh * ow)
+                .enumerate()
+            {
+                let span = 2 * y0 * ow..2 * y1 * ow;
+                // SAFETY: as above.
+                let dst = unsafe { o.slice((cout + c) * oh * ow + span.start, span.len()) };
+                dst.copy_from_slice(&plane[span]);
+            }
+        });
     }
 }
 
