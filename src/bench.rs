@@ -21,7 +21,7 @@ use smirk::image_io::RgbImage;
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk::render;
-use smirk::translator::{SmirkGenerator, TranslatorConfig};
+use smirk::translator::{InferenceGenerator, SmirkGenerator, TranslatorConfig};
 
 /// Threads burn's CPU backend (flex) computes on: with the `threads` feature (burn's `rayon`),
 /// the size of rayon's global pool; without it every op runs on the calling thread.
@@ -285,16 +285,24 @@ pub fn run(
                 "config".into(),
                 json!({"in": c.in_channels, "out": c.out_channels, "F": c.init_features, "R": c.res_blocks}),
             );
-            // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused).
-            let folded = match (req.unfused, req.burn_kernels) {
-                (true, _) => None,
-                (false, true) => Some(g.for_inference_burn()),
-                (false, false) => Some(g.for_inference()?),
+            // What the pipeline runs: BatchNorm folded into the convolutions (unless --unfused),
+            // the generator consumed as the pipeline's loader does (peak memory as there).
+            enum Run {
+                Folded(InferenceGenerator),
+                Plain(Box<SmirkGenerator>),
+            }
+            let run = match (req.unfused, req.burn_kernels) {
+                (true, _) => Run::Plain(Box::new(g)),
+                (false, true) => Run::Folded(g.for_inference_burn()),
+                (false, false) => Run::Folded(g.into_inference()?),
             };
             extra.insert("batchnorm".into(), json!(batchnorm(req.unfused)));
             extra.insert(
                 "kernels".into(),
-                json!(folded.as_ref().map_or("burn", |f| f.kernels())),
+                json!(match &run {
+                    Run::Folded(f) => f.kernels(),
+                    Run::Plain(_) => "burn",
+                }),
             );
             let input = uniform(c.in_channels * CROP_SIZE * CROP_SIZE, 2);
             measure(label, req.plan, || {
@@ -302,9 +310,9 @@ pub fn run(
                     TensorData::new(input.clone(), [1, c.in_channels, CROP_SIZE, CROP_SIZE]),
                     device,
                 );
-                host(match &folded {
-                    Some(f) => f.forward(x)?,
-                    None => g.forward(x)?,
+                host(match &run {
+                    Run::Folded(f) => f.forward(x)?,
+                    Run::Plain(g) => g.forward(x)?,
                 })?;
                 Ok(vec![])
             })?
@@ -346,8 +354,8 @@ pub fn run(
             }
         }
         Component::Pipeline => {
-            let b = read_bundle(req.bundle.as_deref(), label)?;
-            let smirk = Smirk::from_bundle(&b, device)?;
+            let mut b = read_bundle(req.bundle.as_deref(), label)?;
+            let smirk = Smirk::from_bundle_taking_weights(&mut b, device, device)?;
             let photo = match &req.image {
                 Some(p) => RgbImage::decode(&smirk::io::fs::read(p)?)?,
                 None => {
@@ -416,7 +424,7 @@ fn read_bundle(path: Option<&std::path::Path>, label: &str) -> Result<Bundle> {
             "the {label} benchmark needs --bundle FILE (make one with `smirk convert`)"
         ))
     })?;
-    Bundle::from_bytes(&smirk::io::fs::read(path)?)
+    Bundle::from_vec(smirk::io::fs::read(path)?)
         .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))
 }
 

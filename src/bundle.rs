@@ -318,8 +318,30 @@ impl Bundle {
         Ok(manifest)
     }
 
-    /// Parse a bundle from bytes (a download, a file).
+    /// Parse a bundle from bytes (a download, a file); the weights are copied out of them.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let (mut bundle, weights) = Self::parse(bytes)?;
+        bundle.weights = weights.map(|r| bytes[r].to_vec());
+        Ok(bundle)
+    }
+
+    /// [`Self::from_bytes`] taking the bytes: the weights (most of a bundle) stay in their
+    /// allocation, moved to its front, rather than being copied — one bundle-sized buffer at
+    /// a time, which is what a wasm loader's peak memory is made of.
+    pub fn from_vec(mut bytes: Vec<u8>) -> Result<Self> {
+        let (mut bundle, weights) = Self::parse(&bytes)?;
+        bundle.weights = weights.map(|r| {
+            let n = r.len();
+            bytes.copy_within(r, 0);
+            bytes.truncate(n);
+            bytes.shrink_to_fit();
+            bytes
+        });
+        Ok(bundle)
+    }
+
+    /// Everything but the weights, and where the weights lie in `bytes`.
+    fn parse(bytes: &[u8]) -> Result<(Self, Option<std::ops::Range<usize>>)> {
         let manifest = Self::read_manifest(bytes)?;
         let st = SafeTensors::deserialize(bytes).map_err(not_a_bundle)?;
         let r = Reader { st: &st };
@@ -376,7 +398,11 @@ impl Bundle {
             triangle_masks: masks("assets.triangle_mask.")?,
         };
         let weights = match st.tensor("weights") {
-            Ok(t) if t.dtype() == Dtype::U8 => Some(t.data().to_vec()),
+            Ok(t) if t.dtype() == Dtype::U8 => {
+                // The view borrows `bytes`, so its offset there is a pointer difference.
+                let start = t.data().as_ptr() as usize - bytes.as_ptr() as usize;
+                Some(start..start + t.data().len())
+            }
             Ok(t) => {
                 return Err(SmirkError::format(
                     "bundle weights",
@@ -390,27 +416,39 @@ impl Bundle {
         {
             return Err(SmirkError::missing("bundle", vec!["weights".into()]));
         }
-        Ok(Bundle {
+        let bundle = Bundle {
             manifest,
             flame,
             assets,
-            weights,
-        })
+            weights: None,
+        };
+        Ok((bundle, weights))
     }
 
     /// Decode the networks onto `device`, the encoder with the manifest's
     /// `pose_shape_image_size` (None when the bundle has no weights).
     pub fn networks(&self, device: &Device) -> Result<Option<Networks>> {
-        match &self.weights {
-            Some(w) => {
-                let mut n = Networks::from_safetensors(w.clone(), self.manifest.networks, device)?;
-                if let Some(e) = n.smirk_encoder.as_mut() {
-                    e.pose_shape_size = self.manifest.pose_shape_image_size;
-                }
-                Ok(Some(n))
-            }
-            None => Ok(None),
+        self.weights
+            .clone()
+            .map(|w| self.decode_networks(w, device))
+            .transpose()
+    }
+
+    /// [`Self::networks`] that moves the weights out of the bundle (`weights` is None after)
+    /// instead of copying them, for a loader that keeps only the model.
+    pub fn take_networks(&mut self, device: &Device) -> Result<Option<Networks>> {
+        self.weights
+            .take()
+            .map(|w| self.decode_networks(w, device))
+            .transpose()
+    }
+
+    fn decode_networks(&self, weights: Vec<u8>, device: &Device) -> Result<Networks> {
+        let mut n = Networks::from_safetensors(weights, self.manifest.networks, device)?;
+        if let Some(e) = n.smirk_encoder.as_mut() {
+            e.pose_shape_size = self.manifest.pose_shape_image_size;
         }
+        Ok(n)
     }
 }
 

@@ -779,9 +779,9 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
 }
 
 fn load_bundle(path: &Path, device: &Device) -> Result<(Bundle, Smirk)> {
-    let b = Bundle::from_bytes(&fs::read(path)?)
+    let mut b = Bundle::from_vec(fs::read(path)?)
         .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
-    let smirk = Smirk::from_bundle(&b, device)?;
+    let smirk = Smirk::from_bundle_taking_weights(&mut b, device, device)?;
     Ok((b, smirk))
 }
 

@@ -246,6 +246,27 @@ impl Smirk {
         flame_device: &Device,
     ) -> Result<Self> {
         let networks = bundle.networks(device)?;
+        Self::from_networks(bundle, networks, device, flame_device)
+    }
+
+    /// [`Self::from_bundle_split`] that moves the weights out of `bundle` (see
+    /// [`Bundle::take_networks`]) and turns each network layer by layer into its inference
+    /// form, so loading holds about one copy of the weights at a time.
+    pub fn from_bundle_taking_weights(
+        bundle: &mut Bundle,
+        device: &Device,
+        flame_device: &Device,
+    ) -> Result<Self> {
+        let networks = bundle.take_networks(device)?;
+        Self::from_networks(bundle, networks, device, flame_device)
+    }
+
+    fn from_networks(
+        bundle: &Bundle,
+        networks: Option<crate::weights::Networks>,
+        device: &Device,
+        flame_device: &Device,
+    ) -> Result<Self> {
         let (encoder, translator) = match networks {
             Some(n) => (n.smirk_encoder, n.smirk_generator),
             None => (None, None),
@@ -312,7 +333,7 @@ impl Smirk {
             #[cfg(feature = "wgpu")]
             gpu_render: None,
             encoder: encoder.map(|e| e.for_inference()).transpose()?,
-            translator: translator.map(|t| t.for_inference()).transpose()?,
+            translator: translator.map(|t| t.into_inference()).transpose()?,
             render_triangles,
             region_weights,
             size: CROP_SIZE,

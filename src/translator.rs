@@ -355,12 +355,19 @@ impl SmirkGenerator {
     /// rounding; the trainer keeps this unfused form. On burn's CPU backend it runs the kernels
     /// of [`crate::kernels`]; elsewhere burn's modules ([`Self::for_inference_burn`]).
     pub fn for_inference(&self) -> Result<InferenceGenerator> {
+        self.clone().into_inference()
+    }
+
+    /// [`Self::for_inference`] taking the generator, whose layers are freed as they are
+    /// converted (loading then holds about one copy of the weights, not two).
+    pub fn into_inference(self) -> Result<InferenceGenerator> {
         if self.devices().first() != Some(&Device::flex()) {
             return Ok(self.for_inference_burn());
         }
+        let config = self.config();
         Ok(InferenceGenerator {
             form: Form::Cpu(Box::new(CpuGenerator::new(self)?)),
-            config: self.config(),
+            config,
         })
     }
 

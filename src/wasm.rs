@@ -274,14 +274,17 @@ pub struct SmirkCore {
 }
 
 impl SmirkCore {
+    /// The bundle is taken, not borrowed: its weights move into the networks (see
+    /// [`Bundle::from_vec`], [`Smirk::from_bundle_taking_weights`]), since the wasm heap never
+    /// shrinks and every copy made while loading stays in it.
     fn build(
-        bundle: &[u8],
+        bundle: Vec<u8>,
         backend: &'static str,
         adapter: String,
-        make: impl FnOnce(&Bundle) -> crate::Result<Smirk>,
+        make: impl FnOnce(&mut Bundle) -> crate::Result<Smirk>,
     ) -> Result<SmirkCore, JsError> {
-        let b = Bundle::from_bytes(bundle).map_err(js)?;
-        let smirk = make(&b).map_err(js)?;
+        let mut b = Bundle::from_vec(bundle).map_err(js)?;
+        let smirk = make(&mut b).map_err(js)?;
         Ok(SmirkCore {
             engine: Engine {
                 smirk: Rc::new(smirk),
@@ -303,10 +306,10 @@ impl SmirkCore {
 impl SmirkCore {
     /// Parse a bundle (its bytes) and build the model on the CPU backend.
     #[wasm_bindgen(constructor)]
-    pub fn new(bundle: &[u8]) -> Result<SmirkCore, JsError> {
+    pub fn new(bundle: Vec<u8>) -> Result<SmirkCore, JsError> {
         let device = cpu()?;
         Self::build(bundle, "cpu", CPU_ADAPTER.into(), |b| {
-            Smirk::from_bundle(b, &device)
+            Smirk::from_bundle_taking_weights(b, &device, &device)
         })
     }
 
@@ -315,7 +318,7 @@ impl SmirkCore {
     /// synchronous, which WebGPU cannot do).
     #[cfg(feature = "wgpu")]
     #[wasm_bindgen(js_name = newWebGpu)]
-    pub fn new_webgpu(bundle: &[u8]) -> Result<SmirkCore, JsError> {
+    pub fn new_webgpu(bundle: Vec<u8>) -> Result<SmirkCore, JsError> {
         let w = webgpu::get()
             .ok_or_else(|| JsError::new("WebGPU is not started: call initWebGpu() first"))?;
         if let Some(why) = w.failed.borrow().as_ref() {
@@ -325,10 +328,8 @@ impl SmirkCore {
         }
         let device = cpu()?;
         Self::build(bundle, "webgpu", w.adapter.clone(), |b| {
-            Ok(
-                Smirk::from_bundle_split(b, &w.device, &device)?
-                    .with_gpu_render(w.renderer.clone()),
-            )
+            Ok(Smirk::from_bundle_taking_weights(b, &w.device, &device)?
+                .with_gpu_render(w.renderer.clone()))
         })
     }
 

@@ -87,6 +87,41 @@ fn f16_bundle_is_smaller_and_close() {
 }
 
 #[test]
+fn from_vec_reads_what_from_bytes_reads_and_take_moves_the_weights() {
+    for storage in [Storage::F32, Storage::F16] {
+        let bytes = bundle_bytes(storage);
+        let copied = Bundle::from_bytes(bytes).unwrap();
+        let mut owned = Bundle::from_vec(bytes.to_vec()).unwrap();
+        assert_eq!(owned.manifest, copied.manifest);
+        assert_eq!(owned.flame, copied.flame);
+        assert_eq!(owned.assets, copied.assets);
+        // The blob moved to the front of the buffer is the one copied out of the bytes.
+        let weights = copied.weights.as_ref().unwrap();
+        assert_eq!(owned.weights.as_ref().unwrap(), weights);
+        assert!(
+            bytes
+                .windows(weights.len())
+                .any(|w| w == weights.as_slice())
+        );
+        let shared = copied.networks(&device()).unwrap().unwrap();
+        let taken = owned.take_networks(&device()).unwrap().unwrap();
+        assert!(owned.weights.is_none());
+        assert!(owned.take_networks(&device()).unwrap().is_none());
+        let w = |n: &smirk::weights::Networks| {
+            to_vec(n.smirk_generator.as_ref().unwrap().conv.weight.val())
+        };
+        assert_eq!(w(&taken), w(&shared));
+    }
+    let bytes = bundle_bytes(Storage::F16);
+    for cut in [0, 8, 5000, bytes.len() - 1] {
+        let e = Bundle::from_vec(bytes[..cut].to_vec())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bundle"), "cut {cut}: {e}");
+    }
+}
+
+#[test]
 fn truncated_and_corrupt_bundles_are_errors() {
     let bytes = bundle_bytes(Storage::F16);
     for cut in [0, 7, 8, 100, 5000, bytes.len() / 3, bytes.len() - 1] {

@@ -16,13 +16,12 @@ use smirk::image_io::RgbImage;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk::weights::checkpoint;
 
-fn smirk() -> &'static Smirk {
-    static S: OnceLock<Smirk> = OnceLock::new();
-    S.get_or_init(|| {
-        let device = device();
-        let net = checkpoint::load(&shared("reference/smirk_random.pt"), &device).unwrap();
+fn bundle() -> &'static Bundle {
+    static B: OnceLock<Bundle> = OnceLock::new();
+    B.get_or_init(|| {
+        let net = checkpoint::load(&shared("reference/smirk_random.pt"), &device()).unwrap();
         let p = Provenance::default();
-        let b = Bundle::new(
+        Bundle::new(
             flame_data().clone(),
             assets().clone(),
             Some(&net),
@@ -30,9 +29,13 @@ fn smirk() -> &'static Smirk {
             (p.clone(), p, None),
             FlameConfig::default(),
         )
-        .unwrap();
-        Smirk::from_bundle(&b, &device).unwrap()
+        .unwrap()
     })
+}
+
+fn smirk() -> &'static Smirk {
+    static S: OnceLock<Smirk> = OnceLock::new();
+    S.get_or_init(|| Smirk::from_bundle(bundle(), &device()).unwrap())
 }
 
 fn photo() -> RgbImage {
@@ -67,6 +70,26 @@ fn reconstruct_gives_every_output_and_is_deterministic() {
     let r = smirk().restore(&img, &s).unwrap();
     assert_eq!(r.posed.vertices, a.posed.vertices);
     assert_eq!(r.crop_image, a.crop_image);
+}
+
+#[test]
+fn loading_by_taking_the_weights_gives_the_same_model() {
+    // The wasm loader's path: bytes taken, weights moved, the translator converted layer by
+    // layer as it is consumed.
+    let mut b = Bundle::from_vec(bundle().to_bytes().unwrap()).unwrap();
+    let device = device();
+    let taken = Smirk::from_bundle_taking_weights(&mut b, &device, &device).unwrap();
+    assert!(b.weights.is_none());
+    let hint = FaceHint {
+        landmarks: None,
+        bbox: Some([40.0, 30.0, 180.0, 190.0]),
+    };
+    let (img, mask) = (photo(), MaskOptions::default());
+    let a = smirk().reconstruct(&img, &hint, mask).unwrap();
+    let t = taken.reconstruct(&img, &hint, mask).unwrap();
+    assert_eq!(t.params, a.params);
+    assert_eq!(t.synth, a.synth);
+    assert!(a.synth.is_some());
 }
 
 #[test]

@@ -40,6 +40,25 @@ const median = (v) => {
 };
 const round = (v) => Math.round(v * 1000) / 1000;
 const peakRssMb = () => round(process.resourceUsage().maxRSS / 1024);
+const mib = (b) => round(b / 2 ** 20);
+
+/** Where the memory is at one point: the process (rss, V8 heap, array buffers outside the
+ * heap) and, given the wasm exports, the wasm linear memory (which only grows: its size is
+ * the allocator's high-water mark). Printed to stderr and kept for the JSON line. */
+const memory = [];
+function snapshot(label, wasm) {
+  const u = process.memoryUsage();
+  const s = {
+    at: label,
+    rss_mb: mib(u.rss),
+    peak_rss_mb: peakRssMb(),
+    heap_mb: mib(u.heapUsed),
+    array_buffers_mb: mib(u.arrayBuffers),
+  };
+  if (wasm?.memory) s.wasm_memory_mb = mib(wasm.memory.buffer.byteLength);
+  console.error(`memory ${JSON.stringify(s)}`);
+  memory.push(s);
+}
 
 /** Call `f` once (first), `warmup` more times, then `iters` timed; f returns stage times. */
 async function measure(label, { iters, warmup }, f) {
@@ -86,7 +105,7 @@ function report(component, backend, opts, m, extra = {}) {
       Object.entries(m.firstStages ?? {}).map(([k, v]) => [k, round(v)]),
     );
   }
-  Object.assign(out, extra, { peak_rss_mb: peakRssMb(), node: process.version });
+  Object.assign(out, extra, { peak_rss_mb: peakRssMb(), node: process.version, memory });
   console.log(JSON.stringify(out));
 }
 
@@ -94,12 +113,14 @@ async function ortSide(opts) {
   const ort = await import("onnxruntime-web");
   ort.env.wasm.numThreads = 1;
   ort.env.wasm.proxy = false;
+  snapshot("start");
   const t = performance.now();
-  const session = await ort.InferenceSession.create(new Uint8Array(readFileSync(opts.model)), {
+  const session = await ort.InferenceSession.create(readFileSync(opts.model), {
     executionProviders: ["wasm"],
     graphOptimizationLevel: "all",
   });
   const loadMs = performance.now() - t;
+  snapshot("loaded");
   const name = session.inputNames[0];
   const channels = Number(opts.channels ?? (opts.component === "encoder" ? 3 : 6));
   const n = channels * 224 * 224;
@@ -114,6 +135,7 @@ async function ortSide(opts) {
     const out = await session.run(feed);
     for (const v of Object.values(out)) v.dispose?.();
   });
+  snapshot("timed");
   report(opts.component, `onnxruntime-web ${ort.env.versions?.web ?? ""} (wasm EP)`, opts, m, {
     load_ms: round(loadMs),
   });
@@ -121,11 +143,18 @@ async function ortSide(opts) {
 
 async function smirkSide(opts) {
   // --pkg DIR: another build of the package (e.g. a SIMD128 one), default ../../pkg.
-  const pkg = opts.pkg ? pathToFileURL(`${opts.pkg}/index.js`).href : "../../pkg/index.js";
-  const { Smirk } = await import(pkg);
+  const pkg = opts.pkg ? pathToFileURL(`${opts.pkg}/index.js`) : new URL("../../pkg/index.js", import.meta.url);
+  const { Smirk } = await import(pkg.href);
+  // The wasm exports (for the linear memory's size): the same module index.js imports, whose
+  // init() returns the started instance's exports.
+  const glue = await import(new URL("wasm/smirk.js", pkg).href);
+  snapshot("start");
   const t = performance.now();
-  const smirk = await Smirk.load(new Uint8Array(readFileSync(opts.bundle)));
+  // A Buffer is a Uint8Array: no copy, and none kept here (as the ort side's model bytes).
+  const smirk = await Smirk.load(readFileSync(opts.bundle));
   const loadMs = performance.now() - t;
+  const wasm = await glue.default();
+  snapshot("loaded", wasm);
   const image = new Uint8Array(readFileSync(opts.image));
   const landmarks = opts.landmarks
     ? Float32Array.from(JSON.parse(readFileSync(opts.landmarks, "utf8")).flat())
@@ -136,10 +165,12 @@ async function smirkSide(opts) {
     m = await measure("reconstruct", opts, async () => (await smirk.reconstruct(image, { landmarks })).timings);
   } else if (mode === "edit") {
     const rec = await smirk.reconstruct(image, { landmarks });
+    snapshot("reconstructed", wasm);
     m = await measure("edit", opts, async () => (await smirk.edit(rec, { jaw: 0.3 })).timings);
   } else {
     throw new Error("--mode reconstruct or edit");
   }
+  snapshot("timed", wasm);
   report(`pipeline:${mode}`, `smirk-wasm (burn flex, wasm32${opts.pkg ? `, ${opts.pkg}` : ""})`, opts, m, {
     load_ms: round(loadMs),
     landmarks: landmarks !== undefined,

@@ -122,32 +122,63 @@ pub struct CpuGenerator {
 }
 
 impl CpuGenerator {
-    pub fn new(g: &SmirkGenerator) -> Result<Self> {
-        let blocks = |b: [&UNetBlock; 4]| -> Result<[Block; 4]> {
-            Ok([
-                Block::unet(b[0])?,
-                Block::unet(b[1])?,
-                Block::unet(b[2])?,
-                Block::unet(b[3])?,
-            ])
-        };
-        let u = [&g.upconv4, &g.upconv3, &g.upconv2, &g.upconv1];
-        let [cout, _, _, _] = g.conv.weight.dims();
+    /// Takes the generator: each layer is dropped once converted, so the burn weights and
+    /// the kernels' (Winograd-transformed, 16/9 the size) coexist one layer at a time.
+    pub fn new(g: SmirkGenerator) -> Result<Self> {
+        /// `f` of `layer`, then `layer` freed.
+        fn take<T, R>(layer: T, f: impl FnOnce(&T) -> Result<R>) -> Result<R> {
+            f(&layer)
+        }
+        let SmirkGenerator {
+            encoder1,
+            encoder2,
+            encoder3,
+            encoder4,
+            bottleneck,
+            resnet_blocks,
+            upconv4,
+            decoder4,
+            upconv3,
+            decoder3,
+            upconv2,
+            decoder2,
+            upconv1,
+            decoder1,
+            conv,
+            pool: _,
+        } = g;
+        let [cout, _, _, _] = conv.weight.dims();
         Ok(CpuGenerator {
-            encoders: blocks([&g.encoder1, &g.encoder2, &g.encoder3, &g.encoder4])?,
-            bottleneck: Block::unet(&g.bottleneck)?,
-            resnet_blocks: g
-                .resnet_blocks
-                .iter()
-                .map(Block::res)
+            encoders: [
+                take(encoder1, Block::unet)?,
+                take(encoder2, Block::unet)?,
+                take(encoder3, Block::unet)?,
+                take(encoder4, Block::unet)?,
+            ],
+            bottleneck: take(bottleneck, Block::unet)?,
+            resnet_blocks: resnet_blocks
+                .into_iter()
+                .map(|r| take(r, Block::res))
                 .collect::<Result<_>>()?,
-            upconvs: [up(u[0])?, up(u[1])?, up(u[2])?, up(u[3])?],
-            decoders: blocks([&g.decoder4, &g.decoder3, &g.decoder2, &g.decoder1])?,
-            conv: Conv1x1::new(
-                host(g.conv.weight.val())?,
-                bias_of(&g.conv.bias, cout)?,
-                Act::Sigmoid,
-            ),
+            upconvs: [
+                take(upconv4, up)?,
+                take(upconv3, up)?,
+                take(upconv2, up)?,
+                take(upconv1, up)?,
+            ],
+            decoders: [
+                take(decoder4, Block::unet)?,
+                take(decoder3, Block::unet)?,
+                take(decoder2, Block::unet)?,
+                take(decoder1, Block::unet)?,
+            ],
+            conv: take(conv, |c| {
+                Ok(Conv1x1::new(
+                    host(c.weight.val())?,
+                    bias_of(&c.bias, cout)?,
+                    Act::Sigmoid,
+                ))
+            })?,
         })
     }
 
