@@ -101,17 +101,66 @@ impl Networks {
         device: &Device,
     ) -> Result<Self> {
         let mut net = Networks::new(config, device);
-        let mut store = SafetensorsStore::from_bytes(Some(bytes))
-            // Target-driven: f16 or f32 storage both load as f32 (HalfPrecisionAdapter would
-            // flip f32 sources to f16).
-            .with_from_adapter(FloatCastAdapter::to(DType::F32))
-            .allow_partial(true);
-        let result = net
-            .load_from(&mut store)
-            .map_err(|e| SmirkError::format("bundle weights", e.to_string()))?;
+        let tensors = lazy_safetensors(bytes)?;
+        // Target-driven: f16 or f32 storage both load as f32 (HalfPrecisionAdapter would flip
+        // f32 sources to f16).
+        let adapter = Box::new(FloatCastAdapter::to(DType::F32));
+        let result = net.apply(tensors, None, Some(adapter), false);
         strict("bundle weights", &result, |_| false)?;
         Ok(net)
     }
+}
+
+/// The tensors of a safetensors blob for [`ModuleSnapshot::apply`], its header parsed once;
+/// each tensor's bytes are copied out when the applier asks for them. burn-store 0.22.1's
+/// `SafetensorsStore` does the same but parses the whole header again for every tensor: with
+/// the ~1,000 tensors of the three encoders that was 43% of loading a bundle (quadratic in the
+/// tensor count).
+fn lazy_safetensors(bytes: Vec<u8>) -> Result<Vec<burn::store::burn_pack::Tensor>> {
+    use burn::store::bridge;
+    use burn::tensor::TensorData;
+    let bad = |e: String| SmirkError::format("bundle weights", e);
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+    let base = bytes.as_ptr() as usize;
+    let views: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, v)| {
+            let dtype = match v.dtype() {
+                Dtype::F32 => DType::F32,
+                Dtype::F16 => DType::F16,
+                Dtype::BF16 => DType::BF16,
+                Dtype::F64 => DType::F64,
+                Dtype::I64 => DType::I64,
+                Dtype::I32 => DType::I32,
+                other => return Err(bad(format!("tensor {name}: unsupported dtype {other:?}"))),
+            };
+            // The view borrows `bytes`: its offset there is a pointer difference.
+            let start = v.data().as_ptr() as usize - base;
+            Ok((
+                name,
+                dtype,
+                v.shape().to_vec(),
+                start..start + v.data().len(),
+            ))
+        })
+        .collect::<Result<_>>()?;
+    drop(st);
+    let bytes = std::sync::Arc::new(bytes);
+    Ok(views
+        .into_iter()
+        .map(|(name, dtype, shape, range)| {
+            let (bytes, data_shape) = (bytes.clone(), shape.clone());
+            bridge::deferred(name, dtype, shape.into(), None, move || {
+                TensorData::try_from_bytes_vec(
+                    bytes[range.clone()].to_vec(),
+                    data_shape.clone(),
+                    dtype,
+                )
+                .map_err(|e| burn::store::burn_pack::Error::TensorBytesSizeMismatch(e.to_string()))
+            })
+        })
+        .collect())
 }
 
 /// Turn an [`ApplyResult`] into an error naming what is missing, unexpected or mis-shaped.

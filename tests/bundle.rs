@@ -122,6 +122,47 @@ fn from_vec_reads_what_from_bytes_reads_and_take_moves_the_weights() {
 }
 
 #[test]
+fn bad_tensors_in_the_weights_are_named() {
+    use safetensors::tensor::{Dtype, TensorView};
+    use smirk::weights::Networks;
+    let b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
+    let blob = b.weights.as_ref().unwrap();
+    let st = safetensors::SafeTensors::deserialize(blob).unwrap();
+    let target = "smirk_generator.conv.weight";
+    let original = st.tensor(target).unwrap();
+    // The same tensors with `target` replaced by `replacement`.
+    let rebuilt = |replacement: TensorView| {
+        let mut views: Vec<(String, TensorView)> = st
+            .tensors()
+            .into_iter()
+            .filter(|(n, _)| n != target)
+            .collect();
+        views.push((target.to_string(), replacement));
+        safetensors::serialize(views, None).unwrap()
+    };
+    let load = |bytes: Vec<u8>| {
+        Networks::from_safetensors(bytes, b.manifest.networks, &device())
+            .expect_err("an error")
+            .to_string()
+    };
+    // One row fewer than the generator's last 1x1 convolution has.
+    let mut shape = original.shape().to_vec();
+    shape[0] -= 1;
+    let row = original.data().len() / original.shape()[0];
+    let short = &original.data()[row..];
+    let e = load(rebuilt(
+        TensorView::new(original.dtype(), shape, short).unwrap(),
+    ));
+    assert!(e.contains(target) && e.contains("Shape mismatch"), "{e}");
+    let bytes = vec![0u8; original.data().len()];
+    let wrong = TensorView::new(Dtype::U8, vec![bytes.len()], &bytes).unwrap();
+    let e = load(rebuilt(wrong));
+    assert!(e.contains(target) && e.contains("U8"), "{e}");
+    let e = load(blob[..blob.len() / 2].to_vec());
+    assert!(e.contains("bundle weights"), "{e}");
+}
+
+#[test]
 fn truncated_and_corrupt_bundles_are_errors() {
     let bytes = bundle_bytes(Storage::F16);
     for cut in [0, 7, 8, 100, 5000, bytes.len() / 3, bytes.len() - 1] {

@@ -192,7 +192,11 @@ fn message(e: JsError) -> String {
 #[wasm_bindgen_test]
 fn bad_input_is_a_js_error_and_the_instance_still_works() {
     let bytes = bundle_bytes();
-    let e = message(SmirkCore::new(bytes[..bytes.len() / 2].to_vec()).err().unwrap());
+    let e = message(
+        SmirkCore::new(bytes[..bytes.len() / 2].to_vec())
+            .err()
+            .unwrap(),
+    );
     console_log!("truncated bundle: {e}");
     assert!(e.contains("truncated or corrupt"), "{e}");
 
