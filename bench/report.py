@@ -175,6 +175,27 @@ def main():
         w(f"| {name} | {f(get(o, 'peak_rss_mb'), ' MiB')} | {f(get(t, 'peak_rss_mb'), ' MiB')} |")
     w("")
 
+    def wasm_memory(id_, at="loaded"):
+        for m in get(id_, "memory") or []:
+            if m.get("at") == at:
+                return m.get("wasm_memory_mb")
+        return None
+
+    w("## Loading in Node (bytes in, model ready)")
+    w("")
+    w("Ours: `Smirk.load` of a whole bundle (face model, encoder and translator); theirs: "
+      "`InferenceSession.create` of one network's ONNX file. Wasm linear memory: ours after "
+      "loading (it only grows, so this is the loader's high-water mark).")
+    w("")
+    w("| measurement | ours | theirs | ours: wasm memory after load |")
+    w("|---|---:|---:|---:|")
+    for name, o, t in [
+        ("fixture bundle / encoder ONNX", "wasm.reconstruct.ours", "wasm.encoder.ort"),
+        ("released-size bundle (167 MB, f32) / translator 6/3/32/5 ONNX", "wasm.edit_released.ours", "wasm.tr_released.ort"),
+    ]:
+        w(f"| {name} | {f(get(o, 'load_ms'), ' ms')} | {f(get(t, 'load_ms'), ' ms')} | {f(wasm_memory(o), ' MiB')} |")
+    w("")
+
     w("## First call vs steady state")
     w("")
     w("| measurement | first call | steady (median) |")
