@@ -837,36 +837,43 @@ impl Winograd3x3 {
         let cout = b.len();
         assert_eq!(w.len(), cout * cin * 9, "3x3 weights");
         let mut u = vec![0.0; 16 * cout * cin];
-        for co in 0..cout {
-            for ci in 0..cin {
-                let g = &w[(co * cin + ci) * 9..][..9];
-                // G g: 4x3; (G g) Gᵀ: 4x4. G = [[1,0,0],[½,½,½],[½,−½,½],[0,0,1]].
-                let mut gg = [[0.0f32; 3]; 4];
-                for j in 0..3 {
-                    let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
-                    gg[0][j] = g0;
-                    gg[1][j] = 0.5 * (g0 + g1 + g2);
-                    gg[2][j] = 0.5 * (g0 - g1 + g2);
-                    gg[3][j] = g2;
-                }
-                for (i, r) in gg.iter().enumerate() {
-                    let t = [
-                        r[0],
-                        0.5 * (r[0] + r[1] + r[2]),
-                        0.5 * (r[0] - r[1] + r[2]),
-                        r[2],
-                    ];
-                    for (j, v) in t.into_iter().enumerate() {
-                        // Column-major per ξ where gemm's products are tile-major.
-                        let at = if !hwc::TILED && cout.is_multiple_of(64) {
-                            ((4 * i + j) * cin + ci) * cout + co
-                        } else {
-                            ((4 * i + j) * cout + co) * cin + ci
-                        };
-                        u[at] = v;
-                    }
+        // Column-major per ξ where gemm's products are tile-major.
+        let co_fastest = !hwc::TILED && cout.is_multiple_of(64);
+        let mut put = |co: usize, ci: usize| {
+            let g = &w[(co * cin + ci) * 9..][..9];
+            // G g: 4x3; (G g) Gᵀ: 4x4. G = [[1,0,0],[½,½,½],[½,−½,½],[0,0,1]].
+            let mut gg = [[0.0f32; 3]; 4];
+            for j in 0..3 {
+                let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
+                gg[0][j] = g0;
+                gg[1][j] = 0.5 * (g0 + g1 + g2);
+                gg[2][j] = 0.5 * (g0 - g1 + g2);
+                gg[3][j] = g2;
+            }
+            for (i, r) in gg.iter().enumerate() {
+                let t = [
+                    r[0],
+                    0.5 * (r[0] + r[1] + r[2]),
+                    0.5 * (r[0] - r[1] + r[2]),
+                    r[2],
+                ];
+                for (j, v) in t.into_iter().enumerate() {
+                    let at = if co_fastest {
+                        ((4 * i + j) * cin + ci) * cout + co
+                    } else {
+                        ((4 * i + j) * cout + co) * cin + ci
+                    };
+                    u[at] = v;
                 }
             }
+        };
+        // The innermost loop runs along the layout's contiguous index, so the 16 planes are
+        // written in order (the other order missed the cache on every write: a quarter of
+        // loading the released-size translator).
+        if co_fastest {
+            (0..cin).for_each(|ci| (0..cout).for_each(|co| put(co, ci)));
+        } else {
+            (0..cout).for_each(|co| (0..cin).for_each(|ci| put(co, ci)));
         }
         // wasm: each ξ's [cout, cin] packed for the tiled products.
         #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
