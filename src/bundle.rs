@@ -398,11 +398,7 @@ impl Bundle {
             triangle_masks: masks("assets.triangle_mask.")?,
         };
         let weights = match st.tensor("weights") {
-            Ok(t) if t.dtype() == Dtype::U8 => {
-                // The view borrows `bytes`, so its offset there is a pointer difference.
-                let start = t.data().as_ptr() as usize - bytes.as_ptr() as usize;
-                Some(start..start + t.data().len())
-            }
+            Ok(t) if t.dtype() == Dtype::U8 => Some(crate::io::range_in(bytes, t.data())),
             Ok(t) => {
                 return Err(SmirkError::format(
                     "bundle weights",

@@ -121,7 +121,6 @@ fn lazy_safetensors(bytes: Vec<u8>) -> Result<Vec<burn::store::burn_pack::Tensor
     use burn::tensor::TensorData;
     let bad = |e: String| SmirkError::format("bundle weights", e);
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-    let base = bytes.as_ptr() as usize;
     let views: Vec<_> = st
         .tensors()
         .into_iter()
@@ -135,14 +134,8 @@ fn lazy_safetensors(bytes: Vec<u8>) -> Result<Vec<burn::store::burn_pack::Tensor
                 Dtype::I32 => DType::I32,
                 other => return Err(bad(format!("tensor {name}: unsupported dtype {other:?}"))),
             };
-            // The view borrows `bytes`: its offset there is a pointer difference.
-            let start = v.data().as_ptr() as usize - base;
-            Ok((
-                name,
-                dtype,
-                v.shape().to_vec(),
-                start..start + v.data().len(),
-            ))
+            let range = crate::io::range_in(&bytes, v.data());
+            Ok((name, dtype, v.shape().to_vec(), range))
         })
         .collect::<Result<_>>()?;
     drop(st);

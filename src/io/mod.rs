@@ -295,6 +295,15 @@ pub(crate) fn in_key(key: &str) -> impl Fn(SmirkError) -> SmirkError + '_ {
     }
 }
 
+/// Where `part` (a slice borrowed from `whole`, e.g. a safetensors view's data) lies in `whole`.
+pub(crate) fn range_in(whole: &[u8], part: &[u8]) -> std::ops::Range<usize> {
+    let start = (part.as_ptr() as usize)
+        .checked_sub(whole.as_ptr() as usize)
+        .filter(|s| s + part.len() <= whole.len())
+        .expect("range_in: the part is not inside the whole");
+    start..start + part.len()
+}
+
 /// File-system edges for native callers (CLI, tests): read files, then hand bytes to the core.
 #[cfg(not(target_arch = "wasm32"))]
 pub mod fs {
