@@ -877,12 +877,16 @@ impl Winograd3x3 {
         }
         // wasm: each ξ's [cout, cin] packed for the tiled products.
         #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-        let u: Vec<f32> = (0..16)
-            .flat_map(|xi| {
-                let ux = &u[xi * cout * cin..(xi + 1) * cout * cin];
-                tiled::pack(cout, cin, |co, ci| ux[co * cin + ci])
-            })
-            .collect();
+        let u: Vec<f32> = {
+            // Whole packed planes appended (a flat_map collected element by element took
+            // half of loading the released-size bundle in wasm).
+            let mut packed =
+                Vec::with_capacity(16 * cout.div_ceil(tiled::COLS) * tiled::COLS * cin);
+            for ux in u.chunks_exact(cout * cin) {
+                packed.extend_from_slice(&tiled::pack(cout, cin, |co, ci| ux[co * cin + ci]));
+            }
+            packed
+        };
         Winograd3x3 {
             cout,
             cin,
