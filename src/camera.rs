@@ -106,6 +106,19 @@ pub fn pixel_span(lo: f32, hi: f32, size: usize) -> Option<(usize, usize)> {
     Some((first.max(0.0) as usize, last.min(s - 1.0) as usize))
 }
 
+/// The screen `X` about which a crop mirrored left to right (column `j → size − 1 − j`)
+/// mirrors SMIRK's landmark frame, for a crop taken at `scale` crop pixels per photo pixel.
+///
+/// The crop samples photo pixel `i` at coordinate `i` (SMIRK's warp), while MediaPipe puts the
+/// landmark of that pixel at `i + ½` (pixel `i` spans `[i, i + 1)`); so the landmarks the
+/// networks learn sit `½·scale` crop pixels right of their content, at
+/// `X = (2j + scale)/size − 1`. Flipping the columns moves content at `j` to `size − 1 − j`,
+/// whose landmark is at `2·axis − X` with `axis = (scale − 1)/size` (not 0: half a crop pixel
+/// at SMIRK's usual scale).
+pub fn crop_mirror_axis(scale: f64, size: usize) -> f32 {
+    ((scale - 1.0) / size as f64) as f32
+}
+
 /// Continuous pixel coordinate of a normalised coordinate: `(u + 1)/2 · size`.
 ///
 /// Evaluated as the official mask-point code does (`0.5 · (1 + u) · size`); for 224 this is

@@ -146,6 +146,11 @@ impl CropTransform {
         map_points(&self.matrix, points)
     }
 
+    /// Crop pixels per photo pixel (the similarity's scale; SMIRK's crops do not rotate).
+    pub fn scale(&self) -> f64 {
+        self.matrix[0][0].hypot(self.matrix[1][0])
+    }
+
     /// Crop-pixel points (`N x 2`) in photo pixels.
     pub fn points_to_image(&self, points: &[[f32; 2]]) -> Vec<[f32; 2]> {
         map_points(&self.inverse().matrix, points)

@@ -446,6 +446,25 @@ impl Flame {
             .reshape([n, l, 3])
     }
 
+    /// How this model's parameters change when the face is mirrored left to right (for mirror
+    /// averaging): from the template and the blendshapes in use, read back once.
+    pub fn mirror(&self) -> Result<crate::mirror::Mirror> {
+        let template = crate::device::to_host(self.v_template.clone())?;
+        let dirs = crate::device::to_host(self.dirs.clone())?;
+        let regressor = crate::device::to_host(self.j_regressor.clone())?;
+        let root = std::array::from_fn(|k| {
+            let v = self.num_vertices;
+            (0..v).map(|i| regressor[i] * template[i * 3 + k]).sum()
+        });
+        crate::mirror::Mirror::new(
+            &template,
+            root,
+            &dirs,
+            self.config.n_shape,
+            self.config.n_exp,
+        )
+    }
+
     /// The 17 contour points, whose triangles depend on the head's yaw (global · neck rotation).
     fn contour_landmarks(&self, vertices: &Tensor<3>, rot: &Tensor<4>) -> Result<Tensor<3>> {
         let [n, v, _] = vertices.dims();

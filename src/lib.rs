@@ -18,6 +18,7 @@ pub mod image_io;
 pub mod io;
 pub mod kernels;
 pub mod masking;
+pub mod mirror;
 pub mod model_data;
 pub mod obj;
 pub mod params;

@@ -210,6 +210,10 @@ pub struct Smirk {
     /// Side of the square crop the networks run at (the bundle's `image_size`; 224 for SMIRK).
     size: usize,
     device: Device,
+    /// The face model's mirror, built the first time mirror averaging is turned on.
+    mirror: std::sync::OnceLock<crate::mirror::Mirror>,
+    /// Whether mirror averaging is on ([`Self::set_mirror_average`]).
+    mirror_on: std::sync::atomic::AtomicBool,
 }
 
 /// A tensor's values on the host, awaited (a GPU failure is a [`SmirkError::Backend`]).
@@ -338,6 +342,8 @@ impl Smirk {
             region_weights,
             size: CROP_SIZE,
             device: device.clone(),
+            mirror: std::sync::OnceLock::new(),
+            mirror_on: false.into(),
         })
     }
 
@@ -359,8 +365,44 @@ impl Smirk {
         &self.flame
     }
 
-    /// Crop, encode: the parameters for one crop.
-    async fn encode(&self, crop_chw: &[f32]) -> Result<FaceParams> {
+    /// Mirror averaging on or off (off by default, as SMIRK): the encoder then also reads the
+    /// crop mirrored left to right and its parameters, mirrored back, are averaged with the
+    /// direct ones (`mirror`) — one more encoder call per reconstruction. Turning it on reads
+    /// the face model's blendshapes back once to build their mirror.
+    pub fn set_mirror_average(&self, on: bool) -> Result<()> {
+        if on && self.mirror.get().is_none() {
+            // Two threads turning it on at once both build it; the first one is kept.
+            let _ = self.mirror.set(self.flame.mirror()?);
+        }
+        self.mirror_on
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Whether reconstructions average the direct and the mirrored read.
+    pub fn mirror_average(&self) -> bool {
+        self.mirror_on.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The parameters for one crop: the encoder's, or with mirror averaging the mean of its
+    /// read of the crop and of the mirrored crop (mirrored back).
+    async fn encode(&self, crop_chw: &[f32], crop_scale: f64) -> Result<FaceParams> {
+        let direct = self.encode_once(crop_chw).await?;
+        let Some(m) = self.mirror.get().filter(|_| self.mirror_average()) else {
+            return Ok(direct);
+        };
+        let flipped = self
+            .encode_once(&crate::mirror::flip_chw(crop_chw, self.size))
+            .await?;
+        let axis = camera::crop_mirror_axis(crop_scale, self.size);
+        Ok(crate::mirror::Mirror::average(
+            &direct,
+            &m.apply(&flipped, axis)?,
+        ))
+    }
+
+    /// Crop, encode: the encoder's parameters for one crop.
+    async fn encode_once(&self, crop_chw: &[f32]) -> Result<FaceParams> {
         let encoder = self.encoder.as_ref().ok_or_else(|| {
             SmirkError::Invalid(
                 "this bundle has no encoder weights: convert it with --checkpoint".into(),
@@ -484,7 +526,7 @@ impl Smirk {
         let mut tform = tform;
         let mut crop_image = crop_of(&tform)?;
         timings.lap("crop", &mut clock);
-        let mut params = self.encode(&crop_image).await?;
+        let mut params = self.encode(&crop_image, tform.scale()).await?;
         timings.lap("encoder", &mut clock);
         // The mesh is rendered once, for the crop that stands (below).
         let mut placed = self.place(&params).await?;
@@ -499,7 +541,7 @@ impl Smirk {
                     tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, self.size)?;
                     crop_image = crop_of(&tform)?;
                     timings.lap("crop", &mut clock);
-                    params = self.encode(&crop_image).await?;
+                    params = self.encode(&crop_image, tform.scale()).await?;
                     timings.lap("encoder", &mut clock);
                     placed = self.place(&params).await?;
                     timings.lap("flame+render", &mut clock);

@@ -300,6 +300,24 @@ impl Shared {
     }
 }
 
+/// `a[m×k] · b[n×k]ᵀ` (both row-major): every row of `a` against every row of `b`, row-major
+/// `m×n` (gemm, natively and in wasm).
+pub(crate) fn rows_dot_rows(m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut dst = vec![0.0; m * n];
+    if m == 0 || n == 0 {
+        return dst;
+    }
+    assert!(
+        a.len() >= m * k && b.len() >= n * k,
+        "rows_dot_rows: operands too short"
+    );
+    // SAFETY: `dst` holds all m·n outputs (row-major); b(kk, j) = b[j·k + kk].
+    unsafe {
+        matmul_raw(m, n, k, dst.as_mut_ptr(), [n, 1], a, [k, 1], b, [1, k]);
+    }
+    dst
+}
+
 /// `dst[m×n] = a[m×k] · b[k×n]`, all row-major with the given row strides (leading dimensions).
 #[allow(clippy::too_many_arguments)]
 fn matmul(
