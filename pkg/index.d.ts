@@ -163,6 +163,9 @@ export declare class Smirk extends EventTarget {
   readonly fallbackReason: string | null;
   /** Side of the square crop, renders and re-renders: 224 for SMIRK, the bundle's `image_size`. */
   readonly imageSize: number;
+  /** Mirror averaging (off by default): reconstructions also encode the crop mirrored left to
+   * right and average the two reads — one more encoder call, a lower landmark error. */
+  mirrorAverage: boolean;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;

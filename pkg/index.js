@@ -288,6 +288,17 @@ export class Smirk extends EventTarget {
     return this.#fallbackReason;
   }
 
+  /** Mirror averaging: reconstructions also encode the crop mirrored left to right and
+   * average the two reads (one more encoder call; lower landmark error). Off by default. */
+  get mirrorAverage() {
+    return this.#live().mirrorAverage;
+  }
+
+  set mirrorAverage(on) {
+    if (typeof on !== "boolean") throw new Error(`mirrorAverage: expected true or false, got ${JSON.stringify(on)}`);
+    guard(() => this.#live().setMirrorAverage(on));
+  }
+
   static async load(bundle, options = {}) {
     const { backend = "auto", onProgress, onFallback } = options;
     if (backend !== "auto" && backend !== CPU && backend !== WEBGPU) {
@@ -397,7 +408,9 @@ export class Smirk extends EventTarget {
 
   #fallBack(failure) {
     const old = this.#core;
+    const mirror = this.#core.mirrorAverage;
     this.#core = guard(() => new this.#module.SmirkCore(this.#bytes));
+    if (mirror) guard(() => this.#core.setMirrorAverage(true));
     this.#bytes = null;
     try {
       old.free();

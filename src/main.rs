@@ -46,6 +46,14 @@ struct DeviceArg {
     device: String,
 }
 
+#[derive(Args, Clone)]
+struct MirrorArg {
+    /// Mirror averaging: the encoder also reads the crop mirrored left to right and the two
+    /// reads are averaged (one more encoder call; lower landmark error, see the README).
+    #[arg(long)]
+    mirror: bool,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Build a bundle from a FLAME model, SMIRK's assets and (optionally) a SMIRK checkpoint.
@@ -107,6 +115,8 @@ enum Command {
         #[arg(long)]
         csv: Option<PathBuf>,
         #[command(flatten)]
+        mirror: MirrorArg,
+        #[command(flatten)]
         device: DeviceArg,
     },
     /// Reconstruct the face in a photo: params.json, mesh.obj, render.png, overlay.png, synth.png.
@@ -127,6 +137,8 @@ enum Command {
         /// Seed of the masking step's random mesh points.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[command(flatten)]
+        mirror: MirrorArg,
         #[command(flatten)]
         device: DeviceArg,
     },
@@ -359,10 +371,12 @@ fn run(cmd: Command) -> Result<()> {
             blendshapes,
             limit,
             csv,
+            mirror,
             device,
         } => {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
+            smirk.set_mirror_average(mirror.mirror)?;
             evaluate_folder(
                 &b,
                 &smirk,
@@ -383,10 +397,12 @@ fn run(cmd: Command) -> Result<()> {
             bbox,
             out,
             seed,
+            mirror,
             device,
         } => {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
+            smirk.set_mirror_average(mirror.mirror)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
             let landmarks = landmarks.map(|p| read_landmarks(&p)).transpose()?;
             let t = Instant::now();
@@ -711,6 +727,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "data": args.data.display().to_string(),
         "photos": keep.len(),
         "landmarks": idx.len(),
+        "mirror_average": smirk.mirror_average(),
         "nme_mean": mean(&nmes),
         "nme_median": sorted[sorted.len() / 2],
         "mouth_vs_jawOpen_spearman": rho(0, 0),

@@ -333,6 +333,19 @@ impl SmirkCore {
         })
     }
 
+    /// Mirror averaging on or off (off by default): reconstructions then also encode the crop
+    /// mirrored left to right and average the two reads (one more encoder call; a lower
+    /// landmark error on the open model, README).
+    #[wasm_bindgen(js_name = setMirrorAverage)]
+    pub fn set_mirror_average(&self, on: bool) -> Result<(), JsError> {
+        self.smirk().set_mirror_average(on).map_err(js)
+    }
+
+    #[wasm_bindgen(getter, js_name = mirrorAverage)]
+    pub fn mirror_average(&self) -> bool {
+        self.smirk().mirror_average()
+    }
+
     /// The bundle's manifest, JSON.
     #[wasm_bindgen(getter)]
     pub fn manifest(&self) -> String {

@@ -516,4 +516,24 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
         (None, None) => assert!(r["jaw_param_vs_jawOpen_spearman"].is_null()),
         (a, b) => panic!("CSV {a:?} vs JSON {b:?}"),
     }
+    assert_eq!(r["mirror_average"], false);
+    // --mirror: the same photos with mirror averaging, said in the report.
+    let o = smirk(&[
+        "evaluate",
+        "--data",
+        s(&data),
+        "--include",
+        "smiling_front_00",
+        "--limit",
+        "8",
+        "--mirror",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(m["mirror_average"], true);
+    let mirrored = m["nme_mean"].as_f64().unwrap();
+    assert!(
+        mirrored != nme && mirrored > 0.0 && mirrored < 0.2,
+        "{mirrored} vs {nme}"
+    );
 }

@@ -201,6 +201,7 @@ async function loadModel(source) {
       },
     });
     if (app.smirk) app.smirk.free();
+    inst.mirrorAverage = $("mirror-average").checked;
     app.smirk = inst;
     app.source = source;
     progress.value = 1;
@@ -400,6 +401,11 @@ $("box-draw").onclick = () => {
 $("box-whole").onclick = () => reconstruct({});
 $("show-overlay").onchange = drawPhoto;
 $("show-landmarks").onchange = drawPhoto;
+$("mirror-average").onchange = async () => {
+  if (!app.smirk) return;
+  app.smirk.mirrorAverage = $("mirror-average").checked;
+  if (app.photo && app.faceInput) await reconstruct(app.faceInput);
+};
 
 // ---------------------------------------------------------------- sliders and live edits
 

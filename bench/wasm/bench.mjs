@@ -6,7 +6,7 @@
 //
 //   node bench.mjs ort --model generator_released.onnx --component translator --iters 5
 //   node bench.mjs smirk --bundle released.bundle --image photo.png --landmarks face.json \
-//       --mode reconstruct|edit --iters 5 [--pkg DIR]
+//       --mode reconstruct|edit --iters 5 [--pkg DIR] [--mirror 1]
 //
 // ours: one iteration is `reconstruct` (crop, encoder, FLAME + render, and with a translator
 // mask + translator) or `edit` (FLAME + render, mask, translator); the per-stage times are the
@@ -153,6 +153,8 @@ async function smirkSide(opts) {
   // A Buffer is a Uint8Array: no copy, and none kept here (as the ort side's model bytes).
   const smirk = await Smirk.load(readFileSync(opts.bundle));
   const loadMs = performance.now() - t;
+  // --mirror 1: mirror averaging (the encoder reads the mirrored crop too).
+  if (opts.mirror === "1") smirk.mirrorAverage = true;
   const wasm = await glue.default();
   snapshot("loaded", wasm);
   const image = new Uint8Array(readFileSync(opts.image));
@@ -174,6 +176,7 @@ async function smirkSide(opts) {
   report(`pipeline:${mode}`, `smirk-wasm (burn flex, wasm32${opts.pkg ? `, ${opts.pkg}` : ""})`, opts, m, {
     load_ms: round(loadMs),
     landmarks: landmarks !== undefined,
+    mirror_average: smirk.mirrorAverage,
   });
 }
 

@@ -196,6 +196,16 @@ test("without a bundle, load gives the open default shipped in the package, at i
     assert.equal(r.render.width, s.imageSize);
     assert.equal(r.synth.width, s.imageSize);
     assert.ok(r.params.expression.every(Number.isFinite));
+    // Mirror averaging: off by default, then a second read of the mirrored crop moves the fit.
+    assert.equal(s.mirrorAverage, false);
+    s.mirrorAverage = true;
+    assert.equal(s.mirrorAverage, true);
+    const m = await s.reconstruct(photoBytes());
+    assert.notDeepEqual(m.params.expression, r.params.expression);
+    assert.ok(m.params.expression.every(Number.isFinite));
+    assert.throws(() => (s.mirrorAverage = "yes"), /mirrorAverage: expected true or false/);
+    s.mirrorAverage = false;
+    assert.deepEqual((await s.reconstruct(photoBytes())).params, r.params);
   } finally {
     s.free();
   }

@@ -147,6 +147,7 @@ for (const mode of MODES) {
         assert.ok(!randomShown, "no random-weights warning on the open default");
       }
       const imageSize = await page.evaluate(() => window.smirkDemo.smirk?.imageSize ?? 224);
+      assert.equal(await page.evaluate(() => window.smirkDemo.smirk.mirrorAverage), true, "mirror averaging is on, as its box");
       await shot("1-loaded");
 
       // 2. upload the photo; MediaPipe finds the face, or the test drags a box around it
