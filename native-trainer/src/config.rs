@@ -39,6 +39,9 @@ pub struct DataConfig {
     /// detected landmarks: 0 (the paper) draws items uniformly, 1 each expression bin equally
     /// often (`data::expression_weights`).
     pub expression_balance: f64,
+    /// Probability of mirroring a training crop left to right (0, the paper, by default):
+    /// landmarks swap sides by the face model's symmetry, blendshape scores their eyes.
+    pub flip: f64,
 }
 
 impl Default for DataConfig {
@@ -53,6 +56,7 @@ impl Default for DataConfig {
             test_scale: 1.6,
             augment: true,
             expression_balance: 0.0,
+            flip: 0.0,
         }
     }
 }

@@ -720,6 +720,13 @@ pub struct LoaderConfig {
     /// How much training draws favour rare expressions (0: items uniformly; see
     /// [`expression_weights`]).
     pub expression_balance: f64,
+    /// Probability of mirroring a training crop left to right (0 in the paper): image, mask
+    /// and landmarks, each landmark taking its partner's mirrored place ([`Self::flip_partners`])
+    /// and the blendshape scores their eyes swapped; FAN landmarks are dropped for the sample.
+    pub flip: f64,
+    /// For each of [`Self::mediapipe_indices`], the one it becomes when mirrored (needed when
+    /// `flip > 0`; `smirk-trainer` takes it from the face model's template).
+    pub flip_partners: Vec<usize>,
 }
 
 impl LoaderConfig {
@@ -735,6 +742,8 @@ impl LoaderConfig {
             threads: 2,
             mediapipe_indices,
             expression_balance: 0.0,
+            flip: 0.0,
+            flip_partners: vec![],
         }
     }
 
@@ -766,8 +775,43 @@ impl LoaderConfig {
                 self.expression_balance
             ));
         }
+        if !(self.flip.is_finite() && (0.0..=1.0).contains(&self.flip)) {
+            return bad(format!("flip probability {} must be in [0, 1]", self.flip));
+        }
+        let n = self.mediapipe_indices.len();
+        if self.flip > 0.0
+            && (self.flip_partners.len() != n || self.flip_partners.iter().any(|&k| k >= n))
+        {
+            return bad(format!(
+                "flipping needs a partner for each of the {n} landmarks, got {:?}",
+                self.flip_partners.len()
+            ));
+        }
         self.augment.validate()
     }
+}
+
+/// Mirrors a training crop left to right in place: the image (`3 x size x size`) and mask
+/// (`size x size`) by columns; the landmarks (crop pixels, in the loader's order) each take
+/// its partner's mirrored position. A crop at `scale` crop pixels per photo pixel mirrors
+/// its landmark frame about [`smirk::camera::crop_mirror_axis`], not the centre.
+pub fn mirror_crop(
+    image: &mut Vec<f32>,
+    mask: &mut Vec<f32>,
+    landmarks: &mut Vec<[f32; 2]>,
+    partners: &[usize],
+    scale: f64,
+    size: usize,
+) {
+    use smirk::camera::{crop_mirror_axis, ndc_to_pixel};
+    *image = smirk::mirror::flip_chw(image, size);
+    *mask = smirk::mirror::flip_chw(mask, size);
+    let axis = crop_mirror_axis(scale, size);
+    let x = |p: f32| ndc_to_pixel(2.0 * axis - pixel_to_ndc(p, size), size);
+    *landmarks = partners
+        .iter()
+        .map(|&k| [x(landmarks[k][0]), landmarks[k][1]])
+        .collect();
 }
 
 /// A batch, host side, row-major, ready to become tensors.
@@ -1153,6 +1197,13 @@ impl Loader {
             .map(|&k| cropped[k as usize])
             .collect();
         let mut fan = fan.map(|f| tform.points_to_crop(&f));
+        // Drawn only when flipping is on, so that runs without it keep their random streams.
+        let flipped = train && self.cfg.flip > 0.0 && uniform(rng) < self.cfg.flip;
+        if flipped {
+            let (partners, scale) = (&self.cfg.flip_partners, tform.scale());
+            mirror_crop(&mut image, &mut mask, &mut mp, partners, scale, size);
+            fan = None;
+        }
         if train {
             let mut sets: Vec<&mut [[f32; 2]]> = vec![&mut mp];
             if let Some(f) = fan.as_mut() {
@@ -1169,8 +1220,11 @@ impl Loader {
         }
         // The measures are ratios of landmark distances, which the crop and the augmentation's
         // shift, scale and rotation leave unchanged: the targets of the photo hold for the crop.
-        let teacher = item
+        // Mirrored, the left eye's score is the right one's.
+        let scores = item
             .scores
+            .map(|s| if flipped { [s[0], s[2], s[1]] } else { s });
+        let teacher = scores
             .zip(self.teacher.as_ref())
             .map(|(s, t)| (t.target(s), t.ranks(s)));
         Ok(Sample {
@@ -1227,6 +1281,30 @@ impl Loader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mirrored_crop_moves_content_and_landmarks_together() {
+        // One bright pixel at column 2, row 1 of a 6 x 6 crop taken at scale 0.5: its
+        // landmark (MediaPipe's pixel centre) sits at 2 + 0.5·0.5; mirrored, the pixel is at
+        // column 3 and the landmark at 3.25, and the two landmarks trade places.
+        let size = 6;
+        let mut image = vec![0.0; 3 * size * size];
+        image[size + 2] = 1.0;
+        let mut mask = image[..size * size].to_vec();
+        let mut lm = vec![[2.25, 1.0], [0.5, 4.0]];
+        mirror_crop(&mut image, &mut mask, &mut lm, &[1, 0], 0.5, size);
+        assert_eq!(image[size + 3], 1.0);
+        assert_eq!(mask[size + 3], 1.0);
+        assert!((lm[1][0] - 3.25).abs() < 1e-5 && lm[1][1] == 1.0, "{lm:?}");
+        assert!((lm[0][0] - 5.0).abs() < 1e-5 && lm[0][1] == 4.0, "{lm:?}");
+        // Twice is where it started.
+        mirror_crop(&mut image, &mut mask, &mut lm, &[1, 0], 0.5, size);
+        assert_eq!(image[size + 2], 1.0);
+        assert!(
+            (lm[0][0] - 2.25).abs() < 1e-5 && (lm[1][0] - 0.5).abs() < 1e-5,
+            "{lm:?}"
+        );
+    }
 
     #[test]
     fn teacher_targets_are_the_measures_at_the_scores_quantile() {

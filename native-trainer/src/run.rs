@@ -77,6 +77,29 @@ fn trim_log(log: &Path, iteration: u64) -> Result<()> {
     Ok(())
 }
 
+/// For each MediaPipe landmark of the loss, the one it becomes when the face is mirrored:
+/// their positions on the face model's template (the landmark embedding), paired by the
+/// template's plane of symmetry (`smirk::mirror::Symmetry`).
+fn landmark_partners(bundle: &Bundle) -> Result<Vec<usize>> {
+    let (e, f, t) = (
+        &bundle.assets.mediapipe,
+        &bundle.flame.faces,
+        &bundle.flame.v_template,
+    );
+    let mut points = Vec::with_capacity(e.faces.len() * 3);
+    for (&tri, b) in e.faces.iter().zip(&e.bary) {
+        let corners = f.get(tri as usize).ok_or_else(|| {
+            SmirkError::Invalid(format!(
+                "landmark embedding: triangle {tri} is not in the mesh"
+            ))
+        })?;
+        for k in 0..3 {
+            points.push((0..3).map(|c| b[c] * t[corners[c] as usize * 3 + k]).sum());
+        }
+    }
+    Ok(smirk::mirror::Symmetry::of(&points).map)
+}
+
 fn datasets(sources: &[DataSource]) -> Result<Vec<Dataset>> {
     sources.iter().map(Dataset::open).collect()
 }
@@ -130,6 +153,17 @@ impl Run {
         lc.test_scale = d.test_scale;
         lc.seed = cfg.train.seed;
         lc.expression_balance = d.expression_balance;
+        lc.flip = d.flip;
+        if d.flip > 0.0 {
+            lc.flip_partners = landmark_partners(&bundle)?;
+            let p = &lc.flip_partners;
+            let both = (0..p.len()).filter(|&k| p[p[k]] == k).count();
+            eprintln!(
+                "data.flip = {}: {both} of {} landmarks pair both ways by the face model's symmetry",
+                d.flip,
+                p.len()
+            );
+        }
         if !d.augment {
             lc.augment = crate::augment::AugmentConfig::none();
         }
