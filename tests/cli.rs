@@ -449,19 +449,17 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
     let bs = tmp("blendshapes.npz");
     fs::write(&bs, &npz).unwrap();
     let csv = tmp("evaluate.csv");
-    let o = smirk(&[
-        "evaluate",
-        "--data",
-        s(&data),
-        "--include",
-        "smiling_front_00",
-        "--limit",
-        "8",
-        "--blendshapes",
-        s(&bs),
-        "--csv",
-        s(&csv),
-    ]);
+    let evaluate = |extra: &[&str]| {
+        let base = [
+            "evaluate",
+            "--data",
+            s(&data),
+            "--include",
+            "smiling_front_00",
+        ];
+        smirk(&[&base[..], &["--limit", "8"], extra].concat())
+    };
+    let o = evaluate(&["--blendshapes", s(&bs), "--csv", s(&csv)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(r["photos"], keep.len());
@@ -518,16 +516,7 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
     }
     assert_eq!(r["mirror_average"], false);
     // --mirror: the same photos with mirror averaging, said in the report.
-    let o = smirk(&[
-        "evaluate",
-        "--data",
-        s(&data),
-        "--include",
-        "smiling_front_00",
-        "--limit",
-        "8",
-        "--mirror",
-    ]);
+    let o = evaluate(&["--mirror"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(m["mirror_average"], true);
