@@ -336,22 +336,9 @@ fn fit(b: &[f32], t: &[f32], offset: &[f32], len: usize) -> (Vec<f32>, Vec<f32>,
     (m, offset, (err / norm.max(f64::MIN_POSITIVE)).sqrt() as f32)
 }
 
-/// `x·y` with four running sums (which the compiler can keep in vector registers).
+/// `x·y` (the fit's `n`-long vectors).
 fn dot(x: &[f64], y: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let (xc, yc) = (x.chunks_exact(4), y.chunks_exact(4));
-    let tail: f64 = xc
-        .remainder()
-        .iter()
-        .zip(yc.remainder())
-        .map(|(p, q)| p * q)
-        .sum();
-    for (a, b) in xc.zip(yc) {
-        for k in 0..4 {
-            acc[k] += a[k] * b[k];
-        }
-    }
-    acc.iter().sum::<f64>() + tail
+    x.iter().zip(y).map(|(p, q)| p * q).sum()
 }
 
 /// Solves `G·x = r` in place for each `r` (`G` symmetric positive definite, `n x n`,
