@@ -119,6 +119,46 @@ pub fn crop_mirror_axis(scale: f64, size: usize) -> f32 {
     ((scale - 1.0) / size as f64) as f32
 }
 
+/// The camera that puts a mesh where `cam` puts it, in another crop: `map` takes a pixel of
+/// `cam`'s crop to the same photo point's pixel in the other (both `size x size`; a uniform
+/// scale and a move, as between SMIRK's unrotated crops).
+///
+/// Screen coordinates then map as `u' = r·u + d` per axis, so `s' = r·s` and
+/// `t' = t + sign·d/s'` (`X = s·(x + tx)`, `Y = −s·(y + ty)`).
+///
+/// Errors: a `map` that rotates, flips or scales the axes differently, or a non-finite result.
+pub fn reframe_cam(
+    cam: [f32; 3],
+    map: impl Fn([f64; 2]) -> [f64; 2],
+    size: usize,
+) -> Result<[f32; 3]> {
+    let to_ndc = |p: [f64; 2]| p.map(|c| pixel_to_ndc(c as f32, size) as f64);
+    let from_ndc = |u: f64| ndc_to_pixel(u as f32, size) as f64;
+    let lo = to_ndc(map([from_ndc(-1.0), from_ndc(-1.0)]));
+    let hi = to_ndc(map([from_ndc(1.0), from_ndc(1.0)]));
+    let mixed = to_ndc(map([from_ndc(1.0), from_ndc(-1.0)]));
+    let r = [(hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0];
+    let d = [(hi[0] + lo[0]) / 2.0, (hi[1] + lo[1]) / 2.0];
+    // The x of (1, −1) must follow x alone and its y y alone: no rotation or shear.
+    let axis_aligned =
+        (mixed[0] - hi[0]).abs() + (mixed[1] - lo[1]).abs() < 1e-4 * r[0].abs().max(1e-12);
+    if !(r[0] > 0.0 && (r[0] - r[1]).abs() <= 1e-5 * r[0] && axis_aligned) {
+        return Err(SmirkError::Invalid(format!(
+            "crops related by scales {r:?} (or rotated): only a uniform scale and a move re-frame a camera"
+        )));
+    }
+    let s = r[0] * cam[0] as f64;
+    let t = |i: usize| cam[1 + i] as f64 + SCREEN_SIGNS[i] as f64 * d[i] / s;
+    let out = [s as f32, t(0) as f32, t(1) as f32];
+    if out.iter().all(|v| v.is_finite()) {
+        Ok(out)
+    } else {
+        Err(SmirkError::Invalid(format!(
+            "camera {cam:?} re-framed is not finite"
+        )))
+    }
+}
+
 /// Continuous pixel coordinate of a normalised coordinate: `(u + 1)/2 · size`.
 ///
 /// Evaluated as the official mask-point code does (`0.5 · (1 + u) · size`); for 224 this is
@@ -179,6 +219,24 @@ pub(crate) fn check_points3(what: &str, points: &[f32]) -> Result<usize> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_camera_reframes_only_between_unrotated_crops() {
+        // A map that halves and moves by 10 px: the new camera puts a point at its image.
+        let cam = [4.0, 0.01, -0.02];
+        let r = reframe_cam(cam, |p| [p[0] * 0.5 + 10.0, p[1] * 0.5 + 10.0], 224).unwrap();
+        let p = [0.03f32, -0.05, 0.0];
+        let (a, b) = (project_point(p, cam), project_point(p, r));
+        for d in 0..2 {
+            let want = ndc_to_pixel(a[d], 224) * 0.5 + 10.0;
+            assert!((ndc_to_pixel(b[d], 224) - want).abs() < 1e-3, "{a:?} {b:?}");
+        }
+        let rotated = |p: [f64; 2]| [p[1], p[0]];
+        assert!(reframe_cam(cam, rotated, 224).is_err());
+        let stretched = |p: [f64; 2]| [p[0], 2.0 * p[1]];
+        let e = reframe_cam(cam, stretched, 224).unwrap_err().to_string();
+        assert!(e.contains("uniform scale"), "{e}");
+    }
     use super::*;
 
     #[test]

@@ -25,6 +25,7 @@ pub mod params;
 pub mod pipeline;
 pub mod render;
 pub mod translator;
+pub mod views;
 #[cfg(target_arch = "wasm32")]
 pub mod wasm;
 pub mod weights;

@@ -275,19 +275,6 @@ impl Mirror {
             cam: vec![p.cam[0], t2.x + 2.0 * axis / p.cam[0], t2.y],
         })
     }
-
-    /// The mean of two parameter sets of the same face (value by value).
-    pub fn average(a: &FaceParams, b: &FaceParams) -> FaceParams {
-        let m = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| 0.5 * (p + q)).collect();
-        FaceParams {
-            shape: m(&a.shape, &b.shape),
-            expression: m(&a.expression, &b.expression),
-            pose: m(&a.pose, &b.pose),
-            jaw: m(&a.jaw, &b.jaw),
-            eyelid: m(&a.eyelid, &b.eyelid),
-            cam: m(&a.cam, &b.cam),
-        }
-    }
 }
 
 /// Least squares `B·M ≈ mirror(B)` and `B·c ≈ offset` for the rows `b` of `Bᵀ` (`n` rows of
@@ -479,7 +466,7 @@ mod tests {
         assert!(
             near(&back.shape, &p.shape) && near(&back.pose, &p.pose) && near(&back.cam, &p.cam)
         );
-        let avg = Mirror::average(&p, &q);
+        let avg = FaceParams::mean(&[p.clone(), q.clone()]).unwrap();
         assert!(near(&avg.pose, &[0.1, 0.0, 0.0]));
         assert_eq!(avg.eyelid, [0.55, 0.55]);
     }

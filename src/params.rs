@@ -36,6 +36,25 @@ fn parse_key(key: &str) -> Result<(&str, Option<usize>)> {
 }
 
 impl FaceParams {
+    /// The mean of several reads of the same face, value by value (`None` for none).
+    pub fn mean(reads: &[FaceParams]) -> Option<FaceParams> {
+        let first = reads.first()?;
+        let n = reads.len() as f32;
+        let m = |f: fn(&FaceParams) -> &Vec<f32>| -> Vec<f32> {
+            (0..f(first).len())
+                .map(|j| reads.iter().map(|r| f(r)[j]).sum::<f32>() / n)
+                .collect()
+        };
+        Some(FaceParams {
+            shape: m(|r| &r.shape),
+            expression: m(|r| &r.expression),
+            pose: m(|r| &r.pose),
+            jaw: m(|r| &r.jaw),
+            eyelid: m(|r| &r.eyelid),
+            cam: m(|r| &r.cam),
+        })
+    }
+
     /// The field called `name`.
     fn field_mut(&mut self, name: &str) -> Result<&mut Vec<f32>> {
         Ok(match name {

@@ -22,6 +22,7 @@ use crate::masking::{self, MaskingNoise, MeshSamples};
 use crate::params::FaceParams;
 use crate::render::{self, Render};
 use crate::translator::{InferenceGenerator, SmirkGenerator};
+use crate::views::View;
 
 /// MediaPipe face mesh with irises.
 pub const MEDIAPIPE_POINTS: usize = 478;
@@ -214,6 +215,8 @@ pub struct Smirk {
     mirror: std::sync::OnceLock<crate::mirror::Mirror>,
     /// Whether mirror averaging is on ([`Self::set_mirror_average`]).
     mirror_on: std::sync::atomic::AtomicBool,
+    /// The views each reconstruction reads and averages ([`Self::set_views`]).
+    views: std::sync::RwLock<Vec<View>>,
 }
 
 /// A tensor's values on the host, awaited (a GPU failure is a [`SmirkError::Backend`]).
@@ -344,6 +347,7 @@ impl Smirk {
             device: device.clone(),
             mirror: std::sync::OnceLock::new(),
             mirror_on: false.into(),
+            views: std::sync::RwLock::new(vec![View::CENTRE]),
         })
     }
 
@@ -384,43 +388,119 @@ impl Smirk {
         self.mirror_on.load(std::sync::atomic::Ordering::Relaxed)
     }
 
-    /// The parameters for one crop: the encoder's, or with mirror averaging the mean of its
-    /// read of the crop and of the mirrored crop (mirrored back).
-    async fn encode(&self, crop_chw: &[f32], crop_scale: f64) -> Result<FaceParams> {
-        let direct = self.encode_once(crop_chw).await?;
-        let Some(m) = self.mirror.get().filter(|_| self.mirror_average()) else {
-            return Ok(direct);
-        };
-        let flipped = self
-            .encode_once(&crate::mirror::flip_chw(crop_chw, self.size))
-            .await?;
-        let axis = camera::crop_mirror_axis(crop_scale, self.size);
-        Ok(crate::mirror::Mirror::average(
-            &direct,
-            &m.apply(&flipped, axis)?,
-        ))
+    /// Test-time views (one by default, as SMIRK): each reconstruction's encoder also reads
+    /// the face in these crops ([`View`]: zoomed or moved by a few per cent of the side; see
+    /// [`View::preset`]) and averages the reads, brought into the main crop's frame — one more
+    /// encoder call per view (two with mirror averaging). The first view should be
+    /// [`View::CENTRE`] (every preset's is); the crop a reconstruction reports is the main one.
+    ///
+    /// Errors: no views, more than [`crate::views::MAX_VIEWS`], or a view out of range.
+    pub fn set_views(&self, views: &[View]) -> Result<()> {
+        crate::views::check_views(views)?;
+        *self.views.write().unwrap_or_else(|e| e.into_inner()) = views.to_vec();
+        Ok(())
     }
 
-    /// Crop, encode: the encoder's parameters for one crop.
-    async fn encode_once(&self, crop_chw: &[f32]) -> Result<FaceParams> {
+    /// The views each reconstruction reads ([`Self::set_views`]).
+    pub fn views(&self) -> Vec<View> {
+        self.views.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// The parameters for the face in crop `tform` (`crop_chw`, cut by `crop_of`): the mean of
+    /// the reads of every view ([`Self::set_views`]) in `tform`'s frame, or with `centre_only`
+    /// of the crop alone; with mirror averaging each view's read is the mean of its crop's and
+    /// its mirrored crop's (mirrored back). All crops go through the encoder as one batch.
+    async fn encode_views(
+        &self,
+        crop_of: &dyn Fn(&CropTransform) -> Result<Vec<f32>>,
+        tform: &CropTransform,
+        crop_chw: &[f32],
+        centre_only: bool,
+    ) -> Result<FaceParams> {
+        let views = if centre_only {
+            vec![View::CENTRE]
+        } else {
+            self.views()
+        };
+        let mirror = self.mirror.get().filter(|_| self.mirror_average());
+        let frames: Vec<CropTransform> = views.iter().map(|v| v.of(tform, self.size)).collect();
+        // Every crop to read: each view's, followed by its mirror image with mirror averaging.
+        let mut crops = Vec::with_capacity(views.len() * (1 + mirror.is_some() as usize));
+        for (v, t) in views.iter().zip(&frames) {
+            let crop = if v.is_centre() {
+                crop_chw.to_vec()
+            } else {
+                crop_of(t)?
+            };
+            if mirror.is_some() {
+                let flipped = crate::mirror::flip_chw(&crop, self.size);
+                crops.extend([crop, flipped]);
+            } else {
+                crops.push(crop);
+            }
+        }
+        let mut reads = self.encode_batch(&crops).await?.into_iter();
+        let mut per_view = Vec::with_capacity(views.len());
+        for (v, t) in views.iter().zip(&frames) {
+            let direct = reads.next().expect("one read per crop");
+            let read = match mirror {
+                Some(m) => {
+                    let flipped = reads.next().expect("one read per crop");
+                    let axis = camera::crop_mirror_axis(t.scale(), self.size);
+                    FaceParams::mean(&[direct, m.apply(&flipped, axis)?]).expect("two reads")
+                }
+                None => direct,
+            };
+            per_view.push(if v.is_centre() {
+                read
+            } else {
+                crate::views::reframe(&read, t, tform, self.size)?
+            });
+        }
+        FaceParams::mean(&per_view).ok_or_else(|| SmirkError::Invalid("no views to read".into()))
+    }
+
+    /// The encoder's parameters for each crop (`3 x size x size` each), in one batch.
+    async fn encode_batch(&self, crops: &[Vec<f32>]) -> Result<Vec<FaceParams>> {
         let encoder = self.encoder.as_ref().ok_or_else(|| {
             SmirkError::Invalid(
                 "this bundle has no encoder weights: convert it with --checkpoint".into(),
             )
         })?;
+        let n = crops.len();
         let x = Tensor::<4>::from_data(
-            TensorData::new(crop_chw.to_vec(), [1, 3, self.size, self.size]),
+            TensorData::new(crops.concat(), [n, 3, self.size, self.size]),
             &self.device,
         );
         let o = encoder.forward(x)?;
-        Ok(FaceParams {
-            shape: host(o.shape_params).await?,
-            expression: host(o.expression_params).await?,
-            pose: host(o.pose_params).await?,
-            jaw: host(o.jaw_params).await?,
-            eyelid: host(o.eyelid_params).await?,
-            cam: host(o.cam).await?,
-        })
+        // Row i of a [n, k] output (k may be 0).
+        let rows = |v: Vec<f32>| -> Vec<Vec<f32>> {
+            let k = v.len() / n.max(1);
+            (0..n).map(|i| v[i * k..(i + 1) * k].to_vec()).collect()
+        };
+        let mut shape = rows(host(o.shape_params).await?).into_iter();
+        let mut expression = rows(host(o.expression_params).await?).into_iter();
+        let mut pose = rows(host(o.pose_params).await?).into_iter();
+        let mut jaw = rows(host(o.jaw_params).await?).into_iter();
+        let mut eyelid = rows(host(o.eyelid_params).await?).into_iter();
+        let mut cam = rows(host(o.cam).await?).into_iter();
+        (0..n)
+            .map(|_| {
+                let next = |it: &mut std::vec::IntoIter<Vec<f32>>| {
+                    it.next().ok_or_else(|| {
+                        SmirkError::Backend("the encoder gave fewer rows than crops".into())
+                    })
+                };
+                Ok(FaceParams {
+                    shape: next(&mut shape)?,
+                    expression: next(&mut expression)?,
+                    pose: next(&mut pose)?,
+                    jaw: next(&mut jaw)?,
+                    eyelid: next(&mut eyelid)?,
+                    cam: next(&mut cam)?,
+                })
+            })
+            .collect()
     }
 
     /// FLAME, projection and render of one parameter set.
@@ -526,13 +606,17 @@ impl Smirk {
         let mut tform = tform;
         let mut crop_image = crop_of(&tform)?;
         timings.lap("crop", &mut clock);
-        let mut params = self.encode(&crop_image, tform.scale()).await?;
+        // Without landmarks the first read only finds the face: the views are for the last.
+        let self_crop = hull_image_points.is_none();
+        let mut params = self
+            .encode_views(&crop_of, &tform, &crop_image, self_crop)
+            .await?;
         timings.lap("encoder", &mut clock);
         // The mesh is rendered once, for the crop that stands (below).
         let mut placed = self.place(&params).await?;
         timings.lap("flame+render", &mut clock);
         let mut warnings = Vec::new();
-        if hull_image_points.is_none() {
+        if self_crop {
             // Self-crop: once more, centred on the face FLAME found — unless what it found is
             // not a face in the photo (then the first crop stands, and the caller is told).
             let found = tform.points_to_image(&placed.landmarks_mp_crop);
@@ -541,7 +625,9 @@ impl Smirk {
                     tform = CropTransform::from_landmarks(&found, SELF_CROP_SCALE, self.size)?;
                     crop_image = crop_of(&tform)?;
                     timings.lap("crop", &mut clock);
-                    params = self.encode(&crop_image, tform.scale()).await?;
+                    params = self
+                        .encode_views(&crop_of, &tform, &crop_image, false)
+                        .await?;
                     timings.lap("encoder", &mut clock);
                     placed = self.place(&params).await?;
                     timings.lap("flame+render", &mut clock);

@@ -1,6 +1,8 @@
-//! Mirror averaging on the open default model: its parameters mirrored give the mirrored mesh
-//! on screen (through the whole FLAME layer: joints, skinning, eyelids, pose and camera), and
-//! with averaging on, a reconstruction of a mirrored photo is the mirror image of the photo's.
+//! Read averaging on the open default model. Mirror averaging: its parameters mirrored give
+//! the mirrored mesh on screen (through the whole FLAME layer: joints, skinning, eyelids, pose
+//! and camera), and with averaging on, a reconstruction of a mirrored photo is the mirror
+//! image of the photo's. Test-time views: a read of a moved or zoomed crop, brought back into
+//! the main crop's frame, lands on the face as the main read does.
 
 #![cfg(not(target_arch = "wasm32"))]
 
@@ -12,6 +14,7 @@ use smirk::image_io::RgbImage;
 use smirk::mirror::Symmetry;
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
+use smirk::views::View;
 
 fn open() -> (Bundle, Smirk) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/smirk-open.bundle");
@@ -95,17 +98,7 @@ fn the_open_models_mirrored_parameters_give_the_mirrored_mesh() {
 #[test]
 fn with_mirror_averaging_a_mirrored_photo_gives_the_mirrored_face() {
     let (b, smirk) = open();
-    let data = shared("data/london");
-    let npz = smirk::io::read_npz(&read(&data.join("landmarks.npz"))).unwrap();
-    let names = npz["names"].to_strings().unwrap();
-    let name = "neutral_front_001_03.jpg";
-    let i = names.iter().position(|n| n == name).unwrap();
-    let d = npz["landmarks"].shape[2];
-    let lm = npz["landmarks"].to_f32().unwrap();
-    let pts: Vec<[f32; 2]> = (0..478)
-        .map(|j| [lm[(i * 478 + j) * d], lm[(i * 478 + j) * d + 1]])
-        .collect();
-    let photo = RgbImage::decode(&read(&data.join("images").join(name))).unwrap();
+    let (photo, pts) = london("neutral_front_001_03.jpg");
     let (w, h) = (photo.width, photo.height);
     let mut flipped = photo.clone();
     for y in 0..h {
@@ -184,4 +177,76 @@ fn the_fixture_flames_mirror_builds_and_turns_on_and_off() {
     assert!(smirk.mirror_average());
     smirk.set_mirror_average(false).unwrap();
     assert!(!smirk.mirror_average());
+}
+
+/// A London photo and MediaPipe's 478 landmarks of it (photo pixels).
+fn london(name: &str) -> (RgbImage, Vec<[f32; 2]>) {
+    let data = shared("data/london");
+    let npz = smirk::io::read_npz(&read(&data.join("landmarks.npz"))).unwrap();
+    let names = npz["names"].to_strings().unwrap();
+    let i = names.iter().position(|n| n == name).unwrap();
+    let d = npz["landmarks"].shape[2];
+    let lm = npz["landmarks"].to_f32().unwrap();
+    let pts = (0..478)
+        .map(|j| [lm[(i * 478 + j) * d], lm[(i * 478 + j) * d + 1]])
+        .collect();
+    let photo = RgbImage::decode(&read(&data.join("images").join(name))).unwrap();
+    (photo, pts)
+}
+
+#[test]
+fn a_moved_or_zoomed_view_read_back_lands_on_the_face() {
+    let (b, smirk) = open();
+    let idx = &b.assets.mediapipe_indices;
+    let hint = |p: &[[f32; 2]]| FaceHint {
+        landmarks: Some(p.to_vec()),
+        bbox: None,
+    };
+    for name in ["smiling_front_002_08.jpg", "neutral_front_010_03.jpg"] {
+        let (photo, pts) = london(name);
+        let fit = |views: &[View]| {
+            smirk.set_views(views).unwrap();
+            smirk
+                .reconstruct(&photo, &hint(&pts), MaskOptions::default())
+                .unwrap()
+        };
+        let plain = fit(&[View::CENTRE]);
+        let nme = |r: &smirk::pipeline::Reconstruction| {
+            smirk::evaluate::nme(&r.landmarks_mp_image, &pts, idx).unwrap()
+        };
+        let base = nme(&plain);
+        // One view alone, off the main crop: its read, re-framed, fits about as well (+0.01
+        // on average here; with the moves' re-framing the wrong way round, +0.034).
+        let at = |zoom, dx, dy| View { zoom, dx, dy };
+        let mut sum = 0.0;
+        for v in [
+            at(0.93, 0.0, 0.0),
+            at(1.07, 0.0, 0.0),
+            at(1.0, 0.02, 0.0),
+            at(1.0, 0.0, -0.02),
+        ] {
+            let r = fit(&[v]);
+            assert_eq!(r.crop, plain.crop, "the main crop is reported");
+            let e = nme(&r);
+            eprintln!("{name}: NME {base:.4} of the crop, {e:.4} of the view {v:?} alone");
+            assert!(e < base + 0.05 && e < 0.1, "{v:?}: {e} vs {base}");
+            sum += e;
+        }
+        assert!(sum / 4.0 < base + 0.02, "mean NME {} vs {base}", sum / 4.0);
+        // The preset of five: the mean of those reads; the centre alone is the plain read.
+        let five = fit(&View::preset(5).unwrap());
+        let e5 = nme(&five);
+        eprintln!("{name}: NME {e5:.4} with five views");
+        assert!(e5 < 0.1 && five.params != plain.params);
+        assert_eq!(fit(&[View::CENTRE]).params, plain.params);
+    }
+    // Without landmarks the views are read for the self-crop's last read.
+    let (photo, _) = london("smiling_front_002_08.jpg");
+    smirk.set_views(&View::preset(5).unwrap()).unwrap();
+    let r = smirk
+        .reconstruct(&photo, &FaceHint::default(), MaskOptions::default())
+        .unwrap();
+    assert!(r.params.cam.iter().all(|c| c.is_finite()));
+    assert!(smirk.set_views(&[]).is_err());
+    assert_eq!(smirk.views().len(), 5, "a refused set keeps the views");
 }
