@@ -166,6 +166,10 @@ export declare class Smirk extends EventTarget {
   /** Mirror averaging (off by default): reconstructions also encode the crop mirrored left to
    * right and average the two reads — one more encoder call, a lower landmark error. */
   mirrorAverage: boolean;
+  /** Test-time views (1 by default; 1, 3, 5, 7 or 9): reconstructions read the face in this
+   * many crops — the crop itself, zoomed by ±7% and/or moved by 2% of its side — and average
+   * the reads: one encoder call per view (two with mirror averaging), a lower landmark error. */
+  views: number;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;

@@ -299,6 +299,18 @@ export class Smirk extends EventTarget {
     guard(() => this.#live().setMirrorAverage(on));
   }
 
+  /** Test-time views: reconstructions read the face in this many crops (1, 3, 5, 7 or 9: the
+   * crop itself, zoomed by ±7% and/or moved by 2% of its side) and average the reads — one
+   * encoder call per view (two with mirror averaging). 1 by default. */
+  get views() {
+    return this.#live().views;
+  }
+
+  set views(n) {
+    if (!Number.isInteger(n) || n < 1) throw new Error(`views: expected 1, 3, 5, 7 or 9, got ${JSON.stringify(n)}`);
+    guard(() => this.#live().setViews(n));
+  }
+
   static async load(bundle, options = {}) {
     const { backend = "auto", onProgress, onFallback } = options;
     if (backend !== "auto" && backend !== CPU && backend !== WEBGPU) {
@@ -409,8 +421,10 @@ export class Smirk extends EventTarget {
   #fallBack(failure) {
     const old = this.#core;
     const mirror = this.#core.mirrorAverage;
+    const views = this.#core.views;
     this.#core = guard(() => new this.#module.SmirkCore(this.#bytes));
     if (mirror) guard(() => this.#core.setMirrorAverage(true));
+    if (views !== 1) guard(() => this.#core.setViews(views));
     this.#bytes = null;
     try {
       old.free();

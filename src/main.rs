@@ -19,6 +19,7 @@ use smirk::io::{self, ArrayData, AssetFiles, NdArray, fs};
 use smirk::model_data::{FlameData, SmirkAssets};
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk, Summary};
 use smirk::render;
+use smirk::views::View;
 use smirk::weights::{Networks, checkpoint};
 
 /// Cache-line-aligned large allocations: the CPU kernels' vector loads and stores stay
@@ -47,11 +48,24 @@ struct DeviceArg {
 }
 
 #[derive(Args, Clone)]
-struct MirrorArg {
+struct ReadArgs {
     /// Mirror averaging: the encoder also reads the crop mirrored left to right and the two
     /// reads are averaged (one more encoder call; lower landmark error, see the README).
     #[arg(long)]
     mirror: bool,
+    /// Test-time views: the encoder reads this many crops (1, 3, 5, 7 or 9: the crop itself,
+    /// zoomed by ±7% and/or moved by 2% of its side) and averages the reads (one encoder call
+    /// per view, two with --mirror; see the README).
+    #[arg(long, default_value_t = 1)]
+    views: usize,
+}
+
+impl ReadArgs {
+    /// Sets the pipeline to read faces this way.
+    fn apply(&self, smirk: &Smirk) -> Result<()> {
+        smirk.set_mirror_average(self.mirror)?;
+        smirk.set_views(&View::preset(self.views)?)
+    }
 }
 
 #[derive(Subcommand)]
@@ -115,7 +129,7 @@ enum Command {
         #[arg(long)]
         csv: Option<PathBuf>,
         #[command(flatten)]
-        mirror: MirrorArg,
+        read: ReadArgs,
         #[command(flatten)]
         device: DeviceArg,
     },
@@ -138,7 +152,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[command(flatten)]
-        mirror: MirrorArg,
+        read: ReadArgs,
         #[command(flatten)]
         device: DeviceArg,
     },
@@ -371,12 +385,12 @@ fn run(cmd: Command) -> Result<()> {
             blendshapes,
             limit,
             csv,
-            mirror,
+            read,
             device,
         } => {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
-            smirk.set_mirror_average(mirror.mirror)?;
+            read.apply(&smirk)?;
             evaluate_folder(
                 &b,
                 &smirk,
@@ -397,12 +411,12 @@ fn run(cmd: Command) -> Result<()> {
             bbox,
             out,
             seed,
-            mirror,
+            read,
             device,
         } => {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
-            smirk.set_mirror_average(mirror.mirror)?;
+            read.apply(&smirk)?;
             let photo = RgbImage::decode(&fs::read(&image)?)?;
             let landmarks = landmarks.map(|p| read_landmarks(&p)).transpose()?;
             let t = Instant::now();
@@ -728,6 +742,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         "photos": keep.len(),
         "landmarks": idx.len(),
         "mirror_average": smirk.mirror_average(),
+        "views": smirk.views().len(),
         "nme_mean": mean(&nmes),
         "nme_median": sorted[sorted.len() / 2],
         "mouth_vs_jawOpen_spearman": rho(0, 0),

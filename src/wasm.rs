@@ -346,6 +346,20 @@ impl SmirkCore {
         self.smirk().mirror_average()
     }
 
+    /// Test-time views: reconstructions read the face in `n` crops (1, 3, 5, 7 or 9; the
+    /// crop itself, zoomed by ±7% and/or moved by 2% of its side) and average the reads (one
+    /// encoder call per view, two with mirror averaging). 1 by default.
+    #[wasm_bindgen(js_name = setViews)]
+    pub fn set_views(&self, n: usize) -> Result<(), JsError> {
+        let views = crate::views::View::preset(n).map_err(js)?;
+        self.smirk().set_views(&views).map_err(js)
+    }
+
+    #[wasm_bindgen(getter)]
+    pub fn views(&self) -> usize {
+        self.smirk().views().len()
+    }
+
     /// The bundle's manifest, JSON.
     #[wasm_bindgen(getter)]
     pub fn manifest(&self) -> String {

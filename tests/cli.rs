@@ -525,4 +525,22 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
         mirrored != nme && mirrored > 0.0 && mirrored < 0.2,
         "{mirrored} vs {nme}"
     );
+    assert_eq!(m["views"], 1);
+    // --views 5: test-time views, said in the report; a count with no preset is named.
+    let o = evaluate(&["--views", "5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (&v["views"], &v["mirror_average"]),
+        (&5.into(), &false.into())
+    );
+    let viewed = v["nme_mean"].as_f64().unwrap();
+    assert!(
+        viewed != nme && viewed > 0.0 && viewed < 0.2,
+        "{viewed} vs {nme}"
+    );
+    let o = evaluate(&["--views", "4"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("the presets are [1, 3, 5, 7, 9]"), "{err}");
 }

@@ -202,6 +202,7 @@ async function loadModel(source) {
     });
     if (app.smirk) app.smirk.free();
     inst.mirrorAverage = $("mirror-average").checked;
+    inst.views = Number($("views").value);
     app.smirk = inst;
     app.source = source;
     progress.value = 1;
@@ -404,6 +405,11 @@ $("show-landmarks").onchange = drawPhoto;
 $("mirror-average").onchange = async () => {
   if (!app.smirk) return;
   app.smirk.mirrorAverage = $("mirror-average").checked;
+  if (app.photo && app.faceInput) await reconstruct(app.faceInput);
+};
+$("views").onchange = async () => {
+  if (!app.smirk) return;
+  app.smirk.views = Number($("views").value);
   if (app.photo && app.faceInput) await reconstruct(app.faceInput);
 };
 

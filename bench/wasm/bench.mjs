@@ -6,7 +6,7 @@
 //
 //   node bench.mjs ort --model generator_released.onnx --component translator --iters 5
 //   node bench.mjs smirk --bundle released.bundle --image photo.png --landmarks face.json \
-//       --mode reconstruct|edit --iters 5 [--pkg DIR] [--mirror 1]
+//       --mode reconstruct|edit --iters 5 [--pkg DIR] [--mirror 1] [--views N]
 //
 // ours: one iteration is `reconstruct` (crop, encoder, FLAME + render, and with a translator
 // mask + translator) or `edit` (FLAME + render, mask, translator); the per-stage times are the
@@ -155,6 +155,8 @@ async function smirkSide(opts) {
   const loadMs = performance.now() - t;
   // --mirror 1: mirror averaging (the encoder reads the mirrored crop too).
   if (opts.mirror === "1") smirk.mirrorAverage = true;
+  // --views N: test-time views (the encoder reads N crops).
+  if (opts.views) smirk.views = Number(opts.views);
   const wasm = await glue.default();
   snapshot("loaded", wasm);
   const image = new Uint8Array(readFileSync(opts.image));
@@ -177,6 +179,7 @@ async function smirkSide(opts) {
     load_ms: round(loadMs),
     landmarks: landmarks !== undefined,
     mirror_average: smirk.mirrorAverage,
+    views: smirk.views,
   });
 }
 

@@ -206,6 +206,20 @@ test("without a bundle, load gives the open default shipped in the package, at i
     assert.throws(() => (s.mirrorAverage = "yes"), /mirrorAverage: expected true or false/);
     s.mirrorAverage = false;
     assert.deepEqual((await s.reconstruct(photoBytes())).params, r.params);
+    // Test-time views: 1 by default; 5 reads moved crops and averages them; a count with no
+    // preset is an Error naming the presets, and the instance keeps its views.
+    assert.equal(s.views, 1);
+    s.views = 5;
+    assert.equal(s.views, 5);
+    const v = await s.reconstruct(photoBytes());
+    assert.notDeepEqual(v.params.expression, r.params.expression);
+    assert.ok(v.params.cam.every(Number.isFinite));
+    assert.throws(() => (s.views = 4), /the presets are \[1, 3, 5, 7, 9\]/);
+    assert.throws(() => (s.views = 0), /views: expected 1, 3, 5, 7 or 9/);
+    assert.throws(() => (s.views = "5"), /views: expected 1, 3, 5, 7 or 9/);
+    assert.equal(s.views, 5);
+    s.views = 1;
+    assert.deepEqual((await s.reconstruct(photoBytes())).params, r.params);
   } finally {
     s.free();
   }

@@ -148,6 +148,7 @@ for (const mode of MODES) {
       }
       const imageSize = await page.evaluate(() => window.smirkDemo.smirk?.imageSize ?? 224);
       assert.equal(await page.evaluate(() => window.smirkDemo.smirk.mirrorAverage), true, "mirror averaging is on, as its box");
+      assert.equal(await page.evaluate(() => window.smirkDemo.smirk.views), 5, "five test-time views, as the menu");
       await shot("1-loaded");
 
       // 2. upload the photo; MediaPipe finds the face, or the test drags a box around it
