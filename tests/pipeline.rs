@@ -13,7 +13,9 @@ use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::camera::CROP_SIZE;
 use smirk::flame::FlameConfig;
 use smirk::image_io::RgbImage;
+use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
+use smirk::views::View;
 use smirk::weights::checkpoint;
 
 fn bundle() -> &'static Bundle {
@@ -120,6 +122,65 @@ fn landmarks_drive_the_crop_and_the_hull() {
     );
     assert_eq!(r.hull_points.len(), 478);
     assert!(r.warnings.is_empty());
+}
+
+#[test]
+fn views_read_as_one_batch_average_the_reads_of_each_view() {
+    // Its own pipeline: views are a setting of the instance, and the other tests share one.
+    let s = Smirk::from_bundle(bundle(), &device()).unwrap();
+    let img = photo();
+    let hint = FaceHint {
+        landmarks: Some(
+            (0..478)
+                .map(|i| {
+                    let t = i as f32 / 478.0 * std::f32::consts::TAU;
+                    [128.0 + 60.0 * t.cos(), 120.0 + 80.0 * t.sin()]
+                })
+                .collect(),
+        ),
+        bbox: None,
+    };
+    let moved = View {
+        zoom: 1.07,
+        dx: 0.02,
+        dy: -0.02,
+    };
+    let params = |views: &[View]| {
+        s.set_views(views).unwrap();
+        s.reconstruct(&img, &hint, MaskOptions::default())
+            .unwrap()
+            .params
+    };
+    let (centre, alone, both) = (
+        params(&[View::CENTRE]),
+        params(&[moved]),
+        params(&[View::CENTRE, moved]),
+    );
+    assert_eq!(
+        centre,
+        smirk()
+            .reconstruct(&img, &hint, MaskOptions::default())
+            .unwrap()
+            .params
+    );
+    assert_ne!(alone.cam, centre.cam);
+    // Two crops in one encoder batch: the mean of each read alone (to float noise).
+    let mean = FaceParams::mean(&[centre, alone]).unwrap();
+    let close = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + x.abs()))
+    };
+    for (name, a, b) in [
+        ("shape", &both.shape, &mean.shape),
+        ("expression", &both.expression, &mean.expression),
+        ("pose", &both.pose, &mean.pose),
+        ("jaw", &both.jaw, &mean.jaw),
+        ("eyelid", &both.eyelid, &mean.eyelid),
+        ("cam", &both.cam, &mean.cam),
+    ] {
+        assert!(close(a, b), "{name}: {a:?} vs {b:?}");
+    }
 }
 
 #[test]
