@@ -219,6 +219,7 @@ pub(crate) fn check_points3(what: &str, points: &[f32]) -> Result<usize> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     #[test]
     fn a_camera_reframes_only_between_unrotated_crops() {
@@ -237,7 +238,6 @@ mod tests {
         let e = reframe_cam(cam, stretched, 224).unwrap_err().to_string();
         assert!(e.contains("uniform scale"), "{e}");
     }
-    use super::*;
 
     #[test]
     fn projection_negates_y_and_z() {

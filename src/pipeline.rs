@@ -468,39 +468,39 @@ impl Smirk {
             )
         })?;
         let n = crops.len();
+        if n == 0 {
+            return Ok(vec![]);
+        }
         let x = Tensor::<4>::from_data(
             TensorData::new(crops.concat(), [n, 3, self.size, self.size]),
             &self.device,
         );
         let o = encoder.forward(x)?;
-        // Row i of a [n, k] output (k may be 0).
-        let rows = |v: Vec<f32>| -> Vec<Vec<f32>> {
-            let k = v.len() / n.max(1);
-            (0..n).map(|i| v[i * k..(i + 1) * k].to_vec()).collect()
+        let (shape, expression, pose) = (
+            host(o.shape_params).await?,
+            host(o.expression_params).await?,
+            host(o.pose_params).await?,
+        );
+        let (jaw, eyelid, cam) = (
+            host(o.jaw_params).await?,
+            host(o.eyelid_params).await?,
+            host(o.cam).await?,
+        );
+        // Row i of an [n, k] output.
+        let row = |v: &[f32], i: usize| {
+            let k = v.len() / n;
+            v[i * k..(i + 1) * k].to_vec()
         };
-        let mut shape = rows(host(o.shape_params).await?).into_iter();
-        let mut expression = rows(host(o.expression_params).await?).into_iter();
-        let mut pose = rows(host(o.pose_params).await?).into_iter();
-        let mut jaw = rows(host(o.jaw_params).await?).into_iter();
-        let mut eyelid = rows(host(o.eyelid_params).await?).into_iter();
-        let mut cam = rows(host(o.cam).await?).into_iter();
-        (0..n)
-            .map(|_| {
-                let next = |it: &mut std::vec::IntoIter<Vec<f32>>| {
-                    it.next().ok_or_else(|| {
-                        SmirkError::Backend("the encoder gave fewer rows than crops".into())
-                    })
-                };
-                Ok(FaceParams {
-                    shape: next(&mut shape)?,
-                    expression: next(&mut expression)?,
-                    pose: next(&mut pose)?,
-                    jaw: next(&mut jaw)?,
-                    eyelid: next(&mut eyelid)?,
-                    cam: next(&mut cam)?,
-                })
+        Ok((0..n)
+            .map(|i| FaceParams {
+                shape: row(&shape, i),
+                expression: row(&expression, i),
+                pose: row(&pose, i),
+                jaw: row(&jaw, i),
+                eyelid: row(&eyelid, i),
+                cam: row(&cam, i),
             })
-            .collect()
+            .collect())
     }
 
     /// FLAME, projection and render of one parameter set.
