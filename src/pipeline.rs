@@ -425,21 +425,22 @@ impl Smirk {
         let mirror = self.mirror.get().filter(|_| self.mirror_average());
         let frames: Vec<CropTransform> = views.iter().map(|v| v.of(tform, self.size)).collect();
         // Every crop to read: each view's, followed by its mirror image with mirror averaging.
-        let mut crops = Vec::with_capacity(views.len() * (1 + mirror.is_some() as usize));
+        let per_crop = 3 * self.size * self.size;
+        let mut batch =
+            Vec::with_capacity(views.len() * (1 + mirror.is_some() as usize) * per_crop);
         for (v, t) in views.iter().zip(&frames) {
-            let crop = if v.is_centre() {
-                crop_chw.to_vec()
+            let start = batch.len();
+            if v.is_centre() {
+                batch.extend_from_slice(crop_chw);
             } else {
-                crop_of(t)?
-            };
+                batch.extend(crop_of(t)?);
+            }
             if mirror.is_some() {
-                let flipped = crate::mirror::flip_chw(&crop, self.size);
-                crops.extend([crop, flipped]);
-            } else {
-                crops.push(crop);
+                let flipped = crate::mirror::flip_chw(&batch[start..], self.size);
+                batch.extend(flipped);
             }
         }
-        let mut reads = self.encode_batch(&crops).await?.into_iter();
+        let mut reads = self.encode_batch(batch).await?.into_iter();
         let mut per_view = Vec::with_capacity(views.len());
         for (v, t) in views.iter().zip(&frames) {
             let direct = reads.next().expect("one read per crop");
@@ -460,19 +461,20 @@ impl Smirk {
         FaceParams::mean(&per_view).ok_or_else(|| SmirkError::Invalid("no views to read".into()))
     }
 
-    /// The encoder's parameters for each crop (`3 x size x size` each), in one batch.
-    async fn encode_batch(&self, crops: &[Vec<f32>]) -> Result<Vec<FaceParams>> {
+    /// The encoder's parameters for each crop of `batch` (crops of `3 x size x size`, one
+    /// after another), in one encoder call.
+    async fn encode_batch(&self, batch: Vec<f32>) -> Result<Vec<FaceParams>> {
         let encoder = self.encoder.as_ref().ok_or_else(|| {
             SmirkError::Invalid(
                 "this bundle has no encoder weights: convert it with --checkpoint".into(),
             )
         })?;
-        let n = crops.len();
+        let n = batch.len() / (3 * self.size * self.size);
         if n == 0 {
             return Ok(vec![]);
         }
         let x = Tensor::<4>::from_data(
-            TensorData::new(crops.concat(), [n, 3, self.size, self.size]),
+            TensorData::new(batch, [n, 3, self.size, self.size]),
             &self.device,
         );
         let o = encoder.forward(x)?;
