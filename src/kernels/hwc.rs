@@ -227,9 +227,10 @@ impl PointwiseHwc {
             out
         };
         // Expansions (few inputs, many outputs) run faster on the direct kernel than on gemm
-        // at every map size (the encoder 1-3% faster); projections' long reductions do not.
+        // at every map size (the encoder 1-3% faster); with AVX-512 projections' long
+        // reductions do not, with AVX2 they do too (Zen 3: 3-18% a layer, the encoder 3-5%).
         #[cfg(target_arch = "x86_64")]
-        if self.cin < self.cout && Isa::detect().is_some() {
+        if Isa::detect().is_some_and(|isa| self.cin < self.cout || isa == Isa::Avx2) {
             let mut out = Hwc::scratch(x.h, x.w, self.cout);
             self.forward_band(&x.data[..px * self.cin], &mut out.data, skip);
             return out;
@@ -1434,7 +1435,7 @@ mod tests {
             (24, 72, 5, 7),
             (40, 40, 1, 1),
             // the deep layers' shapes: an expansion on the direct kernel (three 64-channel
-            // blocks, the last partial) and a projection on gemm
+            // blocks, the last partial) and a projection (on gemm with AVX-512, direct with AVX2)
             (80, 184, 7, 9),
             (184, 80, 7, 9),
         ] {
