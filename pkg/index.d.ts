@@ -173,6 +173,10 @@ export declare class Smirk extends EventTarget {
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;
+  /** Runs the model once on a blank picture (a reconstruction, and an edit where the bundle has
+   * a translator), results dropped, so that the first real call does not pay for compiling the
+   * wasm code (or the WebGPU shaders); resolves to the milliseconds it took. */
+  warmUp(): Promise<number>;
   /** The shaded 224 render of the mesh only, for parameters (in their crop's camera). */
   render(params: FlameParams): Promise<Picture>;
   /** Wavefront OBJ of the reconstruction's mesh. */

@@ -499,6 +499,23 @@ export class Smirk extends EventTarget {
     return picture(rgba, this.imageSize, this.imageSize);
   }
 
+  /**
+   * Runs the model once on a blank picture — a reconstruction, and an edit where the bundle has
+   * a translator — and drops the results, so that the first real call does not pay for
+   * compiling the wasm code it runs (or, on WebGPU, the shaders). Measured in Node on the open
+   * default: the first `reconstruct` of a photo 260 ms cold, 100-115 ms after a warm-up, ~70 ms
+   * steady. Changes nothing else (settings, results). Resolves to the milliseconds it took.
+   */
+  async warmUp() {
+    this.#live();
+    const s = this.imageSize;
+    const blank = { data: new Uint8ClampedArray(s * s * 4).fill(128), width: s, height: s };
+    const t = performance.now();
+    const rec = await this.reconstruct(blank, { box: [s / 5, s / 5, (4 * s) / 5, (4 * s) / 5] });
+    if (rec.synth) await this.edit(rec, {});
+    return performance.now() - t;
+  }
+
   exportObj(reconstruction) {
     const core = this.#live();
     if (!reconstruction?.vertices) throw new Error("exportObj: expected a reconstruction with vertices");

@@ -24,6 +24,7 @@ const app = {
   rec: null,
   lastEdit: null,
   timings: { load: null, reconstruct: null, edit: null },
+  warming: Promise.resolve(), // the loaded model's warm-up run (never rejects)
   ownBundle: null,
   boxMode: false,
   dragBox: null,
@@ -200,6 +201,7 @@ async function loadModel(source) {
         label.textContent = `${stage || "loading"} ${Math.round(fraction * 100)}%`;
       },
     });
+    await app.warming; // the old model may still be warming up
     if (app.smirk) app.smirk.free();
     inst.mirrorAverage = $("mirror-average").checked;
     inst.views = Number($("views").value);
@@ -220,6 +222,15 @@ async function loadModel(source) {
     app.timings.load = { "load (wall)": performance.now() - t0 };
     showTimings();
     setState("ready");
+    // The model runs once on a blank picture while the page waits for a photo, so that the
+    // first photo's reconstruction does not pay for compiling the wasm code (or the shaders).
+    app.warming = inst.warmUp().then(
+      (ms) => {
+        if (app.smirk === inst) app.timings.load["warm-up (in the background)"] = ms;
+        showTimings();
+      },
+      (e) => console.warn("smirk demo: the warm-up run failed:", e),
+    );
     if (app.photo && app.faceInput) await reconstruct(app.faceInput);
   } catch (e) {
     label.textContent = "Model not loaded";
@@ -308,6 +319,7 @@ async function reconstruct(input, extraTimings = {}) {
   setBoxMode(false);
   const how = input.landmarks ? "from the landmarks" : input.box ? "from the box" : "from the whole photo";
   faceStatus(`Reconstructing ${how}…`);
+  await app.warming; // one call on the model at a time
   document.body.dataset.face = input.landmarks ? "landmarks" : input.box ? "box" : "whole";
   const t0 = performance.now();
   try {

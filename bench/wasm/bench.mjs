@@ -6,7 +6,7 @@
 //
 //   node bench.mjs ort --model generator_released.onnx --component translator --iters 5
 //   node bench.mjs smirk --bundle released.bundle --image photo.png --landmarks face.json \
-//       --mode reconstruct|edit --iters 5 [--pkg DIR] [--mirror 1] [--views N]
+//       --mode reconstruct|edit --iters 5 [--pkg DIR] [--mirror 1] [--views N] [--warm-up 1]
 //
 // ours: one iteration is `reconstruct` (crop, encoder, FLAME + render, and with a translator
 // mask + translator) or `edit` (FLAME + render, mask, translator); the per-stage times are the
@@ -157,6 +157,8 @@ async function smirkSide(opts) {
   if (opts.mirror === "1") smirk.mirrorAverage = true;
   // --views N: test-time views (the encoder reads N crops).
   if (opts.views) smirk.views = Number(opts.views);
+  // --warm-up 1: smirk.warmUp() after loading (its time in `warm_up_ms`), before the first call.
+  const warmUpMs = opts["warm-up"] === "1" ? await smirk.warmUp() : null;
   const wasm = await glue.default();
   snapshot("loaded", wasm);
   const image = new Uint8Array(readFileSync(opts.image));
@@ -180,6 +182,7 @@ async function smirkSide(opts) {
     landmarks: landmarks !== undefined,
     mirror_average: smirk.mirrorAverage,
     views: smirk.views,
+    ...(warmUpMs === null ? {} : { warm_up_ms: round(warmUpMs) }),
   });
 }
 

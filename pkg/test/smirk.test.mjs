@@ -180,6 +180,26 @@ test("a bundle loads from a file path and a file: URL in Node", async () => {
   }
 });
 
+test("warmUp runs the model once and leaves the instance's results and settings as they were", async () => {
+  const other = await Smirk.load(bundle);
+  try {
+    other.views = 3;
+    const ms = await other.warmUp();
+    assert.ok(Number.isFinite(ms) && ms > 0, `warm-up took ${ms} ms`);
+    assert.equal(other.views, 3);
+    other.views = 1;
+    // The same reconstruction and edit as an instance that never warmed up.
+    const r = await other.reconstruct(photoBytes());
+    assert.deepEqual(r.params, rec.params);
+    assert.deepEqual(r.synth.data, rec.synth.data);
+    const e = await other.edit(r, { jaw: 0.3 });
+    assert.deepEqual(e.synth.data, (await smirk.edit(rec, { jaw: 0.3 })).synth.data);
+  } finally {
+    other.free();
+  }
+  await assert.rejects(() => other.warmUp(), /freed/);
+});
+
 test("a freed instance says so", async () => {
   const other = await Smirk.load(bundle);
   other.free();
