@@ -503,8 +503,9 @@ export class Smirk extends EventTarget {
    * Runs the model once on a blank picture — a reconstruction, and an edit where the bundle has
    * a translator — and drops the results, so that the first real call does not pay for
    * compiling the wasm code it runs (or, on WebGPU, the shaders). Measured in Node on the open
-   * default: the first `reconstruct` of a photo 260 ms cold, 100-115 ms after a warm-up, ~70 ms
-   * steady. Changes nothing else (settings, results). Resolves to the milliseconds it took.
+   * default: the first `reconstruct` of a photo 241-262 ms cold, 94-95 ms after a warm-up,
+   * 65-68 ms steady. Changes nothing else (settings, results). Resolves to the milliseconds it
+   * took.
    */
   async warmUp() {
     this.#live();
