@@ -157,10 +157,11 @@ async function smirkSide(opts) {
   if (opts.mirror === "1") smirk.mirrorAverage = true;
   // --views N: test-time views (the encoder reads N crops).
   if (opts.views) smirk.views = Number(opts.views);
-  // --warm-up 1: smirk.warmUp() after loading (its time in `warm_up_ms`), before the first call.
-  const warmUpMs = opts["warm-up"] === "1" ? await smirk.warmUp() : null;
   const wasm = await glue.default();
   snapshot("loaded", wasm);
+  // --warm-up 1: smirk.warmUp() after loading (its time in `warm_up_ms`; not in the "loaded"
+  // memory snapshot), before the first call.
+  const warmUpMs = opts["warm-up"] === "1" ? await smirk.warmUp() : null;
   const image = new Uint8Array(readFileSync(opts.image));
   const landmarks = opts.landmarks
     ? Float32Array.from(JSON.parse(readFileSync(opts.landmarks, "utf8")).flat())
