@@ -733,7 +733,9 @@ impl DepthwiseHwc {
 
     /// Output rows `oys` of an `[h, w]` map into `out` (`oys.len()` rows), from `rows`: the
     /// map's rows from `row0` on, as many as those outputs read (a band of a map that is never
-    /// whole, see [`FusedBlock`]).
+    /// whole, see [`fused_block`]). Each row goes as runs of pixels that read the same taps —
+    /// the interior, and each border pixel with the taps inside the map (zero padding) — so the
+    /// border takes the same vector kernel as the interior.
     fn forward_rows(
         &self,
         rows: &[f32],
@@ -756,149 +758,85 @@ impl DepthwiseHwc {
             0
         };
         let hi = hi.max(lo);
-        #[cfg(target_arch = "x86_64")]
-        let isa = Isa::detect();
+        // The taps' rows (or columns) inside the map for a window starting at `at`, of `n`.
+        let inside = |at: isize, n: usize| {
+            (
+                (-at).max(0) as usize,
+                (n as isize - at).clamp(0, 3) as usize,
+            )
+        };
         let oy0 = oys.start;
         for oy in oys {
             let y0 = (oy * s) as isize - pt as isize;
+            let (ky0, ky1) = inside(y0, h);
             let orow = &mut out[(oy - oy0) * ow * c..(oy - oy0 + 1) * ow * c];
-            if y0 >= 0 && y0 as usize + 3 <= h && hi > lo {
-                // All nine taps inside: fixed offsets from each pixel's first tap.
-                let mut offs = [0usize; 9];
-                for (t, o) in offs.iter_mut().enumerate() {
-                    *o = ((t / 3) * w + t % 3) * c;
+            let mut ox = 0;
+            while ox < ow {
+                let x0 = (ox * s) as isize - pl as isize;
+                let (end, (kx0, kx1)) = if (lo..hi).contains(&ox) {
+                    (hi, (0, 3))
+                } else {
+                    (ox + 1, inside(x0, w))
+                };
+                let run = &mut orow[ox * c..end * c];
+                if ky0 >= ky1 || kx0 >= kx1 {
+                    // No tap inside (not with 'SAME' padding): the bias alone.
+                    for px in run.chunks_exact_mut(c) {
+                        px.iter_mut()
+                            .zip(&self.b)
+                            .for_each(|(o, &b)| *o = if self.relu { super::relu(b) } else { b });
+                    }
+                    ox = end;
+                    continue;
                 }
-                let start = ((y0 as usize - row0) * w + lo * s - pl) * c;
+                let mut taps = Taps {
+                    n: 0,
+                    offs: [0; 9],
+                    idx: [0; 9],
+                };
+                for ky in ky0..ky1 {
+                    for kx in kx0..kx1 {
+                        taps.offs[taps.n] = ((ky - ky0) * w + kx - kx0) * c;
+                        taps.idx[taps.n] = 3 * ky + kx;
+                        taps.n += 1;
+                    }
+                }
+                let first = (y0 + ky0 as isize) as usize - row0;
+                let first = (first * w + (x0 + kx0 as isize) as usize) * c;
                 depthwise_run(
-                    &mut orow[lo * c..hi * c],
-                    &rows[start..],
-                    offs,
+                    run,
+                    &rows[first..],
+                    &taps,
                     s * c,
                     &self.w,
                     &self.b,
                     self.relu,
                 );
-            }
-            let interior = |ox: usize| y0 >= 0 && y0 as usize + 3 <= h && ox >= lo && ox < hi;
-            for ox in (0..ow).filter(|&ox| !interior(ox)) {
-                // A border pixel: the taps inside the image (zero padding).
-                let mut taps: [(&[f32], &[f32]); 9] = [(&[], &[]); 9];
-                let mut n = 0;
-                for ky in 0..3 {
-                    let y = y0 + ky as isize;
-                    if y < 0 || y >= h as isize {
-                        continue;
-                    }
-                    for kx in 0..3 {
-                        let xx = (ox * s + kx) as isize - pl as isize;
-                        if xx < 0 || xx >= w as isize {
-                            continue;
-                        }
-                        let p = ((y as usize - row0) * w + xx as usize) * c;
-                        let t = 3 * ky + kx;
-                        taps[n] = (&rows[p..p + c], &self.w[t * c..(t + 1) * c]);
-                        n += 1;
-                    }
-                }
-                let o = &mut orow[ox * c..(ox + 1) * c];
-                #[cfg(target_arch = "x86_64")]
-                match isa {
-                    // SAFETY: the CPU has the extension; every tap's slices have c values.
-                    Some(Isa::Avx512) => {
-                        unsafe { depthwise_pixel_avx512(o, &taps[..n], &self.b, self.relu) };
-                        continue;
-                    }
-                    Some(Isa::Avx2) => {
-                        unsafe { depthwise_pixel_avx2(o, &taps[..n], &self.b, self.relu) };
-                        continue;
-                    }
-                    None => {}
-                }
-                depthwise_pixel(o, &taps[..n], &self.b, self.relu);
+                ox = end;
             }
         }
     }
 }
 
-/// [`depthwise_pixel`] with AVX-512: each vector of channels summed over the taps in a
-/// register (the portable form passes over the output once per tap). Border pixels are a
-/// third to a half of the 14x14 and 7x7 maps.
-///
-/// # Safety
-/// The CPU has AVX-512F; `out`, `bias` and each tap's two slices have the same length.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn depthwise_pixel_avx512(
-    out: &mut [f32],
-    taps: &[(&[f32], &[f32])],
-    bias: &[f32],
-    relu: bool,
-) {
-    use std::arch::x86_64::*;
-    let c = out.len();
-    debug_assert!(bias.len() == c && taps.iter().all(|(x, w)| x.len() == c && w.len() == c));
-    // SAFETY: lanes past c masked off, as the contract bounds the slices.
-    unsafe {
-        let zero = _mm512_setzero_ps();
-        for c0 in (0..c).step_by(16) {
-            let m = ((1u32 << (c - c0).min(16)) - 1) as __mmask16;
-            let mut acc = _mm512_maskz_loadu_ps(m, bias.as_ptr().add(c0));
-            for (x, w) in taps {
-                let xv = _mm512_maskz_loadu_ps(m, x.as_ptr().add(c0));
-                let wv = _mm512_maskz_loadu_ps(m, w.as_ptr().add(c0));
-                acc = _mm512_add_ps(acc, _mm512_mul_ps(wv, xv));
-            }
-            if relu {
-                acc = _mm512_max_ps(acc, zero);
-            }
-            _mm512_mask_storeu_ps(out.as_mut_ptr().add(c0), m, acc);
-        }
-    }
+/// The taps that a run of depthwise output pixels all read: tap `j` (of `n`, in the 3x3's
+/// row-major order) at input offset `offs[j]` from the pixel's first tap, weights row `idx[j]`.
+#[derive(Debug, Clone, Copy)]
+struct Taps {
+    n: usize,
+    offs: [usize; 9],
+    idx: [usize; 9],
 }
 
-/// [`depthwise_pixel_avx512`] with AVX2 (channels past the last whole vector masked).
-///
-/// # Safety
-/// The CPU has AVX2 and FMA; otherwise as [`depthwise_pixel_avx512`].
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn depthwise_pixel_avx2(
-    out: &mut [f32],
-    taps: &[(&[f32], &[f32])],
-    bias: &[f32],
-    relu: bool,
-) {
-    use std::arch::x86_64::*;
-    let c = out.len();
-    debug_assert!(bias.len() == c && taps.iter().all(|(x, w)| x.len() == c && w.len() == c));
-    // SAFETY: lanes past c masked off, as the contract bounds the slices.
-    unsafe {
-        let zero = _mm256_setzero_ps();
-        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        for c0 in (0..c).step_by(8) {
-            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32((c - c0).min(8) as i32), lane);
-            let mut acc = _mm256_maskload_ps(bias.as_ptr().add(c0), m);
-            for (x, w) in taps {
-                let xv = _mm256_maskload_ps(x.as_ptr().add(c0), m);
-                let wv = _mm256_maskload_ps(w.as_ptr().add(c0), m);
-                acc = _mm256_add_ps(acc, _mm256_mul_ps(wv, xv));
-            }
-            if relu {
-                acc = _mm256_max_ps(acc, zero);
-            }
-            _mm256_maskstore_ps(out.as_mut_ptr().add(c0), m, acc);
-        }
-    }
-}
-
-/// Interior outputs of one depthwise row: output pixel p reads tap t at `x[p·step + offs[t] ..]`,
-/// for `c = bias.len()` channels (`w` is `[9, c]`). The channels go in vector steps with the
-/// nine taps' weights held in registers across the row (explicit SIMD: LLVM's auto-vectoriser
-/// split this loop into 2-wide pieces with spills); the channels left over one at a time.
+/// A run of depthwise outputs that read the same taps: output pixel p reads tap j at
+/// `x[p·step + taps.offs[j] ..]`, for `c = bias.len()` channels (`w` is `[9, c]`). The channels
+/// go in vector steps with the taps' weights held in registers across the run (explicit SIMD:
+/// LLVM's auto-vectoriser split this loop into 2-wide pieces with spills; four pixels side by
+/// side spilled too and ran slower in the encoder), fused multiply-adds where the instruction
+/// set has them; the channels left over one at a time. Sums go in tap order.
 fn depthwise_run(
     out: &mut [f32],
     x: &[f32],
-    offs: [usize; 9],
+    taps: &Taps,
     step: usize,
     w: &[f32],
     bias: &[f32],
@@ -909,34 +847,50 @@ fn depthwise_run(
     if n == 0 {
         return;
     }
-    assert!(offs.iter().all(|&o| o <= offs[8]), "tap offsets");
+    let (offs, idx) = (&taps.offs[..taps.n], &taps.idx[..taps.n]);
+    let last = offs.iter().copied().max().expect("at least one tap");
     assert!(
-        x.len() >= (n - 1) * step + offs[8] + c,
+        x.len() >= (n - 1) * step + last + c,
         "depthwise input too short"
     );
     assert!(
-        w.len() >= 9 * c && out.len() >= n * c,
+        idx.iter().all(|&t| t < 9) && w.len() >= 9 * c && out.len() == n * c,
         "depthwise weights / output"
     );
+    // One instantiation per tap count a 3x3 window can have inside a map (rows × columns).
+    macro_rules! by_taps {
+        ($f:ident, $($arg:expr),*) => {
+            match taps.n {
+                9 => simd::$f::<9>($($arg),*),
+                6 => simd::$f::<6>($($arg),*),
+                4 => simd::$f::<4>($($arg),*),
+                3 => simd::$f::<3>($($arg),*),
+                2 => simd::$f::<2>($($arg),*),
+                1 => simd::$f::<1>($($arg),*),
+                _ => 0,
+            }
+        };
+    }
     #[cfg(target_arch = "x86_64")]
     let done = {
         let mut done = 0;
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F; the asserts above bound every load and store.
-            done = unsafe { simd::depthwise_run_avx512(out, x, offs, step, w, c, bias, relu) };
+            done = unsafe { by_taps!(depthwise_run_avx512, out, x, taps, step, w, c, bias, relu) };
         }
-        if done + 8 <= c && std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2; the asserts above bound every load and store.
+        if done + 8 <= c && Isa::Avx2.available() {
+            // SAFETY: the CPU has AVX2 and FMA; the asserts above bound every load and store.
             done += unsafe {
-                simd::depthwise_run_avx2(
+                by_taps!(
+                    depthwise_run_avx2,
                     &mut out[done..],
                     &x[done..],
-                    offs,
+                    taps,
                     step,
                     &w[done..],
                     c,
                     &bias[done..],
-                    relu,
+                    relu
                 )
             };
         }
@@ -944,7 +898,7 @@ fn depthwise_run(
     };
     // SAFETY: the asserts above bound every load and store.
     #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
-    let done = unsafe { simd::depthwise_run_simd128(out, x, offs, step, w, c, bias, relu) };
+    let done = unsafe { by_taps!(depthwise_run_simd128, out, x, taps, step, w, c, bias, relu) };
     #[cfg(not(any(
         target_arch = "x86_64",
         all(target_arch = "wasm32", target_feature = "simd128")
@@ -954,8 +908,8 @@ fn depthwise_run(
         for p in 0..n {
             let base = p * step + ch;
             let mut v = bias[ch];
-            for t in 0..9 {
-                v += w[t * c + ch] * x[base + offs[t]];
+            for (&o, &t) in offs.iter().zip(idx) {
+                v += w[t * c + ch] * x[base + o];
             }
             out[p * c + ch] = if relu { super::relu(v) } else { v };
         }
@@ -964,23 +918,25 @@ fn depthwise_run(
 
 /// The vector steps of [`depthwise_run`], one per instruction set, from one template: each
 /// does the leading whole vectors of `bias.len()` channels of pixels `c` apart (the slices
-/// start at the first channel to do) and returns how many channels it wrote. Callers bound the
-/// slices (pixel p, tap t, channel ch read at `p·step + offs[t] + ch`).
+/// start at the first channel to do) for `N` taps and returns how many channels it wrote.
+/// Callers bound the slices (pixel p, tap j, channel ch read at `p·step + offs[j] + ch`).
 mod simd {
-    /// `$load`, `$store`, `$add`, `$mul`, `$relu` are the instruction set's operations written
-    /// over the names the caller gives (pure substitution, so each intrinsic is called from
-    /// inside the function that enables it).
+    use super::Taps;
+
+    /// `$load`, `$store`, `$fma` (`a + w·x`), `$relu` are the instruction set's operations
+    /// written over the names the caller gives (pure substitution, so each intrinsic is called
+    /// from inside the function that enables it).
     macro_rules! depthwise_vector {
         ($(#[$attr:meta])* $name:ident, $lanes:literal, $v:ty,
          load: |$lp:ident| $load:expr, store: |$sp:ident, $sv:ident| $store:expr,
-         add: |$a0:ident, $a1:ident| $add:expr, mul: |$m0:ident, $m1:ident| $mul:expr,
+         fma: |$f0:ident, $f1:ident, $f2:ident| $fma:expr,
          relu: |$rv:ident| $relu:expr) => {
             $(#[$attr])*
             #[allow(clippy::too_many_arguments)]
-            pub unsafe fn $name(
+            pub unsafe fn $name<const N: usize>(
                 out: &mut [f32],
                 x: &[f32],
-                offs: [usize; 9],
+                taps: &Taps,
                 step: usize,
                 w: &[f32],
                 c: usize,
@@ -989,14 +945,16 @@ mod simd {
             ) -> usize {
                 let n = (out.len() + c - bias.len()) / c;
                 let (xp, wp, op) = (x.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+                let offs: [usize; N] = std::array::from_fn(|j| taps.offs[j]);
+                let rows: [usize; N] = std::array::from_fn(|j| taps.idx[j] * c);
                 let done = bias.len() / $lanes * $lanes;
                 for ch in (0..done).step_by($lanes) {
-                    // SAFETY (all pointer offsets, from the slices' start): t·c + ch + lanes ≤
-                    // w.len(); p·step + offs[t] + ch + lanes ≤ x.len(); p·c + ch + lanes ≤
-                    // out.len(), as the caller bounds them.
+                    // SAFETY (all pointer offsets, from the slices' start): idx[j]·c + ch +
+                    // lanes ≤ w.len(); p·step + offs[j] + ch + lanes ≤ x.len(); p·c + ch +
+                    // lanes ≤ out.len(), as the caller bounds them.
                     unsafe {
-                        let wk: [$v; 9] = std::array::from_fn(|t| {
-                            let $lp = wp.add(t * c + ch);
+                        let wk: [$v; N] = std::array::from_fn(|j| {
+                            let $lp = wp.add(rows[j] + ch);
                             $load
                         });
                         let b = {
@@ -1006,18 +964,14 @@ mod simd {
                         for p in 0..n {
                             let base = xp.add(p * step + ch);
                             let mut acc = b;
-                            for t in 0..9 {
+                            for j in 0..N {
                                 let v = {
-                                    let $lp = base.add(offs[t]);
+                                    let $lp = base.add(offs[j]);
                                     $load
                                 };
-                                let prod = {
-                                    let ($m0, $m1) = (wk[t], v);
-                                    $mul
-                                };
                                 acc = {
-                                    let ($a0, $a1) = (acc, prod);
-                                    $add
+                                    let ($f0, $f1, $f2) = (acc, wk[j], v);
+                                    $fma
                                 };
                             }
                             if relu {
@@ -1047,22 +1001,22 @@ mod simd {
         #[target_feature(enable = "avx512f")]
         depthwise_run_avx512, 16, __m512,
         load: |p| _mm512_loadu_ps(p), store: |p, v| _mm512_storeu_ps(p, v),
-        add: |a, b| _mm512_add_ps(a, b), mul: |a, b| _mm512_mul_ps(a, b),
+        fma: |a, w, x| _mm512_fmadd_ps(w, x, a),
         relu: |v| _mm512_max_ps(v, _mm512_setzero_ps())
     );
     depthwise_vector!(
         #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
+        #[target_feature(enable = "avx2,fma")]
         depthwise_run_avx2, 8, __m256,
         load: |p| _mm256_loadu_ps(p), store: |p, v| _mm256_storeu_ps(p, v),
-        add: |a, b| _mm256_add_ps(a, b), mul: |a, b| _mm256_mul_ps(a, b),
+        fma: |a, w, x| _mm256_fmadd_ps(w, x, a),
         relu: |v| _mm256_max_ps(v, _mm256_setzero_ps())
     );
     depthwise_vector!(
         #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
         depthwise_run_simd128, 4, v128,
         load: |p| v128_load(p as *const v128), store: |p, v| v128_store(p as *mut v128, v),
-        add: |a, b| f32x4_add(a, b), mul: |a, b| f32x4_mul(a, b),
+        fma: |a, w, x| f32x4_add(a, f32x4_mul(w, x)),
         relu: |v| f32x4_pmax(f32x4_splat(0.0), v)
     );
 }
@@ -1091,17 +1045,6 @@ super::multiversion! {
             if relu {
                 px.iter_mut().for_each(|v| *v = super::relu(*v));
             }
-        }
-    }
-
-    /// One output pixel from the taps inside the image: `(input pixel, tap weights)` pairs.
-    fn depthwise_pixel(out: &mut [f32], taps: &[(&[f32], &[f32])], bias: &[f32], relu: bool) {
-        out.copy_from_slice(bias);
-        for (x, w) in taps {
-            out.iter_mut().zip(x.iter().zip(w.iter())).for_each(|(o, (x, w))| *o += w * x);
-        }
-        if relu {
-            out.iter_mut().for_each(|v| *v = super::relu(*v));
         }
     }
 
@@ -1515,31 +1458,6 @@ mod tests {
         }
     }
 
-    /// The AVX2 border pixel against the portable one where the CPU has AVX2 (an AVX-512
-    /// machine's forward takes its own): channel counts off the 8-lane vectors, 1 to 9 taps.
-    #[cfg(target_arch = "x86_64")]
-    #[test]
-    fn avx2_depthwise_border_pixels_match_the_portable_ones() {
-        if !Isa::Avx2.available() {
-            return;
-        }
-        for (c, n, relu) in [(5, 4, true), (16, 6, false), (21, 9, true), (8, 1, false)] {
-            let xs: Vec<Vec<f32>> = (0..n).map(|t| rand(c, 20 + t as u64)).collect();
-            let ws: Vec<Vec<f32>> = (0..n).map(|t| rand(c, 40 + t as u64)).collect();
-            let taps: Vec<(&[f32], &[f32])> =
-                xs.iter().zip(&ws).map(|(x, w)| (&x[..], &w[..])).collect();
-            let b = rand(c, 5);
-            let mut want = vec![0.0; c];
-            depthwise_pixel(&mut want, &taps, &b, relu);
-            let mut got = vec![f32::NAN; c];
-            // SAFETY: AVX2 and FMA checked above; every slice has c values.
-            unsafe { depthwise_pixel_avx2(&mut got, &taps, &b, relu) };
-            for (g, w) in got.iter().zip(&want) {
-                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{g} vs {w}");
-            }
-        }
-    }
-
     #[test]
     fn depthwise_matches_the_definition_for_both_strides_odd_sizes_and_channel_counts() {
         for (c, h, w, s) in [
@@ -1551,6 +1469,8 @@ mod tests {
             (9, 3, 3, 1),
             (5, 1, 1, 2),
             (16, 1, 7, 1),
+            (40, 6, 11, 1),
+            (32, 9, 10, 2),
             (17, 14, 14, 2),
             (8, 7, 7, 1),
         ] {
