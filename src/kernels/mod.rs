@@ -111,13 +111,15 @@ const POOL_MAX: usize = 48;
 /// At most this many floats (64 MiB) held: beyond that, freed maps go back to the allocator.
 const POOL_MAX_FLOATS: usize = 16 << 20;
 
-/// The pool's smallest buffer of at least `n` floats' capacity, if any.
+/// The pool's smallest buffer of at least `n` floats' capacity, if any; one of exactly `n`
+/// floats first (a layer of the last forward pass that asked for the same size), which
+/// [`scratch`] hands out without zero-filling.
 fn pooled(n: usize) -> Option<Vec<f32>> {
     POOL.with(|p| {
         let mut p = p.borrow_mut();
         let best = (0..p.len())
             .filter(|&i| p[i].capacity() >= n)
-            .min_by_key(|&i| p[i].capacity());
+            .min_by_key(|&i| (p[i].len() != n, p[i].capacity()));
         best.map(|i| p.swap_remove(i))
     })
 }
