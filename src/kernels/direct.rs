@@ -7,9 +7,7 @@
 //! registers) four channels by up to 16 pixels (8 accumulators). x86_64 only (wasm and CPUs
 //! with neither keep Winograd).
 
-use super::{
-    Act, Fmap, Isa, Pad, Shared, for_each_index_with, pad_plane_strided, recycle, scratch,
-};
+use super::{Act, Buf, Fmap, Isa, Pad, Shared, for_each_index_with, pad_rows_strided, scratch};
 
 /// Output channels per step.
 const CB: usize = 8;
@@ -78,38 +76,38 @@ impl Direct3x3 {
             self.pad == Pad::Zero || (h >= 2 && w >= 2),
             "reflection padding needs 2 pixels"
         );
-        // Padded planes, rows `pw` wide: one pixel each side, zeros to a whole vector past it.
-        let (hp, pw) = (h + 2, w.div_ceil(16) * 16 + 2);
-        let mut xp = scratch(cin * hp * pw);
-        let planes = Shared::new(&mut xp);
-        for_each_index_with(
-            cin,
-            || (),
-            |_, ci| {
-                // SAFETY: padded plane ci is this task's alone.
-                let plane = unsafe { planes.slice(ci * hp * pw, hp * pw) };
-                pad_plane_strided(x.plane(ci), h, w, [1; 4], self.pad, plane, pw);
-            },
-        );
+        // Padded rows `pw` wide: one pixel each side, zeros to a whole vector past it.
+        let pw = w.div_ceil(16) * 16 + 2;
         let mut out = Fmap::scratch(self.cout, h, w);
         let o = Shared::new(&mut out.data);
-        // Bands of rows: every step of a row reuses its three input rows from cache.
+        // Bands of rows: every step of a row reuses its three input rows from cache. Each band
+        // pads its own input rows (ROWS + 2 of every channel, 77 KiB at 8 channels of 224 px)
+        // into its worker's buffer, read back from cache: a padded copy of the whole map (1.7
+        // MiB at 8 channels) had been written and read back from memory, a twentieth of the
+        // open default translator's time.
         const ROWS: usize = 8;
+        let band_len = cin * (ROWS.min(h) + 2) * pw;
         for_each_index_with(
             h.div_ceil(ROWS),
-            || (),
-            |_, band| {
+            || Buf(scratch(band_len)),
+            |xp, band| {
                 let rows = [band * ROWS, ((band + 1) * ROWS).min(h)];
+                let hb = rows[1] - rows[0] + 2;
+                for ci in 0..cin {
+                    let plane = &mut xp.0[ci * hb * pw..(ci + 1) * hb * pw];
+                    let padded = rows[0]..rows[1] + 2;
+                    pad_rows_strided(x.plane(ci), h, w, [1; 4], self.pad, plane, pw, padded);
+                }
+                let geometry = [h, w, pw, hb, rows[0]];
                 // SAFETY: the CPU has `isa` (asserted); the band's output rows are its own.
                 unsafe {
                     match isa {
-                        Isa::Avx512 => self.rows_avx512(o, &xp, [h, w, pw], rows),
-                        Isa::Avx2 => self.rows_avx2(o, &xp, [h, w, pw], rows),
+                        Isa::Avx512 => self.rows_avx512(o, &xp.0, geometry, rows),
+                        Isa::Avx2 => self.rows_avx2(o, &xp.0, geometry, rows),
                     }
                 }
             },
         );
-        recycle(xp);
         out
     }
 
@@ -117,17 +115,20 @@ impl Direct3x3 {
     ///
     /// # Safety
     /// AVX-512F; `out` is `[cout, h, w]`, no other task writes those rows meanwhile; `xp` the
-    /// padded input of [`Self::forward`].
+    /// padded input rows `yb..yb + hb` of every channel, `pw` wide (padded coordinates: output
+    /// row y reads padded rows y..y + 3), as [`Self::forward`] makes them.
     #[target_feature(enable = "avx512f")]
     unsafe fn rows_avx512(
         &self,
         out: Shared,
         xp: &[f32],
-        [h, w, pw]: [usize; 3],
+        [h, w, pw, hb, yb]: [usize; 5],
         [y0, y1]: [usize; 2],
     ) {
         let vecs = w.div_ceil(16);
-        assert!(xp.len() >= self.cin * (h + 2) * pw && pw >= 16 * vecs + 2);
+        assert!(
+            xp.len() >= self.cin * hb * pw && pw >= 16 * vecs + 2 && yb <= y0 && y1 + 2 <= yb + hb
+        );
         for y in y0..y1 {
             for blk in 0..self.cout.div_ceil(CB) {
                 let mut v0 = 0;
@@ -135,12 +136,12 @@ impl Direct3x3 {
                 // 16·vecs + 2) and every store is masked to the row.
                 unsafe {
                     while v0 + 3 <= vecs {
-                        self.step::<3>(out, xp, [h, w, pw], y, blk, v0);
+                        self.step::<3>(out, xp, [h, w, pw, hb, yb], y, blk, v0);
                         v0 += 3;
                     }
                     match vecs - v0 {
-                        2 => self.step::<2>(out, xp, [h, w, pw], y, blk, v0),
-                        1 => self.step::<1>(out, xp, [h, w, pw], y, blk, v0),
+                        2 => self.step::<2>(out, xp, [h, w, pw, hb, yb], y, blk, v0),
+                        1 => self.step::<1>(out, xp, [h, w, pw, hb, yb], y, blk, v0),
                         _ => {}
                     }
                 }
@@ -159,13 +160,13 @@ impl Direct3x3 {
         &self,
         out: Shared,
         xp: &[f32],
-        [h, w, pw]: [usize; 3],
+        [h, w, pw, hb, yb]: [usize; 5],
         y: usize,
         blk: usize,
         v0: usize,
     ) {
         use std::arch::x86_64::*;
-        let (cin, hp) = (self.cin, h + 2);
+        let cin = self.cin;
         let x0 = 16 * v0;
         // SAFETY: offsets inside xp, the packed weights and bias (the caller's contract).
         unsafe {
@@ -174,7 +175,7 @@ impl Direct3x3 {
             let mut acc: [[__m512; NV]; CB] = std::array::from_fn(|c| [bias[c]; NV]);
             let mut wt = self.w.as_ptr().add(blk * cin * 9 * CB);
             for ci in 0..cin {
-                let base = xp.as_ptr().add((ci * hp + y) * pw + x0);
+                let base = xp.as_ptr().add((ci * hb + y - yb) * pw + x0);
                 for dy in 0..3 {
                     for dx in 0..3 {
                         let r = base.add(dy * pw + dx);
@@ -218,11 +219,13 @@ impl Direct3x3 {
         &self,
         out: Shared,
         xp: &[f32],
-        [h, w, pw]: [usize; 3],
+        [h, w, pw, hb, yb]: [usize; 5],
         [y0, y1]: [usize; 2],
     ) {
         let vecs = w.div_ceil(8);
-        assert!(xp.len() >= self.cin * (h + 2) * pw && pw >= 8 * vecs + 2);
+        assert!(
+            xp.len() >= self.cin * hb * pw && pw >= 8 * vecs + 2 && yb <= y0 && y1 + 2 <= yb + hb
+        );
         let halves = self.cout.div_ceil(CB / 2);
         for y in y0..y1 {
             // Steps of 16 pixels, every group of four channels on each (each 8-channel block's
@@ -237,9 +240,9 @@ impl Direct3x3 {
                     // rows (pw ≥ 8·vecs + 2) and every store is masked to the row.
                     unsafe {
                         if nv == 2 {
-                            self.step_avx2::<2>(out, xp, [h, w, pw], y, half, v0);
+                            self.step_avx2::<2>(out, xp, [h, w, pw, hb, yb], y, half, v0);
                         } else {
-                            self.step_avx2::<1>(out, xp, [h, w, pw], y, half, v0);
+                            self.step_avx2::<1>(out, xp, [h, w, pw, hb, yb], y, half, v0);
                         }
                     }
                 }
@@ -259,14 +262,14 @@ impl Direct3x3 {
         &self,
         out: Shared,
         xp: &[f32],
-        [h, w, pw]: [usize; 3],
+        [h, w, pw, hb, yb]: [usize; 5],
         y: usize,
         half: usize,
         v0: usize,
     ) {
         use std::arch::x86_64::*;
         const C: usize = CB / 2;
-        let (cin, hp) = (self.cin, h + 2);
+        let cin = self.cin;
         let (blk, c0) = (half / 2, (half % 2) * C);
         let x0 = 8 * v0;
         // SAFETY: offsets inside xp, the packed weights and bias (the caller's contract).
@@ -276,7 +279,7 @@ impl Direct3x3 {
             let mut acc: [[__m256; NV]; C] = std::array::from_fn(|c| [bias[c]; NV]);
             let mut wt = self.w.as_ptr().add(blk * cin * 9 * CB + c0);
             for ci in 0..cin {
-                let base = xp.as_ptr().add((ci * hp + y) * pw + x0);
+                let base = xp.as_ptr().add((ci * hb + y - yb) * pw + x0);
                 for dy in 0..3 {
                     for dx in 0..3 {
                         let r = base.add(dy * pw + dx);

@@ -511,10 +511,27 @@ fn pad_plane_strided(
     dst: &mut [f32],
     stride: usize,
 ) {
+    let hp = h + pads[0] + pads[2];
+    pad_rows_strided(src, h, w, pads, mode, dst, stride, 0..hp);
+}
+
+/// Rows `rows` of [`pad_plane_strided`]'s padded plane into `dst` (`rows.len()` rows): a band
+/// of it, for a caller that never holds the whole padded map.
+#[allow(clippy::too_many_arguments)]
+fn pad_rows_strided(
+    src: &[f32],
+    h: usize,
+    w: usize,
+    pads: [usize; 4],
+    mode: Pad,
+    dst: &mut [f32],
+    stride: usize,
+    rows: std::ops::Range<usize>,
+) {
     let [t, l, b, r] = pads;
     let (hp, wp) = (h + t + b, w + l + r);
     assert!(
-        stride >= wp && dst.len() == hp * stride,
+        stride >= wp && rows.end <= hp && dst.len() == rows.len() * stride,
         "padded plane size"
     );
     let reflect = |i: isize, n: usize| -> usize {
@@ -522,8 +539,8 @@ fn pad_plane_strided(
         let i = if i < 0 { -i } else { i };
         (if i >= n { 2 * (n - 1) - i } else { i }) as usize
     };
-    for y in 0..hp {
-        let (row, past) = dst[y * stride..(y + 1) * stride].split_at_mut(wp);
+    for (y, dst) in rows.zip(dst.chunks_exact_mut(stride)) {
+        let (row, past) = dst.split_at_mut(wp);
         past.fill(0.0);
         let sy = y as isize - t as isize;
         let inside = sy >= 0 && (sy as usize) < h;
