@@ -498,25 +498,13 @@ pub fn same_padding(h: usize, w: usize, k: usize, stride: usize) -> [usize; 4] {
 /// Copy one `h×w` plane into `dst` (`(h+t+b) × (w+l+r)`) with zero or reflected borders.
 /// Reflection needs `t, b < h` and `l, r < w`.
 fn pad_plane(src: &[f32], h: usize, w: usize, pads: [usize; 4], mode: Pad, dst: &mut [f32]) {
-    pad_plane_strided(src, h, w, pads, mode, dst, w + pads[1] + pads[3]);
-}
-
-/// [`pad_plane`] into rows `stride` wide (at least `w + l + r`; zeros past the padding).
-fn pad_plane_strided(
-    src: &[f32],
-    h: usize,
-    w: usize,
-    pads: [usize; 4],
-    mode: Pad,
-    dst: &mut [f32],
-    stride: usize,
-) {
     let hp = h + pads[0] + pads[2];
-    pad_rows_strided(src, h, w, pads, mode, dst, stride, 0..hp);
+    pad_rows_strided(src, h, w, pads, mode, dst, w + pads[1] + pads[3], 0..hp);
 }
 
-/// Rows `rows` of [`pad_plane_strided`]'s padded plane into `dst` (`rows.len()` rows): a band
-/// of it, for a caller that never holds the whole padded map.
+/// Rows `rows` of [`pad_plane`]'s padded plane, in rows `stride` wide (at least `w + l + r`;
+/// zeros past the padding), into `dst` (`rows.len()` rows): the whole plane, or a band of it
+/// for a caller that never holds the whole padded map.
 #[allow(clippy::too_many_arguments)]
 fn pad_rows_strided(
     src: &[f32],
