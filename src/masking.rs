@@ -5,10 +5,12 @@
 //! `fillConvexPoly` does, dilation by max-pooling, triangle sampling weighted by region × screen
 //! area × facing, uniform barycentrics, and truncation of sampled points to integer pixels.
 //! Randomness comes from a caller-supplied [`RngCore`] (use `rand_chacha::ChaCha8Rng::
-//! seed_from_u64` for reproducible runs); nothing here touches OS randomness.
+//! seed_from_u64` for reproducible runs; the masking noise takes that one, whose stream it can
+//! skip ahead); nothing here touches OS randomness.
 
 use std::collections::BTreeMap;
 
+use rand_chacha::ChaCha8Rng;
 use rand_core::RngCore;
 
 use crate::camera::{check_points3, clamp_pixel, ndc_to_pixel_index};
@@ -302,25 +304,56 @@ pub fn hide_rendered(hole: &mut [f32], rendered_mask: &[f32]) {
     }
 }
 
-/// Separable square max-pool of radius r (stride 1, window clipped at the borders).
+/// Separable square max-pool of radius r (stride 1, window clipped at the borders): each axis
+/// by van Herk / Gil-Werman running maxima ([`max_filter_rows`]), a few operations a pixel
+/// whatever `r`, where reading every window cost 2r + 1 (the dilation's r = 10: ~1.4 ms a call
+/// at 224 natively). NaNs are skipped as `f32::max` skips them.
 fn max_pool(img: &[f32], size: usize, r: usize) -> Vec<f32> {
-    let mut rows = vec![0.0f32; img.len()];
-    for i in 0..size {
-        for j in 0..size {
-            let (a, b) = (j.saturating_sub(r), (j + r).min(size - 1));
-            rows[i * size + j] = img[i * size + a..=i * size + b]
-                .iter()
-                .copied()
-                .fold(f32::NEG_INFINITY, f32::max);
+    let rows = max_filter_rows(img, size, r);
+    let cols = max_filter_rows(&transpose(&rows, size), size, r);
+    transpose(&cols, size)
+}
+
+/// Each row of the `size x size` image `img` max-filtered over `[x − r, x + r]` (clipped).
+/// The row, padded by `r` values of −∞ each side, is cut into blocks of `w = 2r + 1`: the
+/// window from `j` spans two neighbouring blocks, so its maximum is the larger of the running
+/// maximum from `j` to its block's end and the one from the next block's start to `j + 2r`.
+fn max_filter_rows(img: &[f32], size: usize, r: usize) -> Vec<f32> {
+    let w = 2 * r + 1;
+    let len = (size + 2 * r).div_ceil(w) * w;
+    let (mut padded, mut from_start, mut to_end) = (
+        vec![f32::NEG_INFINITY; len],
+        vec![0.0f32; len],
+        vec![0.0f32; len],
+    );
+    let mut out = vec![0.0f32; img.len()];
+    for (row, out) in img.chunks_exact(size).zip(out.chunks_exact_mut(size)) {
+        padded[r..r + size].copy_from_slice(row);
+        for b in (0..len).step_by(w) {
+            let mut m = f32::NEG_INFINITY;
+            for i in b..b + w {
+                m = m.max(padded[i]);
+                from_start[i] = m;
+            }
+            let mut m = f32::NEG_INFINITY;
+            for i in (b..b + w).rev() {
+                m = m.max(padded[i]);
+                to_end[i] = m;
+            }
+        }
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = to_end[j].max(from_start[j + 2 * r]);
         }
     }
+    out
+}
+
+/// The transpose of a `size x size` image.
+fn transpose(img: &[f32], size: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; img.len()];
-    for i in 0..size {
-        let (a, b) = (i.saturating_sub(r), (i + r).min(size - 1));
-        for j in 0..size {
-            out[i * size + j] = (a..=b)
-                .map(|k| rows[k * size + j])
-                .fold(f32::NEG_INFINITY, f32::max);
+    for (y, row) in img.chunks_exact(size).enumerate() {
+        for (x, &v) in row.iter().enumerate() {
+            out[x * size + y] = v;
         }
     }
     out
@@ -515,13 +548,13 @@ pub fn transfer_pixels(
 ///
 /// `image` and `extra_points` are 3 x size x size, `mask` size x size. `rng` is only drawn from
 /// when `noise` is not [`MaskingNoise::NONE`].
-pub fn masked_image<R: RngCore>(
+pub fn masked_image(
     image: &[f32],
     mask: &[f32],
     extra_points: &[f32],
     size: usize,
     noise: MaskingNoise,
-    rng: &mut R,
+    rng: &mut ChaCha8Rng,
 ) -> Result<Vec<f32>> {
     check_image("image", image, 3, size)?;
     check_image("mask", mask, 1, size)?;
@@ -532,34 +565,53 @@ pub fn masked_image<R: RngCore>(
 /// The training-time perturbations of the extra points (3 x size x size): the multiplicative
 /// N(1, σ) noise, then the random 11 x 11 patches removed. `rng` is only drawn from when
 /// `noise` is not [`MaskingNoise::NONE`].
-pub fn perturb_extra_points<R: RngCore>(
+///
+/// All but the few thousand sampled points are 0, which the noise leaves 0: the stream is
+/// skipped past the normals those would have drawn (Box–Muller's log and cosine on all
+/// 3·size² values, and the ChaCha blocks behind them, were a sixth of a native `reconstruct`),
+/// and the patches are drawn round the few centres instead of max-pooling an image of them —
+/// the same stream, the same values as noising and pooling everything.
+pub fn perturb_extra_points(
     extra_points: &[f32],
     size: usize,
     noise: MaskingNoise,
-    rng: &mut R,
+    rng: &mut ChaCha8Rng,
 ) -> Result<Vec<f32>> {
     check_image("extra points", extra_points, 3, size)?;
     let n = size * size;
     let mut extra = extra_points.to_vec();
     if noise.extra_noise_std > 0.0 {
+        // 0 · (1 + σ·z) is 0 (its sign aside, for σ past 0.11; nothing reads it).
+        let mut zeros = 0u128;
         for e in extra.iter_mut() {
+            if *e == 0.0 {
+                zeros += 1;
+                continue;
+            }
+            if zeros > 0 {
+                rng.set_word_pos(rng.get_word_pos() + NORMAL_WORDS * zeros);
+                zeros = 0;
+            }
             *e *= normal(rng) * noise.extra_noise_std + 1.0;
         }
+        rng.set_word_pos(rng.get_word_pos() + NORMAL_WORDS * zeros);
     }
     if noise.random_mask > 0.0 {
-        let centres: Vec<f32> = (0..n)
-            .map(|_| {
+        const R: usize = 5;
+        let mut removed = vec![false; n];
+        for y in 0..size {
+            for x in 0..size {
                 if uniform_f32(rng) < noise.random_mask {
-                    1.0
-                } else {
-                    0.0
+                    for yy in y.saturating_sub(R)..(y + R + 1).min(size) {
+                        removed[yy * size + x.saturating_sub(R)..yy * size + (x + R + 1).min(size)]
+                            .fill(true);
+                    }
                 }
-            })
-            .collect();
-        let removed = max_pool(&centres, size, 5);
-        for c in 0..3 {
-            for (e, r) in extra[c * n..(c + 1) * n].iter_mut().zip(&removed) {
-                *e *= 1.0 - r;
+            }
+        }
+        for plane in extra.chunks_exact_mut(n) {
+            for (e, _) in plane.iter_mut().zip(&removed).filter(|(_, r)| **r) {
+                *e *= 0.0;
             }
         }
     }
@@ -615,10 +667,12 @@ fn normal<R: RngCore>(rng: &mut R) -> f32 {
     ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
+/// The 32-bit words of ChaCha's stream one [`normal`] takes (two `next_u64`).
+const NORMAL_WORDS: u128 = 4;
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand_chacha::ChaCha8Rng;
     use rand_core::SeedableRng;
 
     #[test]
@@ -662,6 +716,124 @@ mod tests {
         m[0] = 0.0;
         let d = dilate_hole(&m, 25, 3).unwrap();
         assert_eq!(d.iter().filter(|&&v| v == 0.0).count(), 16);
+    }
+
+    /// The max-pool by its definition: every window read.
+    fn max_pool_by_windows(img: &[f32], size: usize, r: usize) -> Vec<f32> {
+        let mut out = vec![0.0f32; img.len()];
+        for y in 0..size {
+            for x in 0..size {
+                let mut m = f32::NEG_INFINITY;
+                for yy in y.saturating_sub(r)..(y + r + 1).min(size) {
+                    for xx in x.saturating_sub(r)..(x + r + 1).min(size) {
+                        m = m.max(img[yy * size + xx]);
+                    }
+                }
+                out[y * size + x] = m;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn max_pool_matches_its_definition() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for (size, r) in [
+            (1, 0),
+            (1, 3),
+            (7, 0),
+            (7, 1),
+            (9, 4),
+            (10, 10),
+            (23, 5),
+            (40, 10),
+        ] {
+            let mut img: Vec<f32> = (0..size * size).map(|_| normal(&mut rng)).collect();
+            if size > 5 {
+                img[5] = f32::NAN;
+            }
+            assert_eq!(
+                max_pool(&img, size, r),
+                max_pool_by_windows(&img, size, r),
+                "{size} px, radius {r}"
+            );
+        }
+    }
+
+    /// [`perturb_extra_points`] as first written: every value noised, the centres max-pooled.
+    fn perturb_everything(
+        extra: &[f32],
+        size: usize,
+        noise: MaskingNoise,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<f32> {
+        let n = size * size;
+        let mut extra = extra.to_vec();
+        if noise.extra_noise_std > 0.0 {
+            for e in extra.iter_mut() {
+                *e *= normal(rng) * noise.extra_noise_std + 1.0;
+            }
+        }
+        if noise.random_mask > 0.0 {
+            let centres: Vec<f32> = (0..n)
+                .map(|_| f32::from(uniform_f32(rng) < noise.random_mask))
+                .collect();
+            let removed = max_pool_by_windows(&centres, size, 5);
+            for plane in extra.chunks_exact_mut(n) {
+                for (e, r) in plane.iter_mut().zip(&removed) {
+                    *e *= 1.0 - r;
+                }
+            }
+        }
+        extra
+    }
+
+    #[test]
+    fn perturbing_the_sampled_points_only_gives_the_same_values_and_stream() {
+        let size = 48;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // A few sampled points, the rest 0, as transfer_pixels leaves them; none; all.
+        let sparse: Vec<f32> = (0..3 * size * size)
+            .map(|_| {
+                if uniform_f32(&mut rng) < 0.05 {
+                    uniform_f32(&mut rng)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let (none, all) = (vec![0.0; 3 * size * size], vec![0.5; 3 * size * size]);
+        for (extra, noise) in [&sparse, &none, &all].into_iter().flat_map(|e| {
+            [
+                MaskingNoise::TRAINING,
+                MaskingNoise::CYCLE,
+                MaskingNoise {
+                    extra_noise_std: 0.05,
+                    random_mask: 0.0,
+                },
+                MaskingNoise {
+                    extra_noise_std: 0.0,
+                    random_mask: 0.02,
+                },
+            ]
+            .map(|n| (e, n))
+        }) {
+            for seed in 0..4 {
+                let (mut a, mut b) = (
+                    ChaCha8Rng::seed_from_u64(seed),
+                    ChaCha8Rng::seed_from_u64(seed),
+                );
+                let got = perturb_extra_points(extra, size, noise, &mut a).unwrap();
+                let want = perturb_everything(extra, size, noise, &mut b);
+                assert_eq!(got, want, "{noise:?}, seed {seed}");
+                assert!(
+                    got.iter()
+                        .zip(&want)
+                        .all(|(g, w)| g.to_bits() == w.to_bits())
+                );
+                assert_eq!(a.next_u64(), b.next_u64(), "the stream after it");
+            }
+        }
     }
 
     #[test]

@@ -790,6 +790,7 @@ impl Smirk {
         (timings, clock): (&mut Timings, &mut Instant),
     ) -> Result<Translated> {
         let (mut hole, extra) = self.mask_parts(crop_image, hull_points, from, to, mask)?;
+        timings.lap("mask", clock);
         #[cfg(feature = "wgpu")]
         if let Some(r) = self.device_render() {
             return self
