@@ -183,24 +183,20 @@ pub fn warp_to_crop(
     size: usize,
 ) -> Result<Vec<f32>> {
     check_hwc(image.len(), width, height, channels)?;
-    let inv = tform.inverse().matrix;
-    let n = size * size;
-    let mut out = vec![0.0f32; channels * n];
-    let mut px = vec![0.0f64; channels];
-    for r in 0..size {
-        for c in 0..size {
-            let q = apply(&inv, [c as f64, r as f64]);
-            bilinear(image, width, height, channels, q, &mut px);
-            for ch in 0..channels {
-                out[ch * n + r * size + c] = px[ch] as f32;
-            }
-        }
-    }
-    Ok(out)
+    Ok(warp(
+        |i| image[i] as f64,
+        width,
+        height,
+        channels,
+        tform,
+        size,
+    ))
 }
 
 /// SMIRK's crop of an 8-bit RGB photo (HWC): the bilinear warp truncated to uint8 like the
 /// official `warp(...).astype(np.uint8)`, then scaled to [0, 1]; CHW f32, 3 x size x size.
+/// The photo is read as bytes where it is sampled (widening a whole 12-megapixel photo to f32
+/// first cost 144 MB and more time than the crop).
 pub fn crop_rgb8(
     image: &[u8],
     width: usize,
@@ -209,12 +205,88 @@ pub fn crop_rgb8(
     size: usize,
 ) -> Result<Vec<f32>> {
     check_hwc(image.len(), width, height, 3)?;
-    let as_f32: Vec<f32> = image.iter().map(|&v| v as f32).collect();
-    let mut out = warp_to_crop(&as_f32, width, height, 3, tform, size)?;
+    let mut out = warp(|i| image[i] as f64, width, height, 3, tform, size);
     for v in out.iter_mut() {
-        *v = v.trunc().clamp(0.0, 255.0) / 255.0;
+        // `v.trunc().clamp(0, 255)` for every v but NaN, which a warp of bytes never gives.
+        *v = (*v as i32).clamp(0, 255) as f32 / 255.0;
     }
     Ok(out)
+}
+
+/// [`warp_to_crop`] reading the image through `at` (an HWC index → its value).
+fn warp(
+    at: impl Fn(usize) -> f64,
+    width: usize,
+    height: usize,
+    channels: usize,
+    tform: &CropTransform,
+    size: usize,
+) -> Vec<f32> {
+    let inv = tform.inverse().matrix;
+    let n = size * size;
+    let mut out = vec![0.0f32; channels * n];
+    for r in 0..size {
+        for c in 0..size {
+            let [x, y] = apply(&inv, [c as f64, r as f64]);
+            let taps = Taps::new(width, height, channels, x, y);
+            for ch in 0..channels {
+                out[ch * n + r * size + c] = taps.sample(&at, ch) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// skimage's bilinear sample at `(x, y)`: the four neighbours `floor/ceil` (top left, top
+/// right, bottom left, bottom right; the HWC index of their first channel, `None` outside the
+/// image, which reads 0) and the fractions `dr`, `dc`.
+struct Taps {
+    at: [Option<usize>; 4],
+    dr: f64,
+    dc: f64,
+}
+
+impl Taps {
+    fn new(width: usize, height: usize, channels: usize, x: f64, y: f64) -> Taps {
+        let ((minr, maxr), (minc, maxc)) = (floor_ceil(y), floor_ceil(x));
+        let idx = |rr: f64, cc: f64| {
+            (rr >= 0.0 && cc >= 0.0 && rr < height as f64 && cc < width as f64)
+                .then(|| (rr as usize * width + cc as usize) * channels)
+        };
+        Taps {
+            at: [
+                idx(minr, minc),
+                idx(minr, maxc),
+                idx(maxr, minc),
+                idx(maxr, maxc),
+            ],
+            dr: y - minr,
+            dc: x - minc,
+        }
+    }
+
+    /// Channel `ch` of the sample, the image read through `at` (an HWC index → its value).
+    fn sample(&self, at: impl Fn(usize) -> f64, ch: usize) -> f64 {
+        let v = |k: usize| self.at[k].map_or(0.0, |i| at(i + ch));
+        let top = (1.0 - self.dc) * v(0) + self.dc * v(1);
+        let bottom = (1.0 - self.dc) * v(2) + self.dc * v(3);
+        (1.0 - self.dr) * top + self.dr * bottom
+    }
+}
+
+/// `(x.floor(), x.ceil())` without libm's calls (x86_64's baseline has no rounding
+/// instruction; four calls a crop pixel were most of the crop), the same values for every x.
+fn floor_ceil(x: f64) -> (f64, f64) {
+    if x.is_nan() || x.abs() >= 4.0e15 {
+        // Whole already, infinite or NaN.
+        return (x.floor(), x.ceil());
+    }
+    let t = x as i64 as f64;
+    match t.partial_cmp(&x) {
+        Some(std::cmp::Ordering::Equal) => (x, x),
+        Some(std::cmp::Ordering::Greater) => (t - 1.0, t),
+        _ => (t, t + 1.0),
+    }
 }
 
 /// Pastes a crop back onto its photo: for every photo pixel the crop's `rgb · alpha` and `alpha`
@@ -257,7 +329,10 @@ pub fn paste_to_image(
             if q[0] <= -1.0 || q[1] <= -1.0 || q[0] >= size as f64 || q[1] >= size as f64 {
                 continue;
             }
-            bilinear(&rgba, size, size, 4, q, &mut px);
+            let taps = Taps::new(size, size, 4, q[0], q[1]);
+            for (c, p) in px.iter_mut().enumerate() {
+                *p = taps.sample(|i| rgba[i] as f64, c);
+            }
             let a = px[3] as f32;
             let o = &mut out[3 * (y * width + x)..3 * (y * width + x) + 3];
             for c in 0..3 {
@@ -266,34 +341,6 @@ pub fn paste_to_image(
         }
     }
     Ok(out)
-}
-
-/// skimage's bilinear sample of an HWC image at `(x, y)`: the four neighbours
-/// `floor/ceil`, each 0 when outside the image.
-fn bilinear(
-    image: &[f32],
-    width: usize,
-    height: usize,
-    channels: usize,
-    q: [f64; 2],
-    out: &mut [f64],
-) {
-    let (c, r) = (q[0], q[1]);
-    let (minr, minc) = (r.floor(), c.floor());
-    let (maxr, maxc) = (r.ceil(), c.ceil());
-    let (dr, dc) = (r - minr, c - minc);
-    let get = |rr: f64, cc: f64, ch: usize| -> f64 {
-        if rr < 0.0 || cc < 0.0 || rr >= height as f64 || cc >= width as f64 {
-            0.0
-        } else {
-            image[(rr as usize * width + cc as usize) * channels + ch] as f64
-        }
-    };
-    for (ch, o) in out.iter_mut().enumerate().take(channels) {
-        let top = (1.0 - dc) * get(minr, minc, ch) + dc * get(minr, maxc, ch);
-        let bottom = (1.0 - dc) * get(maxr, minc, ch) + dc * get(maxr, maxc, ch);
-        *o = (1.0 - dr) * top + dr * bottom;
-    }
 }
 
 fn check_hwc(len: usize, width: usize, height: usize, channels: usize) -> Result<()> {
@@ -396,6 +443,100 @@ mod tests {
                 .iter()
                 .all(|&v| v == 0.0)
         );
+    }
+
+    /// skimage's bilinear warp as first written here: libm's floor and ceil, every tap's bounds
+    /// checked per channel, the photo widened to f32 first.
+    fn warp_by_definition(
+        image: &[f32],
+        w: usize,
+        h: usize,
+        ch: usize,
+        t: &CropTransform,
+        size: usize,
+    ) -> Vec<f32> {
+        let inv = t.inverse().matrix;
+        let n = size * size;
+        let mut out = vec![0.0f32; ch * n];
+        for r in 0..size {
+            for c in 0..size {
+                let [x, y] = apply(&inv, [c as f64, r as f64]);
+                let (minr, minc, maxr, maxc) = (y.floor(), x.floor(), y.ceil(), x.ceil());
+                let (dr, dc) = (y - minr, x - minc);
+                let get = |rr: f64, cc: f64, k: usize| {
+                    if rr < 0.0 || cc < 0.0 || rr >= h as f64 || cc >= w as f64 {
+                        0.0
+                    } else {
+                        image[(rr as usize * w + cc as usize) * ch + k] as f64
+                    }
+                };
+                for k in 0..ch {
+                    let top = (1.0 - dc) * get(minr, minc, k) + dc * get(minr, maxc, k);
+                    let bottom = (1.0 - dc) * get(maxr, minc, k) + dc * get(maxr, maxc, k);
+                    out[k * n + r * size + c] = ((1.0 - dr) * top + dr * bottom) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn warps_match_their_definition_bit_for_bit() {
+        let (w, h) = (37usize, 29usize);
+        let bytes: Vec<u8> = (0..w * h * 3).map(|i| (i * 7919 % 256) as u8).collect();
+        let floats: Vec<f32> = bytes.iter().map(|&b| b as f32 - 100.0).collect();
+        // Boxes inside, across the border, outside; on whole-pixel and fractional grids.
+        for (i, lm) in [
+            [[3.0f32, 2.0], [30.0, 25.0]],
+            [[-6.5, -4.25], [20.0, 14.0]],
+            [[10.0, 8.0], [50.0, 40.0]],
+            [[0.0, 0.0], [36.0, 28.0]],
+            [[-40.0, -30.0], [-10.0, -5.0]],
+            [[5.3, 7.9], [11.1, 14.2]],
+        ]
+        .iter()
+        .enumerate()
+        {
+            let t = CropTransform::from_landmarks(lm, 1.0 + 0.1 * i as f64, 24).unwrap();
+            let as_f32: Vec<f32> = bytes.iter().map(|&b| b as f32).collect();
+            let want: Vec<f32> = warp_by_definition(&as_f32, w, h, 3, &t, 24)
+                .iter()
+                .map(|v| v.trunc().clamp(0.0, 255.0) / 255.0)
+                .collect();
+            let got = crop_rgb8(&bytes, w, h, &t, 24).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "box {i}"
+            );
+            let want = warp_by_definition(&floats, w, h, 3, &t, 24);
+            let got = warp_to_crop(&floats, w, h, 3, &t, 24).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "box {i}"
+            );
+        }
+        for x in [
+            -2.5,
+            -1.0,
+            -0.5,
+            -0.0,
+            0.0,
+            0.25,
+            1.0,
+            7.75,
+            1e16,
+            -1e16,
+            f64::INFINITY,
+        ] {
+            let (f, c) = floor_ceil(x);
+            assert_eq!((f.to_bits(), c), (x.floor().to_bits(), x.ceil()), "{x}");
+        }
+        let (f, c) = floor_ceil(f64::NAN);
+        assert!(f.is_nan() && c.is_nan());
     }
 
     #[test]
