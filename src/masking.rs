@@ -305,29 +305,24 @@ pub fn hide_rendered(hole: &mut [f32], rendered_mask: &[f32]) {
 }
 
 /// Separable square max-pool of radius r (stride 1, window clipped at the borders): each axis
-/// by van Herk / Gil-Werman running maxima ([`max_filter_rows`]), a few operations a pixel
-/// whatever `r`, where reading every window cost 2r + 1 (the dilation's r = 10: ~1.4 ms a call
-/// at 224 natively). NaNs are skipped as `f32::max` skips them.
+/// by van Herk / Gil-Werman running maxima, a few operations a pixel whatever `r`, where
+/// reading every window cost 2r + 1 (the dilation's r = 10: ~1.4 ms a call at 224 natively).
+/// NaNs are skipped as `f32::max` skips them.
+///
+/// Along an axis of `n` values padded by `r` values of −∞ each end and cut into blocks of
+/// `w = 2r + 1`, the window from `i` spans two neighbouring blocks: its maximum is the larger
+/// of the running maximum from `i` to its block's end and the one from the next block's start
+/// to `i + 2r`.
 fn max_pool(img: &[f32], size: usize, r: usize) -> Vec<f32> {
-    let rows = max_filter_rows(img, size, r);
-    let cols = max_filter_rows(&transpose(&rows, size), size, r);
-    transpose(&cols, size)
-}
-
-/// Each row of the `size x size` image `img` max-filtered over `[x − r, x + r]` (clipped).
-/// The row, padded by `r` values of −∞ each side, is cut into blocks of `w = 2r + 1`: the
-/// window from `j` spans two neighbouring blocks, so its maximum is the larger of the running
-/// maximum from `j` to its block's end and the one from the next block's start to `j + 2r`.
-fn max_filter_rows(img: &[f32], size: usize, r: usize) -> Vec<f32> {
-    let w = 2 * r + 1;
-    let len = (size + 2 * r).div_ceil(w) * w;
+    let (w, len) = (2 * r + 1, (size + 2 * r).div_ceil(2 * r + 1) * (2 * r + 1));
+    // Along rows, a value at a time.
     let (mut padded, mut from_start, mut to_end) = (
         vec![f32::NEG_INFINITY; len],
         vec![0.0f32; len],
         vec![0.0f32; len],
     );
-    let mut out = vec![0.0f32; img.len()];
-    for (row, out) in img.chunks_exact(size).zip(out.chunks_exact_mut(size)) {
+    let mut rows = vec![0.0f32; img.len()];
+    for (row, out) in img.chunks_exact(size).zip(rows.chunks_exact_mut(size)) {
         padded[r..r + size].copy_from_slice(row);
         for b in (0..len).step_by(w) {
             let mut m = f32::NEG_INFINITY;
@@ -345,18 +340,45 @@ fn max_filter_rows(img: &[f32], size: usize, r: usize) -> Vec<f32> {
             *o = to_end[j].max(from_start[j + 2 * r]);
         }
     }
+    // Along columns, a row of them at a time.
+    let line = |i: usize| match i.checked_sub(r) {
+        Some(k) if k < size => &rows[k * size..(k + 1) * size],
+        _ => &[][..],
+    };
+    let (mut from_start, mut to_end) = (vec![0.0f32; len * size], vec![0.0f32; len * size]);
+    for b in (0..len).step_by(w) {
+        for i in b..b + w {
+            let (done, rest) = from_start.split_at_mut(i * size);
+            let prev = (i > b).then(|| &done[(i - 1) * size..]);
+            running_max(&mut rest[..size], prev, line(i));
+        }
+        for i in (b..b + w).rev() {
+            let (head, next) = to_end.split_at_mut((i + 1) * size);
+            let next = (i + 1 < b + w).then(|| &next[..size]);
+            running_max(&mut head[i * size..], next, line(i));
+        }
+    }
+    let mut out = vec![0.0f32; img.len()];
+    for (i, o) in out.chunks_exact_mut(size).enumerate() {
+        let (a, b) = (
+            &to_end[i * size..][..size],
+            &from_start[(i + 2 * r) * size..][..size],
+        );
+        o.iter_mut()
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (a, b))| *o = a.max(*b));
+    }
     out
 }
 
-/// The transpose of a `size x size` image.
-fn transpose(img: &[f32], size: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; img.len()];
-    for (y, row) in img.chunks_exact(size).enumerate() {
-        for (x, &v) in row.iter().enumerate() {
-            out[x * size + y] = v;
-        }
+/// `this = max(prev, line)` elementwise, −∞ standing for a missing `prev` or an empty
+/// (padding) `line`.
+fn running_max(this: &mut [f32], prev: Option<&[f32]>, line: &[f32]) {
+    match prev {
+        Some(p) => this.copy_from_slice(p),
+        None => this.fill(f32::NEG_INFINITY),
     }
-    out
+    this.iter_mut().zip(line).for_each(|(t, v)| *t = t.max(*v));
 }
 
 /// Per-triangle region weight (length `num_faces`) from SMIRK's triangle masks, applying
@@ -624,15 +646,14 @@ pub fn combine_masked(image: &[f32], mask: &[f32], extra: &[f32], size: usize) -
     check_image("mask", mask, 1, size)?;
     check_image("extra points", extra, 3, size)?;
     let n = size * size;
-    let mut out = Vec::with_capacity(3 * n);
-    for c in 0..3 {
-        for k in 0..n {
-            let e = extra[c * n + k];
-            out.push(if e > 0.0 {
-                e
-            } else {
-                image[c * n + k] * mask[k]
-            });
+    let mut out = vec![0.0f32; 3 * n];
+    for ((o, img), e) in out
+        .chunks_exact_mut(n)
+        .zip(image.chunks_exact(n))
+        .zip(extra.chunks_exact(n))
+    {
+        for (((o, &i), &m), &e) in o.iter_mut().zip(img).zip(mask).zip(e) {
+            *o = if e > 0.0 { e } else { i * m };
         }
     }
     Ok(out)
