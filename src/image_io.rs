@@ -20,6 +20,16 @@ pub struct RgbImage {
     pub data: Vec<f32>,
 }
 
+/// `(v.clamp(0, 1) · 255).round() as u8` for every `v`, without `roundf`: a libm call per value
+/// on x86_64's baseline and in wasm, most of the time of converting a photo (which every
+/// `reconstruct` does once). The clamped value is ≥ 0, so rounding half away from zero is its
+/// truncation plus one where the (exact) fraction is ≥ ½.
+fn to_byte(v: f32) -> u8 {
+    let x = v.clamp(0.0, 1.0) * 255.0;
+    let t = x as u8;
+    t + u8::from(x - t as f32 >= 0.5)
+}
+
 fn check_size(width: u64, height: u64) -> Result<()> {
     if width == 0 || height == 0 {
         return Err(SmirkError::Invalid(format!(
@@ -112,10 +122,7 @@ impl RgbImage {
 
     /// As 8-bit RGB (rounded, clamped).
     pub fn to_u8(&self) -> Vec<u8> {
-        self.data
-            .iter()
-            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect()
+        self.data.iter().map(|&v| to_byte(v)).collect()
     }
 
     /// As interleaved 8-bit RGBA, opaque (what a canvas `ImageData` holds).
@@ -172,6 +179,30 @@ impl RgbImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn to_byte_rounds_as_roundf() {
+        let by_libm = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        // Every 2^-24 step of [0, 1], and every float within 64 ulps of each half-way point.
+        let steps = (0..=1u32 << 24).map(|i| i as f32 / (1u32 << 24) as f32);
+        let halves = (0..255).flat_map(|k| {
+            let h = (k as f32 + 0.5) / 255.0;
+            (-64..=64).map(move |d| f32::from_bits((h.to_bits() as i32 + d) as u32))
+        });
+        let odd = [
+            -1.0,
+            -0.0,
+            1.0,
+            1.5,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            1e-45,
+        ];
+        for v in steps.chain(halves).chain(odd) {
+            assert_eq!(to_byte(v), by_libm(v), "{v:e}");
+        }
+    }
 
     fn png(img: DynamicImage) -> Vec<u8> {
         let mut out = Vec::new();
