@@ -63,8 +63,9 @@ export interface Picture {
 }
 
 /**
- * What `reconstruct` returns. `edit` needs this very object (it carries the library's state
- * for it); a copy (`{...rec}`, structuredClone) can be read but not edited.
+ * What `reconstruct` returns. `edit` needs this very object (the library keeps what an edit
+ * needs beside it, in JavaScript typed arrays freed with it); a copy (`{...rec}`,
+ * structuredClone) can be read but not edited.
  */
 export interface Reconstruction {
   params: FlameParams;

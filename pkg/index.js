@@ -140,7 +140,11 @@ async function pixelsOf(image) {
   if (image instanceof ArrayBuffer || (ArrayBuffer.isView(image) && !("width" in image))) {
     return guard(() => {
       const d = decodeImage(bytesOf(image, "image"));
-      return { data: d.data, width: d.width, height: d.height };
+      try {
+        return { data: d.data, width: d.width, height: d.height };
+      } finally {
+        d.free(); // at once: the collector cannot see the wasm memory it holds (see coreOf)
+      }
     });
   }
   if (typeof Blob !== "undefined" && image instanceof Blob) {
@@ -237,7 +241,13 @@ async function download(url, onProgress) {
   return got === total ? out : out.subarray(0, got);
 }
 
-/** Per-reconstruction core state, for edits (kept out of the plain result object). */
+/**
+ * Per reconstruction, what an edit needs (the crop, the hull's points, the screen vertices:
+ * typed arrays, kept out of the plain result object). Held here, not in the wasm memory: the
+ * garbage collector sees a typed array's size but not the wasm memory a small wrapper holds, so
+ * the core's objects are freed as soon as they are read (holding them grew the memory ~6 MB a
+ * photo in Node, unbounded until a collection a small JS heap seldom runs).
+ */
 const coreOf = new WeakMap();
 
 const made = Symbol("Smirk.load");
@@ -448,26 +458,35 @@ export class Smirk extends EventTarget {
     const box = options.box == null ? undefined : Float32Array.from(options.box);
     const r = await this.#run((core) => core.reconstructAsync(px.data, px.width, px.height, landmarks, box, seed));
     return guard(() => {
-      const masked = r.masked;
-      const synth = r.synth;
-      const rec = {
-        params: paramsFromJson(r.params),
-        vertices: r.vertices,
-        faces: this.#faces,
-        landmarks: r.landmarks,
-        landmarkIndices: this.#landmarkIndices,
-        cropTransform: r.cropTransform,
-        crop: picture(r.crop, this.imageSize, this.imageSize),
-        render: picture(r.render, this.imageSize, this.imageSize),
-        overlay: picture(r.overlay, r.width, r.height),
-        ...(masked ? { masked: picture(masked, this.imageSize, this.imageSize) } : {}),
-        ...(synth ? { synth: picture(synth, this.imageSize, this.imageSize) } : {}),
-        warnings: r.warnings,
-        timings: JSON.parse(r.timings),
-      };
-      coreOf.set(rec, { r, module: this.#module });
-      return rec;
+      try {
+        return this.#reconstruction(r);
+      } finally {
+        r.free();
+      }
     });
+  }
+
+  /** The JavaScript reconstruction from the core's `r`: its results, and what an edit needs (coreOf). */
+  #reconstruction(r) {
+    const masked = r.masked;
+    const synth = r.synth;
+    const rec = {
+      params: paramsFromJson(r.params),
+      vertices: r.vertices,
+      faces: this.#faces,
+      landmarks: r.landmarks,
+      landmarkIndices: this.#landmarkIndices,
+      cropTransform: r.cropTransform,
+      crop: picture(r.crop, this.imageSize, this.imageSize),
+      render: picture(r.render, this.imageSize, this.imageSize),
+      overlay: picture(r.overlay, r.width, r.height),
+      ...(masked ? { masked: picture(masked, this.imageSize, this.imageSize) } : {}),
+      ...(synth ? { synth: picture(synth, this.imageSize, this.imageSize) } : {}),
+      warnings: r.warnings,
+      timings: JSON.parse(r.timings),
+    };
+    coreOf.set(rec, { crop: r.cropImage, hull: r.hullPoints, screen: r.screenVertices, module: this.#module });
+    return rec;
   }
 
   async edit(reconstruction, changes = {}, options = {}) {
@@ -482,14 +501,20 @@ export class Smirk extends EventTarget {
     const seed = seedOf(options);
     const params = toJson(reconstruction.params);
     const json = toJson(changes);
-    const e = await this.#run((core) => core.editAsync(state.r, params, json, seed));
-    return guard(() => ({
-      render: picture(e.render, this.imageSize, this.imageSize),
-      masked: picture(e.masked, this.imageSize, this.imageSize),
-      synth: picture(e.synth, this.imageSize, this.imageSize),
-      params: paramsFromJson(e.params),
-      timings: JSON.parse(e.timings),
-    }));
+    const e = await this.#run((core) => core.editAsync(state.crop, state.hull, state.screen, params, json, seed));
+    return guard(() => {
+      try {
+        return {
+          render: picture(e.render, this.imageSize, this.imageSize),
+          masked: picture(e.masked, this.imageSize, this.imageSize),
+          synth: picture(e.synth, this.imageSize, this.imageSize),
+          params: paramsFromJson(e.params),
+          timings: JSON.parse(e.timings),
+        };
+      } finally {
+        e.free();
+      }
+    });
   }
 
   async render(params) {

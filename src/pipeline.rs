@@ -702,6 +702,53 @@ impl Smirk {
         params: &FaceParams,
         mask: MaskOptions,
     ) -> Result<Edit> {
+        self.edit_base_async(recon.edit_base(), params, mask).await
+    }
+
+    /// [`Self::edit`] from what an edit needs of its reconstruction ([`Self::edit_base_async`]).
+    pub fn edit_base(
+        &self,
+        recon: EditBase<'_>,
+        params: &FaceParams,
+        mask: MaskOptions,
+    ) -> Result<Edit> {
+        run(self.edit_base_async(recon, params, mask))
+    }
+
+    /// [`Self::edit_async`] from what an edit needs of its reconstruction, held by the caller
+    /// (the npm package keeps it in JavaScript). Errors: parts of the wrong size for this model.
+    pub async fn edit_base_async(
+        &self,
+        recon: EditBase<'_>,
+        params: &FaceParams,
+        mask: MaskOptions,
+    ) -> Result<Edit> {
+        let (s, v) = (self.size, self.flame.num_vertices());
+        for (what, len, want, shape) in [
+            (
+                "reconstruction crop",
+                recon.crop_image.len(),
+                3 * s * s,
+                format!("3x{s}x{s}"),
+            ),
+            (
+                "reconstruction screen vertices",
+                recon.screen_vertices.len(),
+                3 * v,
+                format!("{v}x3"),
+            ),
+        ] {
+            if len != want {
+                return Err(SmirkError::shape(what, shape, format!("{len} values")));
+            }
+        }
+        if recon.hull_points.len() < 3 {
+            return Err(SmirkError::shape(
+                "reconstruction hull points",
+                "at least 3 points".to_string(),
+                format!("{} points", recon.hull_points.len()),
+            ));
+        }
         if self.translator.is_none() {
             return Err(SmirkError::Invalid(
                 "this bundle has no translator weights: edits need the neural renderer".into(),
@@ -711,16 +758,15 @@ impl Smirk {
         let mut clock = Instant::now();
         let placed = self.place(params).await?;
         timings.lap("flame+render", &mut clock);
-        let samples = self.sample(&recon.posed.screen_vertices, mask)?;
+        let samples = self.sample(recon.screen_vertices, mask)?;
         let faces = self.flame.faces();
-        let from =
-            masking::locate_points(&recon.posed.screen_vertices, faces, &samples, self.size)?;
+        let from = masking::locate_points(recon.screen_vertices, faces, &samples, self.size)?;
         let to = masking::locate_points(&placed.screen_vertices, faces, &samples, self.size)?;
         let t = self
             .render_and_translate(
                 placed,
-                &recon.crop_image,
-                &recon.hull_points,
+                recon.crop_image,
+                recon.hull_points,
                 &from,
                 &to,
                 mask,
@@ -986,7 +1032,25 @@ pub struct Summary {
     pub hull_points: Vec<[f32; 2]>,
 }
 
+/// What an edit needs of its reconstruction ([`Reconstruction::edit_base`]): the crop, the
+/// points its hull mask was built from (crop pixels) and the posed mesh's screen vertices.
+#[derive(Debug, Clone, Copy)]
+pub struct EditBase<'a> {
+    pub crop_image: &'a [f32],
+    pub hull_points: &'a [[f32; 2]],
+    pub screen_vertices: &'a [f32],
+}
+
 impl Reconstruction {
+    /// The parts of it an edit reads.
+    pub fn edit_base(&self) -> EditBase<'_> {
+        EditBase {
+            crop_image: &self.crop_image,
+            hull_points: &self.hull_points,
+            screen_vertices: &self.posed.screen_vertices,
+        }
+    }
+
     pub fn summary(&self, image: &RgbImage, mediapipe_indices: &[u32]) -> Summary {
         Summary {
             params: self.params.clone(),

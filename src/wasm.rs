@@ -24,7 +24,7 @@ use crate::error::SmirkError;
 use crate::image_io::RgbImage;
 use crate::io::AssetFiles;
 use crate::params::FaceParams;
-use crate::pipeline::{self, FaceHint, MaskOptions, Smirk, Timings};
+use crate::pipeline::{self, EditBase, FaceHint, MaskOptions, Smirk, Timings};
 
 /// Panics (bugs, never bad input) are logged to the console with their message.
 #[wasm_bindgen(start)]
@@ -239,6 +239,18 @@ fn reconstruct_inputs(
     Ok((image, hint))
 }
 
+/// `N x 2` points from a flat buffer; an odd length is an error saying so.
+fn points2(flat: &[f32]) -> Result<Vec<[f32; 2]>, JsError> {
+    if !flat.len().is_multiple_of(2) {
+        return Err(js(SmirkError::shape(
+            "hull points",
+            "N x 2 values",
+            format!("{} values", flat.len()),
+        )));
+    }
+    Ok(flat.chunks_exact(2).map(|p| [p[0], p[1]]).collect())
+}
+
 fn reconstruction_core(
     smirk: &Smirk,
     image: &RgbImage,
@@ -444,20 +456,30 @@ impl SmirkCore {
         }))
     }
 
-    /// The neural re-render of `rec` with `params_json` (FaceParams JSON, e.g. the
-    /// reconstruction's own) changed by `changes_json` (see `FaceParams::apply_changes_json`).
+    /// The neural re-render of a reconstruction, from the parts of it an edit needs (its
+    /// `cropImage`, `hullPoints` and `screenVertices`, which the caller keeps: nothing of a
+    /// reconstruction need stay in the wasm memory), with `params_json` (FaceParams JSON, e.g.
+    /// the reconstruction's own) changed by `changes_json` (see `FaceParams::apply_changes_json`).
     /// Synchronous: the CPU backend only (see `editAsync`).
     pub fn edit(
         &self,
-        rec: &ReconstructionCore,
+        crop_image: &[f32],
+        hull_points: &[f32],
+        screen_vertices: &[f32],
         params_json: &str,
         changes_json: Option<String>,
         seed: u32,
     ) -> Result<EditCore, JsError> {
         let params = params_from_json(params_json, changes_json)?;
+        let hull = points2(hull_points)?;
+        let base = EditBase {
+            crop_image,
+            hull_points: &hull,
+            screen_vertices,
+        };
         let edit = self
             .smirk()
-            .edit(&rec.rec, &params, mask_options(seed))
+            .edit_base(base, &params, mask_options(seed))
             .map_err(|e| self.engine.fail(e))?;
         edit_core(&params, &edit)
     }
@@ -466,17 +488,25 @@ impl SmirkCore {
     #[wasm_bindgen(js_name = editAsync)]
     pub fn edit_async(
         &self,
-        rec: &ReconstructionCore,
+        crop_image: Vec<f32>,
+        hull_points: &[f32],
+        screen_vertices: Vec<f32>,
         params_json: &str,
         changes_json: Option<String>,
         seed: u32,
     ) -> Result<js_sys::Promise, JsError> {
         let params = params_from_json(params_json, changes_json)?;
-        let (engine, rec) = (self.engine.clone(), rec.rec.clone());
+        let hull = points2(hull_points)?;
+        let engine = self.engine.clone();
         Ok(future_to_promise(async move {
+            let base = EditBase {
+                crop_image: &crop_image,
+                hull_points: &hull,
+                screen_vertices: &screen_vertices,
+            };
             let edit = engine
                 .smirk
-                .edit_async(&rec, &params, mask_options(seed))
+                .edit_base_async(base, &params, mask_options(seed))
                 .await
                 .map_err(|e| engine.fail(e))?;
             Ok(edit_core(&params, &edit)?.into())
@@ -570,6 +600,24 @@ impl ReconstructionCore {
     #[wasm_bindgen(getter)]
     pub fn render(&self) -> Result<Vec<u8>, JsError> {
         rgba224(&self.rec.posed.render.image)
+    }
+
+    /// The 224 crop the encoder saw, CHW in [0, 1]: for `edit`.
+    #[wasm_bindgen(getter, js_name = cropImage)]
+    pub fn crop_image(&self) -> Vec<f32> {
+        self.rec.crop_image.clone()
+    }
+
+    /// The points the hull mask was built from (crop pixels, N x 2 flattened): for `edit`.
+    #[wasm_bindgen(getter, js_name = hullPoints)]
+    pub fn hull_points(&self) -> Vec<f32> {
+        self.rec.hull_points.iter().flatten().copied().collect()
+    }
+
+    /// The posed mesh's screen vertices (V x 3 flattened): for `edit`.
+    #[wasm_bindgen(getter, js_name = screenVertices)]
+    pub fn screen_vertices(&self) -> Vec<f32> {
+        self.rec.posed.screen_vertices.clone()
     }
 
     /// RGBA, the photo's size.

@@ -230,15 +230,26 @@ fn bad_input_is_a_js_error_and_the_instance_still_works() {
     assert_eq!(rec.render().unwrap().len(), 224 * 224 * 4);
     assert_eq!(rec.overlay().len(), w * h * 4);
     let params = rec.params().unwrap();
-    let e = message(
-        core.edit(&rec, &params, Some(r#"{"nose": 1}"#.into()), 0)
-            .err()
-            .unwrap(),
-    );
+    let (crop, hull, screen) = (rec.crop_image(), rec.hull_points(), rec.screen_vertices());
+    let edit = |crop: &[f32], hull: &[f32], screen: &[f32], changes: &str| {
+        core.edit(crop, hull, screen, &params, Some(changes.into()), 0)
+    };
+    let e = message(edit(&crop, &hull, &screen, r#"{"nose": 1}"#).err().unwrap());
     assert!(e.contains("unknown parameter"), "{e}");
-    let edit = core
-        .edit(&rec, &params, Some(r#"{"jaw": 0.3}"#.into()), 0)
-        .unwrap();
+    // The parts an edit needs come from the caller: wrong ones are named.
+    let jaw = r#"{"jaw": 0.3}"#;
+    let e = message(edit(&crop[1..], &hull, &screen, jaw).err().unwrap());
+    assert!(
+        e.contains("reconstruction crop") && e.contains("3x224x224"),
+        "{e}"
+    );
+    let e = message(edit(&crop, &hull, &screen[..30], jaw).err().unwrap());
+    assert!(e.contains("screen vertices") && e.contains("5023x3"), "{e}");
+    let e = message(edit(&crop, &hull[..5], &screen, jaw).err().unwrap());
+    assert!(e.contains("hull points") && e.contains("5 values"), "{e}");
+    let e = message(edit(&crop, &hull[..4], &screen, jaw).err().unwrap());
+    assert!(e.contains("hull points") && e.contains("2 points"), "{e}");
+    let edit = edit(&crop, &hull, &screen, jaw).unwrap();
     assert_eq!(edit.synth().len(), 224 * 224 * 4);
     assert!(core.export_obj(&rec.vertices()).unwrap().starts_with('#'));
 }

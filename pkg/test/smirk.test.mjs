@@ -5,7 +5,10 @@
 
 import { test, before } from "node:test";
 import assert from "node:assert/strict";
-import { readFileSync } from "node:fs";
+import { execFileSync } from "node:child_process";
+import { mkdtempSync, readFileSync, rmSync, writeFileSync } from "node:fs";
+import { tmpdir } from "node:os";
+import { join } from "node:path";
 import { fileURLToPath } from "node:url";
 import { Smirk } from "../index.js";
 
@@ -198,6 +201,40 @@ test("warmUp runs the model once and leaves the instance's results and settings 
     other.free();
   }
   await assert.rejects(() => other.warmUp(), /freed/);
+});
+
+test("nothing of a reconstruction or an edit stays in the wasm memory", () => {
+  // In a process of its own: this one's wasm memory has room to spare from the conversion.
+  const dir = mkdtempSync(join(tmpdir(), "smirk-memory-"));
+  try {
+    writeFileSync(join(dir, "model.bundle"), bundle);
+    writeFileSync(join(dir, "photo.png"), photoBytes());
+    const script = `
+      import { readFileSync } from "node:fs";
+      import { Smirk } from ${JSON.stringify(new URL("../index.js", import.meta.url).href)};
+      import init from ${JSON.stringify(new URL("../wasm/smirk.js", import.meta.url).href)};
+      const smirk = await Smirk.load(readFileSync(process.argv[1]));
+      const memory = (await init()).memory;
+      const photo = new Uint8Array(readFileSync(process.argv[2]));
+      const round = async () => smirk.edit(await smirk.reconstruct(photo), { jaw: 0.2 });
+      for (let i = 0; i < 6; i++) await round();
+      const before = memory.buffer.byteLength;
+      for (let i = 0; i < 14; i++) await round();
+      console.log(JSON.stringify({ before, after: memory.buffer.byteLength }));`;
+    const out = execFileSync(
+      process.execPath,
+      ["--input-type=module", "-e", script, join(dir, "model.bundle"), join(dir, "photo.png")],
+      { encoding: "utf8" },
+    );
+    const { before, after } = JSON.parse(out.trim().split("\n").at(-1));
+    // The memory only grows (its size is the allocator's high-water mark, which settles within
+    // ten rounds or so: 98 -> 115 MB, then flat); holding each reconstruction's core there grew
+    // it ~6 MB a round for good (65 MB over 10), with no collection in between.
+    const grew = (after - before) / 2 ** 20;
+    assert.ok(grew < 24, `the wasm memory grew ${grew.toFixed(1)} MB over 14 reconstructions and edits`);
+  } finally {
+    rmSync(dir, { recursive: true, force: true });
+  }
 });
 
 test("a freed instance says so", async () => {
