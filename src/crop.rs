@@ -8,6 +8,7 @@
 //! Computed in f64 like skimage, so that the uint8 truncation of the official crop agrees.
 
 use crate::error::{Result, SmirkError};
+use crate::image_io::{RgbImage, to_byte};
 
 /// Box scale used at inference (`scale=1.4`).
 pub const INFERENCE_SCALE: f64 = 1.4;
@@ -205,12 +206,31 @@ pub fn crop_rgb8(
     size: usize,
 ) -> Result<Vec<f32>> {
     check_hwc(image.len(), width, height, 3)?;
-    let mut out = warp(|i| image[i] as f64, width, height, 3, tform, size);
+    Ok(crop_bytes(|i| image[i], width, height, tform, size))
+}
+
+/// [`crop_rgb8`] of `image.to_u8()`, each tap's byte made where it is read instead of the
+/// whole photo's first (a crop reads ~600 k of a 2048² photo's 12.6 M values).
+pub fn crop_rgb_image(image: &RgbImage, tform: &CropTransform, size: usize) -> Result<Vec<f32>> {
+    check_hwc(image.data.len(), image.width, image.height, 3)?;
+    let (w, h) = (image.width, image.height);
+    Ok(crop_bytes(|i| to_byte(image.data[i]), w, h, tform, size))
+}
+
+/// The crop of an HWC RGB photo of bytes read through `at`.
+fn crop_bytes(
+    at: impl Fn(usize) -> u8,
+    width: usize,
+    height: usize,
+    tform: &CropTransform,
+    size: usize,
+) -> Vec<f32> {
+    let mut out = warp(|i| at(i) as f64, width, height, 3, tform, size);
     for v in out.iter_mut() {
         // `v.trunc().clamp(0, 255)` for every v but NaN, which a warp of bytes never gives.
         *v = (*v as i32).clamp(0, 255) as f32 / 255.0;
     }
-    Ok(out)
+    out
 }
 
 /// [`warp_to_crop`] reading the image through `at` (an HWC index → its value).
@@ -305,6 +325,43 @@ pub fn paste_to_image(
     tform: &CropTransform,
 ) -> Result<Vec<f32>> {
     check_hwc(photo.len(), width, height, 3)?;
+    check_paste(crop_rgb, alpha, size)?;
+    let mut out = photo.to_vec();
+    paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
+        let o = &mut out[3 * k..3 * k + 3];
+        for c in 0..3 {
+            o[c] = o[c] * (1.0 - x[3]) + x[c];
+        }
+    });
+    Ok(out)
+}
+
+/// [`paste_to_image`] of an [`RgbImage`] as interleaved opaque RGBA bytes, what
+/// `paste_to_image(...)` then [`RgbImage::to_rgba8`] give, without the photo-sized float copy.
+pub fn paste_to_rgba8(
+    photo: &RgbImage,
+    crop_rgb: &[f32],
+    alpha: &[f32],
+    size: usize,
+    tform: &CropTransform,
+) -> Result<Vec<u8>> {
+    let (width, height) = (photo.width, photo.height);
+    check_hwc(photo.data.len(), width, height, 3)?;
+    check_paste(crop_rgb, alpha, size)?;
+    let mut out: Vec<u8> = photo
+        .data
+        .chunks_exact(3)
+        .flat_map(|p| [to_byte(p[0]), to_byte(p[1]), to_byte(p[2]), 255])
+        .collect();
+    paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
+        for c in 0..3 {
+            out[4 * k + c] = to_byte(photo.data[3 * k + c] * (1.0 - x[3]) + x[c]);
+        }
+    });
+    Ok(out)
+}
+
+fn check_paste(crop_rgb: &[f32], alpha: &[f32], size: usize) -> Result<()> {
     let n = size * size;
     if crop_rgb.len() != 3 * n || alpha.len() != n {
         return Err(SmirkError::shape(
@@ -313,6 +370,22 @@ pub fn paste_to_image(
             format!("{} + {} values", crop_rgb.len(), alpha.len()),
         ));
     }
+    Ok(())
+}
+
+/// The paste's per-pixel work: for each photo pixel whose crop position lies in the open square
+/// (−1, size)², `put(pixel index, [r·α, g·α, b·α, α])` sampled bilinearly from the
+/// premultiplied crop (as f32).
+fn paste_each(
+    width: usize,
+    height: usize,
+    crop_rgb: &[f32],
+    alpha: &[f32],
+    size: usize,
+    tform: &CropTransform,
+    mut put: impl FnMut(usize, [f32; 4]),
+) {
+    let n = size * size;
     // Premultiplied crop as HWC with alpha as a fourth channel.
     let mut rgba = vec![0.0f32; 4 * n];
     for k in 0..n {
@@ -321,26 +394,48 @@ pub fn paste_to_image(
         }
         rgba[4 * k + 3] = alpha[k];
     }
-    let mut out = photo.to_vec();
-    let mut px = [0.0f64; 4];
-    for y in 0..height {
-        for x in 0..width {
+    let (xs, ys) = footprint(tform, size, width, height);
+    for y in ys {
+        for x in xs.clone() {
             let q = tform.to_crop([x as f64, y as f64]);
             if q[0] <= -1.0 || q[1] <= -1.0 || q[0] >= size as f64 || q[1] >= size as f64 {
                 continue;
             }
             let taps = Taps::new(size, size, 4, q[0], q[1]);
-            for (c, p) in px.iter_mut().enumerate() {
-                *p = taps.sample(|i| rgba[i] as f64, c);
-            }
-            let a = px[3] as f32;
-            let o = &mut out[3 * (y * width + x)..3 * (y * width + x) + 3];
-            for c in 0..3 {
-                o[c] = o[c] * (1.0 - a) + px[c] as f32;
-            }
+            put(
+                y * width + x,
+                [0, 1, 2, 3].map(|c| taps.sample(|i| rgba[i] as f64, c) as f32),
+            );
         }
     }
-    Ok(out)
+}
+
+/// The photo pixels (columns, rows) that can map into the open square (−1, size)² of crop
+/// pixels: the bounding box of its corners in the photo, a pixel wider each side than rounding
+/// could move them, clipped to the photo. The paste tests each of them; every other pixel would
+/// fail that test (a face is a small part of a large photo: 2048² has 4.2 M pixels).
+fn footprint(
+    tform: &CropTransform,
+    size: usize,
+    width: usize,
+    height: usize,
+) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    let s = size as f64;
+    let corners = [[-1.0, -1.0], [s, -1.0], [-1.0, s], [s, s]].map(|c| tform.to_image(c));
+    let span = |axis: usize, len: usize| {
+        let (lo, hi) = corners
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), c| {
+                (lo.min(c[axis]), hi.max(c[axis]))
+            });
+        if !(lo.is_finite() && hi.is_finite()) {
+            return 0..len;
+        }
+        let lo = (lo.floor() - 1.0).clamp(0.0, len as f64) as usize;
+        let hi = (hi.ceil() + 2.0).clamp(0.0, len as f64) as usize;
+        lo..hi.max(lo)
+    };
+    (span(0, width), span(1, height))
 }
 
 fn check_hwc(len: usize, width: usize, height: usize, channels: usize) -> Result<()> {
@@ -571,6 +666,107 @@ mod tests {
         assert_eq!(out[3 * (12 * w + 20)], 1.0);
         assert_eq!(out[3 * (2 * w + 2)], 0.25);
         assert_eq!(out[3 * (5 * w + 10)], 0.25);
+    }
+
+    #[test]
+    fn paste_tests_only_the_footprint_and_changes_nothing_else() {
+        // Every photo pixel tested, as first written.
+        fn paste_everywhere(
+            photo: &[f32],
+            w: usize,
+            h: usize,
+            rgb: &[f32],
+            alpha: &[f32],
+            size: usize,
+            t: &CropTransform,
+        ) -> Vec<f32> {
+            let n = size * size;
+            let mut rgba = vec![0.0f32; 4 * n];
+            for k in 0..n {
+                for c in 0..3 {
+                    rgba[4 * k + c] = rgb[c * n + k] * alpha[k];
+                }
+                rgba[4 * k + 3] = alpha[k];
+            }
+            let mut out = photo.to_vec();
+            for y in 0..h {
+                for x in 0..w {
+                    let q = t.to_crop([x as f64, y as f64]);
+                    if q[0] <= -1.0 || q[1] <= -1.0 || q[0] >= size as f64 || q[1] >= size as f64 {
+                        continue;
+                    }
+                    let taps = Taps::new(size, size, 4, q[0], q[1]);
+                    let px: Vec<f64> = (0..4).map(|c| taps.sample(|i| rgba[i] as f64, c)).collect();
+                    let a = px[3] as f32;
+                    for c in 0..3 {
+                        let o = &mut out[3 * (y * w + x) + c];
+                        *o = *o * (1.0 - a) + px[c] as f32;
+                    }
+                }
+            }
+            out
+        }
+        let (w, h, size) = (61usize, 47usize, 16usize);
+        let photo: Vec<f32> = (0..w * h * 3)
+            .map(|i| (i * 37 % 101) as f32 / 100.0)
+            .collect();
+        let rgb: Vec<f32> = (0..3 * size * size)
+            .map(|i| (i * 13 % 17) as f32 / 16.0)
+            .collect();
+        let alpha: Vec<f32> = (0..size * size).map(|i| (i * 7 % 5) as f32 / 4.0).collect();
+        // Upright, turned, scaled up and down, partly and wholly outside the photo.
+        for (src, dst) in [
+            ([[10.0, 8.0], [30.0, 8.0]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[20.0, 10.0], [34.0, 24.0]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[50.0, 40.0], [40.0, 46.0]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[-8.0, -6.0], [2.0, -6.0]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[5.0, 5.0], [7.0, 5.5]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[0.0, 0.0], [200.0, 0.0]], [[0.0, 0.0], [15.0, 0.0]]),
+            ([[-90.0, -90.0], [-80.0, -90.0]], [[0.0, 0.0], [15.0, 0.0]]),
+        ] {
+            let t = CropTransform::estimate_similarity(&src, &dst).unwrap();
+            let got = paste_to_image(&photo, w, h, &rgb, &alpha, size, &t).unwrap();
+            let want = paste_everywhere(&photo, w, h, &rgb, &alpha, size, &t);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{src:?}"
+            );
+            // As bytes: what the float paste then to_rgba8 give.
+            let image = RgbImage {
+                width: w,
+                height: h,
+                data: photo.clone(),
+            };
+            let want = RgbImage {
+                width: w,
+                height: h,
+                data: want,
+            }
+            .to_rgba8();
+            assert_eq!(
+                paste_to_rgba8(&image, &rgb, &alpha, size, &t).unwrap(),
+                want,
+                "{src:?}"
+            );
+            // And the crop of a float photo, its bytes made per tap: as of its to_u8().
+            let mut odd = photo.clone();
+            odd[..6].copy_from_slice(&[-0.5, 1.5, f32::NAN, 0.5, 1.0 / 255.0, 0.999]);
+            let image = RgbImage {
+                width: w,
+                height: h,
+                data: odd,
+            };
+            let want = crop_rgb8(&image.to_u8(), w, h, &t, size).unwrap();
+            let got = crop_rgb_image(&image, &t, size).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{src:?}"
+            );
+        }
     }
 
     #[test]

@@ -24,7 +24,7 @@ pub struct RgbImage {
 /// on x86_64's baseline and in wasm, most of the time of converting a photo (which every
 /// `reconstruct` does once). The clamped value is ≥ 0, so rounding half away from zero is its
 /// truncation plus one where the (exact) fraction is ≥ ½.
-fn to_byte(v: f32) -> u8 {
+pub(crate) fn to_byte(v: f32) -> u8 {
     let x = v.clamp(0.0, 1.0) * 255.0;
     let t = x as u8;
     t + u8::from(x - t as f32 >= 0.5)

@@ -584,9 +584,7 @@ impl Smirk {
     ) -> Result<Reconstruction> {
         let mut timings = Timings::default();
         let mut clock = Instant::now();
-        let pixels = image.to_u8();
-        let crop_of =
-            |t: &CropTransform| crop::crop_rgb8(&pixels, image.width, image.height, t, self.size);
+        let crop_of = |t: &CropTransform| crop::crop_rgb_image(image, t, self.size);
         let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
             (Some(l), _) => {
                 check_landmarks(l, image)?;
@@ -954,6 +952,17 @@ impl Smirk {
             data,
         })
     }
+
+    /// [`Self::overlay`] as interleaved opaque RGBA bytes (`overlay(...).to_rgba8()`, without
+    /// the photo-sized float copy between).
+    pub fn overlay_rgba8(
+        &self,
+        image: &RgbImage,
+        crop: &CropTransform,
+        render: &Render,
+    ) -> Result<Vec<u8>> {
+        crop::paste_to_rgba8(image, &render.image, &render.mask, self.size, crop)
+    }
 }
 
 /// MediaPipe landmarks: 478 finite points, at least partly inside the photo.
@@ -1076,8 +1085,7 @@ impl Smirk {
         let crop = CropTransform {
             matrix: s.crop_transform,
         };
-        let crop_image =
-            crop::crop_rgb8(&image.to_u8(), image.width, image.height, &crop, self.size)?;
+        let crop_image = crop::crop_rgb_image(image, &crop, self.size)?;
         self.restore_crop(crop_image, s)
     }
 

@@ -257,10 +257,10 @@ fn reconstruction_core(
     rec: pipeline::Reconstruction,
 ) -> Result<ReconstructionCore, JsError> {
     let overlay = smirk
-        .overlay(image, &rec.crop, &rec.posed.render)
+        .overlay_rgba8(image, &rec.crop, &rec.posed.render)
         .map_err(js)?;
     Ok(ReconstructionCore {
-        overlay: overlay.to_rgba8(),
+        overlay,
         width: image.width,
         height: image.height,
         rec: Rc::new(rec),
