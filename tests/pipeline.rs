@@ -198,6 +198,40 @@ fn edit_changes_the_render() {
     let e = smirk().edit(&rec, &p, MaskOptions::default()).unwrap();
     assert_ne!(e.posed.render.image, rec.posed.render.image);
     assert_eq!(e.synth.len(), 3 * CROP_SIZE * CROP_SIZE);
+    // From the parts a caller keeps (the npm package's path): the same edit; wrong parts named.
+    let base = rec.edit_base();
+    let again = smirk().edit_base(base, &p, MaskOptions::default()).unwrap();
+    assert_eq!(again.synth, e.synth);
+    let wrong = |b: smirk::pipeline::EditBase| {
+        smirk()
+            .edit_base(b, &p, MaskOptions::default())
+            .unwrap_err()
+            .to_string()
+    };
+    let crop = &base.crop_image[1..];
+    let e = wrong(smirk::pipeline::EditBase {
+        crop_image: crop,
+        ..base
+    });
+    assert!(
+        e.contains("reconstruction crop") && e.contains("3x224x224"),
+        "{e}"
+    );
+    let screen = &base.screen_vertices[..9];
+    let e = wrong(smirk::pipeline::EditBase {
+        screen_vertices: screen,
+        ..base
+    });
+    assert!(
+        e.contains("screen vertices") && e.contains("9 values"),
+        "{e}"
+    );
+    let hull = &base.hull_points[..2];
+    let e = wrong(smirk::pipeline::EditBase {
+        hull_points: hull,
+        ..base
+    });
+    assert!(e.contains("hull points") && e.contains("2 points"), "{e}");
 }
 
 #[test]
