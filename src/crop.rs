@@ -348,11 +348,7 @@ pub fn paste_to_rgba8(
     let (width, height) = (photo.width, photo.height);
     check_hwc(photo.data.len(), width, height, 3)?;
     check_paste(crop_rgb, alpha, size)?;
-    let mut out: Vec<u8> = photo
-        .data
-        .chunks_exact(3)
-        .flat_map(|p| [to_byte(p[0]), to_byte(p[1]), to_byte(p[2]), 255])
-        .collect();
+    let mut out = photo.to_rgba8();
     paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
         for c in 0..3 {
             out[4 * k + c] = to_byte(photo.data[3 * k + c] * (1.0 - x[3]) + x[c]);
@@ -375,7 +371,10 @@ fn check_paste(crop_rgb: &[f32], alpha: &[f32], size: usize) -> Result<()> {
 
 /// The paste's per-pixel work: for each photo pixel whose crop position lies in the open square
 /// (−1, size)², `put(pixel index, [r·α, g·α, b·α, α])` sampled bilinearly from the
-/// premultiplied crop (as f32).
+/// premultiplied crop (as f32) — except where every tap has α = 0, whose sample is 0 and which
+/// `put` would leave as it is (a −0.0 photo value aside, which adding that 0 made +0.0): only
+/// crop positions within a pixel of the box of nonzero α are visited, and only the photo
+/// pixels that can map there ([`footprint`]).
 fn paste_each(
     width: usize,
     height: usize,
@@ -394,11 +393,22 @@ fn paste_each(
         }
         rgba[4 * k + 3] = alpha[k];
     }
-    let (xs, ys) = footprint(tform, size, width, height);
+    // Columns and rows of nonzero α (NaN counts), as the open range of positions whose taps
+    // reach them.
+    let (mut lo, mut hi) = ([size; 2], [0usize; 2]);
+    for (k, _) in alpha.iter().enumerate().filter(|(_, a)| **a != 0.0) {
+        let (c, r) = (k % size, k / size);
+        (lo, hi) = ([lo[0].min(c), lo[1].min(r)], [hi[0].max(c), hi[1].max(r)]);
+    }
+    if lo[0] > hi[0] {
+        return;
+    }
+    let (qlo, qhi) = (lo.map(|v| v as f64 - 1.0), hi.map(|v| v as f64 + 1.0));
+    let (xs, ys) = footprint(tform, [qlo, qhi], width, height);
     for y in ys {
         for x in xs.clone() {
             let q = tform.to_crop([x as f64, y as f64]);
-            if q[0] <= -1.0 || q[1] <= -1.0 || q[0] >= size as f64 || q[1] >= size as f64 {
+            if q[0] <= qlo[0] || q[1] <= qlo[1] || q[0] >= qhi[0] || q[1] >= qhi[1] {
                 continue;
             }
             let taps = Taps::new(size, size, 4, q[0], q[1]);
@@ -410,18 +420,23 @@ fn paste_each(
     }
 }
 
-/// The photo pixels (columns, rows) that can map into the open square (−1, size)² of crop
-/// pixels: the bounding box of its corners in the photo, a pixel wider each side than rounding
-/// could move them, clipped to the photo. The paste tests each of them; every other pixel would
-/// fail that test (a face is a small part of a large photo: 2048² has 4.2 M pixels).
+/// The photo pixels (columns, rows) that can map into the crop positions of the box
+/// `[lo, hi]`: the bounding box of its corners in the photo, a pixel wider each side than
+/// rounding could move them, clipped to the photo. The paste tests each of them; every other
+/// pixel would fail that test (a face is a small part of a large photo: 2048² has 4.2 M pixels).
 fn footprint(
     tform: &CropTransform,
-    size: usize,
+    [lo, hi]: [[f64; 2]; 2],
     width: usize,
     height: usize,
 ) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
-    let s = size as f64;
-    let corners = [[-1.0, -1.0], [s, -1.0], [-1.0, s], [s, s]].map(|c| tform.to_image(c));
+    let corners = [
+        [lo[0], lo[1]],
+        [hi[0], lo[1]],
+        [lo[0], hi[1]],
+        [hi[0], hi[1]],
+    ]
+    .map(|c| tform.to_image(c));
     let span = |axis: usize, len: usize| {
         let (lo, hi) = corners
             .iter()
@@ -713,9 +728,22 @@ mod tests {
         let rgb: Vec<f32> = (0..3 * size * size)
             .map(|i| (i * 13 % 17) as f32 / 16.0)
             .collect();
-        let alpha: Vec<f32> = (0..size * size).map(|i| (i * 7 % 5) as f32 / 4.0).collect();
+        // α scattered over the crop; in a box (as a render's mask), zeros inside it; nowhere.
+        let scattered: Vec<f32> = (0..size * size).map(|i| (i * 7 % 5) as f32 / 4.0).collect();
+        let boxed: Vec<f32> = (0..size * size)
+            .map(|i| {
+                let (r, c) = (i / size, i % size);
+                let inside = (4..10).contains(&r) && (5..13).contains(&c) && i % 3 != 0;
+                if inside {
+                    (i % 4 + 1) as f32 / 4.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let none = vec![0.0f32; size * size];
         // Upright, turned, scaled up and down, partly and wholly outside the photo.
-        for (src, dst) in [
+        let transforms = [
             ([[10.0, 8.0], [30.0, 8.0]], [[0.0, 0.0], [15.0, 0.0]]),
             ([[20.0, 10.0], [34.0, 24.0]], [[0.0, 0.0], [15.0, 0.0]]),
             ([[50.0, 40.0], [40.0, 46.0]], [[0.0, 0.0], [15.0, 0.0]]),
@@ -723,10 +751,15 @@ mod tests {
             ([[5.0, 5.0], [7.0, 5.5]], [[0.0, 0.0], [15.0, 0.0]]),
             ([[0.0, 0.0], [200.0, 0.0]], [[0.0, 0.0], [15.0, 0.0]]),
             ([[-90.0, -90.0], [-80.0, -90.0]], [[0.0, 0.0], [15.0, 0.0]]),
-        ] {
+        ];
+        for (alpha, (src, dst)) in [&scattered, &boxed, &none]
+            .into_iter()
+            .flat_map(|a| transforms.map(|t| (a, t)))
+        {
+            let alpha = &alpha[..];
             let t = CropTransform::estimate_similarity(&src, &dst).unwrap();
-            let got = paste_to_image(&photo, w, h, &rgb, &alpha, size, &t).unwrap();
-            let want = paste_everywhere(&photo, w, h, &rgb, &alpha, size, &t);
+            let got = paste_to_image(&photo, w, h, &rgb, alpha, size, &t).unwrap();
+            let want = paste_everywhere(&photo, w, h, &rgb, alpha, size, &t);
             assert!(
                 got.iter()
                     .zip(&want)
@@ -746,7 +779,7 @@ mod tests {
             }
             .to_rgba8();
             assert_eq!(
-                paste_to_rgba8(&image, &rgb, &alpha, size, &t).unwrap(),
+                paste_to_rgba8(&image, &rgb, alpha, size, &t).unwrap(),
                 want,
                 "{src:?}"
             );

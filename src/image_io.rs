@@ -97,10 +97,14 @@ impl RgbImage {
                 format!("{} bytes", data.len()),
             ));
         }
-        let data = data
-            .chunks_exact(channels)
-            .flat_map(|p| [p[0], p[1], p[2]].map(|c| c as f32 / 255.0))
-            .collect();
+        // Filled in place: a flat_map's collect cannot size its buffer and regrows it.
+        let mut out = vec![0.0f32; width * height * 3];
+        for (o, p) in out.chunks_exact_mut(3).zip(data.chunks_exact(channels)) {
+            for (o, &c) in o.iter_mut().zip(p) {
+                *o = c as f32 / 255.0;
+            }
+        }
+        let data = out;
         Ok(RgbImage {
             width,
             height,
@@ -127,10 +131,13 @@ impl RgbImage {
 
     /// As interleaved 8-bit RGBA, opaque (what a canvas `ImageData` holds).
     pub fn to_rgba8(&self) -> Vec<u8> {
-        self.to_u8()
-            .chunks_exact(3)
-            .flat_map(|p| [p[0], p[1], p[2], 255])
-            .collect()
+        let mut out = vec![255u8; self.data.len() / 3 * 4];
+        for (o, p) in out.chunks_exact_mut(4).zip(self.data.chunks_exact(3)) {
+            for (o, &v) in o.iter_mut().zip(p) {
+                *o = to_byte(v);
+            }
+        }
+        out
     }
 
     /// From a planar CHW RGB buffer (renders, network outputs).
