@@ -590,7 +590,7 @@ pub fn masked_image(
 ///
 /// All but the few thousand sampled points are 0, which the noise leaves 0: the stream is
 /// skipped past the normals those would have drawn (Box–Muller's log and cosine on all
-/// 3·size² values, and the ChaCha blocks behind them, were a sixth of a native `reconstruct`),
+/// 3·size² values, and the ChaCha blocks behind them, were an eighth of a native `reconstruct`),
 /// and the patches are drawn round the few centres instead of max-pooling an image of them —
 /// the same stream, the same values as noising and pooling everything.
 pub fn perturb_extra_points(
