@@ -295,7 +295,9 @@ impl Taps {
 }
 
 /// `(x.floor(), x.ceil())` without libm's calls (x86_64's baseline has no rounding
-/// instruction; four calls a crop pixel were most of the crop), the same values for every x.
+/// instruction; four calls a crop pixel were most of the crop), the same values for every x
+/// (bit for bit but the ceiling of x in (−1, 0): +0.0 where libm gives −0.0, which
+/// [`Taps::new`] only compares and casts).
 fn floor_ceil(x: f64) -> (f64, f64) {
     if x.is_nan() || x.abs() >= 4.0e15 {
         // Whole already, infinite or NaN.
