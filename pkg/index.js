@@ -479,7 +479,7 @@ export class Smirk extends EventTarget {
       cropTransform: r.cropTransform,
       crop: picture(r.crop, this.imageSize, this.imageSize),
       render: picture(r.render, this.imageSize, this.imageSize),
-      overlay: picture(r.overlay, r.width, r.height),
+      overlay: picture(r.takeOverlay(), r.width, r.height),
       ...(masked ? { masked: picture(masked, this.imageSize, this.imageSize) } : {}),
       ...(synth ? { synth: picture(synth, this.imageSize, this.imageSize) } : {}),
       warnings: r.warnings,

@@ -8,7 +8,9 @@
 //! Computed in f64 like skimage, so that the uint8 truncation of the official crop agrees.
 
 use crate::error::{Result, SmirkError};
-use crate::image_io::{RgbImage, to_byte};
+use crate::image_io::{Photo, byte_value, to_byte};
+#[cfg(doc)]
+use crate::image_io::{Pixels, RgbImage};
 
 /// Box scale used at inference (`scale=1.4`).
 pub const INFERENCE_SCALE: f64 = 1.4;
@@ -189,6 +191,7 @@ pub fn warp_to_crop(
         width,
         height,
         channels,
+        channels,
         tform,
         size,
     ))
@@ -206,26 +209,42 @@ pub fn crop_rgb8(
     size: usize,
 ) -> Result<Vec<f32>> {
     check_hwc(image.len(), width, height, 3)?;
-    Ok(crop_bytes(|i| image[i], width, height, tform, size))
+    Ok(crop_bytes(|i| image[i], width, height, 3, tform, size))
 }
 
-/// [`crop_rgb8`] of `image.to_u8()`, each tap's byte made where it is read instead of the
-/// whole photo's first (a crop reads ~600 k of a 2048² photo's 12.6 M values).
-pub fn crop_rgb_image(image: &RgbImage, tform: &CropTransform, size: usize) -> Result<Vec<f32>> {
-    check_hwc(image.data.len(), image.width, image.height, 3)?;
-    let (w, h) = (image.width, image.height);
-    Ok(crop_bytes(|i| to_byte(image.data[i]), w, h, tform, size))
+/// [`crop_rgb8`] of a photo: of `image.to_u8()` for an [`RgbImage`], each tap's byte made where
+/// it is read instead of the whole photo's first (a crop reads ~600 k of a 2048² photo's
+/// 12.6 M values); of the bytes themselves for [`Pixels`] (RGB or RGBA).
+pub fn crop_photo<'a>(
+    photo: impl Into<Photo<'a>>,
+    tform: &CropTransform,
+    size: usize,
+) -> Result<Vec<f32>> {
+    Ok(match photo.into() {
+        Photo::Float(image) => {
+            check_hwc(image.data.len(), image.width, image.height, 3)?;
+            let (w, h) = (image.width, image.height);
+            crop_bytes(|i| to_byte(image.data[i]), w, h, 3, tform, size)
+        }
+        Photo::Bytes(p) => {
+            let data = p.data();
+            let (w, h, stride) = (p.width(), p.height(), p.channels());
+            crop_bytes(|i| data[i], w, h, stride, tform, size)
+        }
+    })
 }
 
-/// The crop of an HWC RGB photo of bytes read through `at`.
+/// The crop of an HWC photo of bytes read through `at`, `stride` bytes a pixel (its first three
+/// RGB).
 fn crop_bytes(
     at: impl Fn(usize) -> u8,
     width: usize,
     height: usize,
+    stride: usize,
     tform: &CropTransform,
     size: usize,
 ) -> Vec<f32> {
-    let mut out = warp(|i| at(i) as f64, width, height, 3, tform, size);
+    let mut out = warp(|i| at(i) as f64, width, height, stride, 3, tform, size);
     for v in out.iter_mut() {
         // `v.trunc().clamp(0, 255)` for every v but NaN, which a warp of bytes never gives.
         *v = (*v as i32).clamp(0, 255) as f32 / 255.0;
@@ -233,11 +252,13 @@ fn crop_bytes(
     out
 }
 
-/// [`warp_to_crop`] reading the image through `at` (an HWC index → its value).
+/// [`warp_to_crop`] reading the image through `at` (an HWC index → its value), `stride` values
+/// a pixel of which the first `channels` are warped.
 fn warp(
     at: impl Fn(usize) -> f64,
     width: usize,
     height: usize,
+    stride: usize,
     channels: usize,
     tform: &CropTransform,
     size: usize,
@@ -248,7 +269,7 @@ fn warp(
     for r in 0..size {
         for c in 0..size {
             let [x, y] = apply(&inv, [c as f64, r as f64]);
-            let taps = Taps::new(width, height, channels, x, y);
+            let taps = Taps::new(width, height, stride, x, y);
             for ch in 0..channels {
                 out[ch * n + r * size + c] = taps.sample(&at, ch) as f32;
             }
@@ -291,6 +312,21 @@ impl Taps {
         let top = (1.0 - self.dc) * v(0) + self.dc * v(1);
         let bottom = (1.0 - self.dc) * v(2) + self.dc * v(3);
         (1.0 - self.dr) * top + self.dr * bottom
+    }
+
+    /// [`Taps::sample`] of all four channels of the taps' values `px` (0 outside the image),
+    /// fetched once.
+    fn sample4(&self, px: &[[f32; 4]; 4]) -> [f32; 4] {
+        let (dr, dc) = (self.dr, self.dc);
+        // A plain loop: `array::map`'s closure was not inlined (wasm), a call a photo pixel.
+        let mut out = [0.0; 4];
+        for (c, o) in out.iter_mut().enumerate() {
+            let v = |k: usize| px[k][c] as f64;
+            let top = (1.0 - dc) * v(0) + dc * v(1);
+            let bottom = (1.0 - dc) * v(2) + dc * v(3);
+            *o = ((1.0 - dr) * top + dr * bottom) as f32;
+        }
+        out
     }
 }
 
@@ -338,25 +374,52 @@ pub fn paste_to_image(
     Ok(out)
 }
 
-/// [`paste_to_image`] of an [`RgbImage`] as interleaved opaque RGBA bytes, what
-/// `paste_to_image(...)` then [`RgbImage::to_rgba8`] give, without the photo-sized float copy.
-pub fn paste_to_rgba8(
-    photo: &RgbImage,
+/// [`paste_to_image`] of a photo as interleaved opaque RGBA bytes: what `paste_to_image(...)`
+/// then [`RgbImage::to_rgba8`] give for its floats, without the photo-sized float copy (and
+/// for [`Pixels`], without the photo as floats at all).
+pub fn paste_to_rgba8<'a>(
+    photo: impl Into<Photo<'a>>,
     crop_rgb: &[f32],
     alpha: &[f32],
     size: usize,
     tform: &CropTransform,
 ) -> Result<Vec<u8>> {
-    let (width, height) = (photo.width, photo.height);
-    check_hwc(photo.data.len(), width, height, 3)?;
+    let photo = photo.into();
+    let (width, height) = (photo.width(), photo.height());
     check_paste(crop_rgb, alpha, size)?;
-    let mut out = photo.to_rgba8();
-    paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
-        for c in 0..3 {
-            out[4 * k + c] = to_byte(photo.data[3 * k + c] * (1.0 - x[3]) + x[c]);
+    // The pasted byte of channel `c` of pixel `k`, whose value is `v`.
+    let blend = |v: f32, x: [f32; 4], c: usize| to_byte(v * (1.0 - x[3]) + x[c]);
+    Ok(match photo {
+        Photo::Float(image) => {
+            check_hwc(image.data.len(), width, height, 3)?;
+            let mut out = image.to_rgba8();
+            paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
+                for c in 0..3 {
+                    out[4 * k + c] = blend(image.data[3 * k + c], x, c);
+                }
+            });
+            out
         }
-    });
-    Ok(out)
+        Photo::Bytes(p) => {
+            let (data, stride) = (p.data(), p.channels());
+            let mut out;
+            if stride == 4 {
+                out = data.to_vec();
+                out.chunks_exact_mut(4).for_each(|o| o[3] = 255);
+            } else {
+                out = vec![255u8; width * height * 4];
+                for (o, px) in out.chunks_exact_mut(4).zip(data.chunks_exact(3)) {
+                    (o[0], o[1], o[2]) = (px[0], px[1], px[2]);
+                }
+            }
+            paste_each(width, height, crop_rgb, alpha, size, tform, |k, x| {
+                for c in 0..3 {
+                    out[4 * k + c] = blend(byte_value(data[stride * k + c]), x, c);
+                }
+            });
+            out
+        }
+    })
 }
 
 fn check_paste(crop_rgb: &[f32], alpha: &[f32], size: usize) -> Result<()> {
@@ -387,14 +450,18 @@ fn paste_each(
     mut put: impl FnMut(usize, [f32; 4]),
 ) {
     let n = size * size;
-    // Premultiplied crop as HWC with alpha as a fourth channel.
-    let mut rgba = vec![0.0f32; 4 * n];
-    for k in 0..n {
-        for c in 0..3 {
-            rgba[4 * k + c] = crop_rgb[c * n + k] * alpha[k];
-        }
-        rgba[4 * k + 3] = alpha[k];
-    }
+    // Premultiplied crop, a pixel's channels together with alpha as a fourth.
+    let rgba: Vec<[f32; 4]> = (0..n)
+        .map(|k| {
+            let a = alpha[k];
+            [
+                crop_rgb[k] * a,
+                crop_rgb[n + k] * a,
+                crop_rgb[2 * n + k] * a,
+                a,
+            ]
+        })
+        .collect();
     // Columns and rows of nonzero α (NaN counts), as the open range of positions whose taps
     // reach them.
     let (mut lo, mut hi) = ([size; 2], [0usize; 2]);
@@ -407,19 +474,64 @@ fn paste_each(
     }
     let (qlo, qhi) = (lo.map(|v| v as f64 - 1.0), hi.map(|v| v as f64 + 1.0));
     let (xs, ys) = footprint(tform, [qlo, qhi], width, height);
+    let mut visit = |k: usize, taps: Taps| {
+        let tap = |t: Option<usize>| t.map_or([0.0; 4], |i| rgba[i]);
+        let px = [
+            tap(taps.at[0]),
+            tap(taps.at[1]),
+            tap(taps.at[2]),
+            tap(taps.at[3]),
+        ];
+        // Inside the box too, many of the photo pixels are not the face's.
+        if px.iter().any(|p| p[3] != 0.0) {
+            put(k, taps.sample4(&px));
+        }
+    };
+    let m = tform.matrix;
+    if m[0][1] == 0.0 && m[1][0] == 0.0 {
+        // Unrotated (every crop of landmarks or a box): `to_crop`'s x is `(m00·x + m01·y) +
+        // m02`, and `m01·y` is the same ±0 for every row y ≥ 0 (so `m01` itself), likewise for
+        // y — so a column's taps are found once for all rows, and a row's once.
+        let cols: Vec<_> = xs
+            .clone()
+            .map(|x| axis_taps(m[0][0] * x as f64 + m[0][1] + m[0][2], qlo[0], qhi[0], size))
+            .collect();
+        for y in ys {
+            let qy = m[1][1] * y as f64 + m[1][0] + m[1][2];
+            let Some(([r0, r1], dr)) = axis_taps(qy, qlo[1], qhi[1], size) else {
+                continue;
+            };
+            for (x, col) in xs.clone().zip(&cols) {
+                let Some(([c0, c1], dc)) = *col else {
+                    continue;
+                };
+                let at = |r: Option<usize>, c: Option<usize>| Some(r? * size + c?);
+                let at = [at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)];
+                visit(y * width + x, Taps { at, dr, dc });
+            }
+        }
+        return;
+    }
     for y in ys {
         for x in xs.clone() {
             let q = tform.to_crop([x as f64, y as f64]);
             if q[0] <= qlo[0] || q[1] <= qlo[1] || q[0] >= qhi[0] || q[1] >= qhi[1] {
                 continue;
             }
-            let taps = Taps::new(size, size, 4, q[0], q[1]);
-            put(
-                y * width + x,
-                [0, 1, 2, 3].map(|c| taps.sample(|i| rgba[i] as f64, c) as f32),
-            );
+            visit(y * width + x, Taps::new(size, size, 1, q[0], q[1]));
         }
     }
+}
+
+/// One axis of a [`Taps`] of a `size`-long axis at `q`: the two taps (`None` outside) and the
+/// fraction; `None` where `q` is not in the open range `(lo, hi)`.
+fn axis_taps(q: f64, lo: f64, hi: f64, size: usize) -> Option<([Option<usize>; 2], f64)> {
+    if q <= lo || q >= hi {
+        return None;
+    }
+    let (a, b) = floor_ceil(q);
+    let idx = |v: f64| (v >= 0.0 && v < size as f64).then_some(v as usize);
+    Some(([idx(a), idx(b)], q - a))
 }
 
 /// The photo pixels (columns, rows) that can map into the crop positions of the box
@@ -470,6 +582,7 @@ fn check_hwc(len: usize, width: usize, height: usize, channels: usize) -> Result
 mod tests {
     use super::*;
     use crate::camera::CROP_SIZE;
+    use crate::image_io::{Pixels, RgbImage};
 
     #[test]
     fn box_corners_map_to_crop_corners() {
@@ -794,13 +907,42 @@ mod tests {
                 data: odd,
             };
             let want = crop_rgb8(&image.to_u8(), w, h, &t, size).unwrap();
-            let got = crop_rgb_image(&image, &t, size).unwrap();
+            let got = crop_photo(&image, &t, size).unwrap();
             assert!(
                 got.iter()
                     .zip(&want)
                     .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "{src:?}"
             );
+            // A photo of bytes, RGBA (alpha not read) and RGB, every byte value in it: its
+            // crop and paste read in place are those of its floats.
+            let rgba: Vec<u8> = (0..w * h * 4).map(|i| (i * 37 % 256) as u8).collect();
+            let rgb8: Vec<u8> = rgba
+                .chunks_exact(4)
+                .flat_map(|p| [p[0], p[1], p[2]])
+                .collect();
+            let floats = RgbImage::from_u8(&rgba, w, h, 4).unwrap();
+            let crop = crop_photo(&floats, &t, size).unwrap();
+            let pasted = paste_to_rgba8(&floats, &rgb, alpha, size, &t).unwrap();
+            for (bytes, channels) in [(&rgba, 4), (&rgb8, 3)] {
+                let px = Pixels::with_channels(bytes, w, h, channels).unwrap();
+                let got = crop_photo(px, &t, size).unwrap();
+                assert!(
+                    got.iter()
+                        .zip(&crop)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{src:?} x{channels}"
+                );
+                let got = paste_to_rgba8(px, &rgb, alpha, size, &t).unwrap();
+                assert_eq!(got, pasted, "{src:?} x{channels}");
+            }
+        }
+    }
+
+    #[test]
+    fn bytes_read_back_as_themselves() {
+        for c in 0..=255u8 {
+            assert_eq!(to_byte(byte_value(c)), c);
         }
     }
 

@@ -44,38 +44,63 @@ fn check_size(width: u64, height: u64) -> Result<()> {
     Ok(())
 }
 
+/// Decode PNG, JPEG, WebP or BMP bytes with the size limits.
+fn decode_dynamic(bytes: &[u8]) -> Result<DynamicImage> {
+    if bytes.is_empty() {
+        return Err(SmirkError::format("image", "no bytes"));
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| SmirkError::format("image", e.to_string()))?;
+    if reader.format().is_none() {
+        return Err(SmirkError::format(
+            "image",
+            "not an image (PNG, JPEG, WebP or BMP expected)",
+        ));
+    }
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| SmirkError::format("image", format!("unreadable header: {e}")))?;
+    check_size(w as u64, h as u64)?;
+    let mut reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| SmirkError::format("image", e.to_string()))?;
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(MAX_SIDE);
+    limits.max_image_height = Some(MAX_SIDE);
+    limits.max_alloc = Some(MAX_PIXELS * 16);
+    reader.limits(limits);
+    let img = reader
+        .decode()
+        .map_err(|e| SmirkError::format("image", e.to_string()))?;
+    Ok(img)
+}
+
+/// Decode to opaque interleaved RGBA bytes, width and height: what
+/// `RgbImage::decode(bytes)?.to_rgba8()` gives, without the photo as floats between where
+/// it is 8-bit already.
+pub fn decode_rgba8(bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
+    let img = decode_dynamic(bytes)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let rgb = match img {
+        DynamicImage::ImageLuma8(_)
+        | DynamicImage::ImageLumaA8(_)
+        | DynamicImage::ImageRgb8(_)
+        | DynamicImage::ImageRgba8(_) => img.to_rgb8().into_raw(),
+        _ => return Ok((RgbImage::from_dynamic(&img).to_rgba8(), w, h)),
+    };
+    let mut out = vec![255u8; w * h * 4];
+    for (o, p) in out.chunks_exact_mut(4).zip(rgb.chunks_exact(3)) {
+        o[..3].copy_from_slice(p);
+    }
+    Ok((out, w, h))
+}
+
 impl RgbImage {
     /// Decode PNG, JPEG, WebP or BMP bytes. Grayscale is expanded to RGB, alpha is dropped,
     /// 16-bit and float images are scaled to [0, 1].
     pub fn decode(bytes: &[u8]) -> Result<Self> {
-        if bytes.is_empty() {
-            return Err(SmirkError::format("image", "no bytes"));
-        }
-        let reader = ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| SmirkError::format("image", e.to_string()))?;
-        if reader.format().is_none() {
-            return Err(SmirkError::format(
-                "image",
-                "not an image (PNG, JPEG, WebP or BMP expected)",
-            ));
-        }
-        let (w, h) = reader
-            .into_dimensions()
-            .map_err(|e| SmirkError::format("image", format!("unreadable header: {e}")))?;
-        check_size(w as u64, h as u64)?;
-        let mut reader = ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| SmirkError::format("image", e.to_string()))?;
-        let mut limits = Limits::default();
-        limits.max_image_width = Some(MAX_SIDE);
-        limits.max_image_height = Some(MAX_SIDE);
-        limits.max_alloc = Some(MAX_PIXELS * 16);
-        reader.limits(limits);
-        let img = reader
-            .decode()
-            .map_err(|e| SmirkError::format("image", e.to_string()))?;
-        Ok(Self::from_dynamic(&img))
+        Ok(Self::from_dynamic(&decode_dynamic(bytes)?))
     }
 
     fn from_dynamic(img: &DynamicImage) -> Self {
@@ -89,39 +114,13 @@ impl RgbImage {
 
     /// From interleaved RGBA8 (canvas `ImageData`) or RGB8 pixels.
     pub fn from_u8(data: &[u8], width: usize, height: usize, channels: usize) -> Result<Self> {
-        check_size(width as u64, height as u64)?;
-        if !(channels == 3 || channels == 4) || data.len() != width * height * channels {
-            return Err(SmirkError::shape(
-                "image pixels",
-                format!("{width}x{height}x3 or x4 bytes"),
-                format!("{} bytes", data.len()),
-            ));
-        }
-        // Filled in place: a flat_map's collect cannot size its buffer and regrows it.
-        let mut out = vec![0.0f32; width * height * 3];
-        for (o, p) in out.chunks_exact_mut(3).zip(data.chunks_exact(channels)) {
-            for (o, &c) in o.iter_mut().zip(p) {
-                *o = c as f32 / 255.0;
-            }
-        }
-        let data = out;
-        Ok(RgbImage {
-            width,
-            height,
-            data,
-        })
+        Ok(Pixels::with_channels(data, width, height, channels)?.to_rgb_image())
     }
 
     /// From interleaved RGBA8 or RGB8 pixels, the channel count told by the length (what a
     /// caller with `{data, width, height}` has); any other length is an error naming both.
     pub fn from_pixels(data: &[u8], width: usize, height: usize) -> Result<Self> {
-        let n = width.saturating_mul(height);
-        let channels = if n > 0 && data.len() == n.saturating_mul(3) {
-            3
-        } else {
-            4
-        };
-        Self::from_u8(data, width, height, channels)
+        Ok(Pixels::new(data, width, height)?.to_rgb_image())
     }
 
     /// As 8-bit RGB (rounded, clamped).
@@ -180,6 +179,133 @@ impl RgbImage {
         buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
             .map_err(|e| SmirkError::format("png", e.to_string()))?;
         Ok(out)
+    }
+}
+
+/// Interleaved 8-bit RGB or RGBA pixels of a photo (a canvas's `ImageData`), size checked;
+/// alpha is ignored. Read as `byte / 255`, the values [`RgbImage::from_u8`] makes of them.
+#[derive(Debug, Clone, Copy)]
+pub struct Pixels<'a> {
+    data: &'a [u8],
+    width: usize,
+    height: usize,
+    channels: usize,
+}
+
+impl<'a> Pixels<'a> {
+    /// RGBA8 or RGB8, the channel count told by the length; any other length is an error
+    /// naming both.
+    pub fn new(data: &'a [u8], width: usize, height: usize) -> Result<Self> {
+        let n = width.saturating_mul(height);
+        let channels = if n > 0 && data.len() == n.saturating_mul(3) {
+            3
+        } else {
+            4
+        };
+        Self::with_channels(data, width, height, channels)
+    }
+
+    /// `channels` (3 or 4) bytes a pixel.
+    pub fn with_channels(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        channels: usize,
+    ) -> Result<Self> {
+        check_size(width as u64, height as u64)?;
+        if !(channels == 3 || channels == 4) || data.len() != width * height * channels {
+            return Err(SmirkError::shape(
+                "image pixels",
+                format!("{width}x{height}x3 or x4 bytes"),
+                format!("{} bytes", data.len()),
+            ));
+        }
+        Ok(Pixels {
+            data,
+            width,
+            height,
+            channels,
+        })
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Bytes a pixel: 3 or 4.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// The interleaved bytes.
+    pub fn data(&self) -> &'a [u8] {
+        self.data
+    }
+
+    /// As an [`RgbImage`] (the whole photo widened to f32).
+    pub fn to_rgb_image(&self) -> RgbImage {
+        // Filled in place: a flat_map's collect cannot size its buffer and regrows it.
+        let mut out = vec![0.0f32; self.width * self.height * 3];
+        for (o, p) in out
+            .chunks_exact_mut(3)
+            .zip(self.data.chunks_exact(self.channels))
+        {
+            for (o, &c) in o.iter_mut().zip(p) {
+                *o = byte_value(c);
+            }
+        }
+        RgbImage {
+            width: self.width,
+            height: self.height,
+            data: out,
+        }
+    }
+}
+
+/// A byte's value in [0, 1], as every conversion from bytes makes it.
+pub(crate) fn byte_value(c: u8) -> f32 {
+    c as f32 / 255.0
+}
+
+/// A photo as the pipeline reads it: an [`RgbImage`]'s floats, or the bytes a caller has,
+/// read where they are sampled — widening a 2048² photo to floats, and the overlay back to
+/// bytes, cost more than a whole `reconstruct` in wasm, and 50 MB of a heap that never shrinks.
+/// The two give the same results for the same photo (`to_byte(byte_value(c)) == c`).
+#[derive(Debug, Clone, Copy)]
+pub enum Photo<'a> {
+    Float(&'a RgbImage),
+    Bytes(Pixels<'a>),
+}
+
+impl Photo<'_> {
+    pub fn width(&self) -> usize {
+        match self {
+            Photo::Float(i) => i.width,
+            Photo::Bytes(p) => p.width,
+        }
+    }
+
+    pub fn height(&self) -> usize {
+        match self {
+            Photo::Float(i) => i.height,
+            Photo::Bytes(p) => p.height,
+        }
+    }
+}
+
+impl<'a> From<&'a RgbImage> for Photo<'a> {
+    fn from(image: &'a RgbImage) -> Self {
+        Photo::Float(image)
+    }
+}
+
+impl<'a> From<Pixels<'a>> for Photo<'a> {
+    fn from(pixels: Pixels<'a>) -> Self {
+        Photo::Bytes(pixels)
     }
 }
 
@@ -303,6 +429,45 @@ mod tests {
             .to_string();
         assert!(e.contains("10x10") && e.contains("99 bytes"), "{e}");
         assert!(RgbImage::from_pixels(&[], 0, 0).is_err());
+        let px = Pixels::new(&[255, 0, 0, 9, 0, 255, 0, 9], 2, 1).unwrap();
+        assert_eq!((px.width(), px.height(), px.channels()), (2, 1, 4));
+        assert_eq!(px.to_rgb_image(), rgb);
+        assert!(Pixels::new(&[0; 99], 10, 10).is_err());
+        assert!(Pixels::with_channels(&[0; 8], 2, 1, 2).is_err());
+    }
+
+    #[test]
+    fn decoding_to_bytes_is_decoding_to_floats_then_to_bytes() {
+        use image::{ImageBuffer, Luma, LumaA, Rgb, Rgba};
+        let (w, h) = (23u32, 11u32);
+        let v = |x: u32, y: u32, c: u32| ((x * 37 + y * 101 + c * 53) % 256) as u8;
+        let v16 = |x: u32, y: u32, c: u32| ((x * 3701 + y * 10103 + c * 5309) % 65536) as u16;
+        let images = [
+            DynamicImage::ImageLuma8(ImageBuffer::from_fn(w, h, |x, y| Luma([v(x, y, 0)]))),
+            DynamicImage::ImageLumaA8(ImageBuffer::from_fn(w, h, |x, y| {
+                LumaA([v(x, y, 0), v(x, y, 1)])
+            })),
+            DynamicImage::ImageRgb8(ImageBuffer::from_fn(w, h, |x, y| {
+                Rgb([0, 1, 2].map(|c| v(x, y, c)))
+            })),
+            DynamicImage::ImageRgba8(ImageBuffer::from_fn(w, h, |x, y| {
+                Rgba([0, 1, 2, 3].map(|c| v(x, y, c)))
+            })),
+            DynamicImage::ImageRgb16(ImageBuffer::from_fn(w, h, |x, y| {
+                Rgb([0, 1, 2].map(|c| v16(x, y, c)))
+            })),
+            DynamicImage::ImageLumaA16(ImageBuffer::from_fn(w, h, |x, y| {
+                LumaA([v16(x, y, 0), v16(x, y, 1)])
+            })),
+        ];
+        for img in images {
+            let bytes = png(img.clone());
+            let want = RgbImage::decode(&bytes).unwrap().to_rgba8();
+            let (got, gw, gh) = decode_rgba8(&bytes).unwrap();
+            assert_eq!((gw, gh), (w as usize, h as usize));
+            assert!(got == want, "{:?}", img.color());
+        }
+        assert!(decode_rgba8(b"not an image").is_err());
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::crop::{self, CropTransform, INFERENCE_SCALE};
 use crate::encoder::{InferenceEncoder, SmirkEncoder};
 use crate::error::{Result, SmirkError};
 use crate::flame::{Flame, FlameConfig};
-use crate::image_io::RgbImage;
+use crate::image_io::{Photo, RgbImage};
 use crate::masking::{self, MaskingNoise, MeshSamples};
 use crate::params::FaceParams;
 use crate::render::{self, Render};
@@ -565,10 +565,11 @@ impl Smirk {
         )
     }
 
-    /// Reconstruct the face in `image`.
-    pub fn reconstruct(
+    /// Reconstruct the face in `image` (an [`RgbImage`], or [`crate::image_io::Pixels`]: the
+    /// same results, without the photo widened to floats).
+    pub fn reconstruct<'a>(
         &self,
-        image: &RgbImage,
+        image: impl Into<Photo<'a>>,
         hint: &FaceHint,
         mask: MaskOptions,
     ) -> Result<Reconstruction> {
@@ -576,15 +577,16 @@ impl Smirk {
     }
 
     /// [`Self::reconstruct`], awaiting readbacks.
-    pub async fn reconstruct_async(
+    pub async fn reconstruct_async<'a>(
         &self,
-        image: &RgbImage,
+        image: impl Into<Photo<'a>>,
         hint: &FaceHint,
         mask: MaskOptions,
     ) -> Result<Reconstruction> {
+        let image = image.into();
         let mut timings = Timings::default();
         let mut clock = Instant::now();
-        let crop_of = |t: &CropTransform| crop::crop_rgb_image(image, t, self.size);
+        let crop_of = |t: &CropTransform| crop::crop_photo(image, t, self.size);
         let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
             (Some(l), _) => {
                 check_landmarks(l, image)?;
@@ -596,7 +598,7 @@ impl Smirk {
             (None, Some(b)) => (box_crop(b, image, self.size)?, None),
             (None, None) => (
                 box_crop(
-                    [0.0, 0.0, image.width as f32, image.height as f32],
+                    [0.0, 0.0, image.width() as f32, image.height() as f32],
                     image,
                     self.size,
                 )?,
@@ -954,10 +956,10 @@ impl Smirk {
     }
 
     /// [`Self::overlay`] as interleaved opaque RGBA bytes (`overlay(...).to_rgba8()`, without
-    /// the photo-sized float copy between).
-    pub fn overlay_rgba8(
+    /// the photo-sized float copy between), of an [`RgbImage`] or [`crate::image_io::Pixels`].
+    pub fn overlay_rgba8<'a>(
         &self,
-        image: &RgbImage,
+        image: impl Into<Photo<'a>>,
         crop: &CropTransform,
         render: &Render,
     ) -> Result<Vec<u8>> {
@@ -966,7 +968,7 @@ impl Smirk {
 }
 
 /// MediaPipe landmarks: 478 finite points, at least partly inside the photo.
-fn check_landmarks(l: &[[f32; 2]], image: &RgbImage) -> Result<()> {
+fn check_landmarks(l: &[[f32; 2]], image: Photo) -> Result<()> {
     if l.len() != MEDIAPIPE_POINTS {
         return Err(SmirkError::shape(
             "landmarks",
@@ -984,7 +986,7 @@ fn check_landmarks(l: &[[f32; 2]], image: &RgbImage) -> Result<()> {
 }
 
 /// A face box that is a few pixels large and overlaps the photo; otherwise there is no face.
-fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
+fn check_found(points: &[[f32; 2]], image: Photo) -> Result<()> {
     let (mut x0, mut y0, mut x1, mut y1) = (
         f32::INFINITY,
         f32::INFINITY,
@@ -1002,7 +1004,7 @@ fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
         x1 = x1.max(p[0]);
         y1 = y1.max(p[1]);
     }
-    let (w, h) = (image.width as f32, image.height as f32);
+    let (w, h) = (image.width() as f32, image.height() as f32);
     if x1 - x0 < 4.0 || y1 - y0 < 4.0 || x1 < 0.0 || y1 < 0.0 || x0 > w || y0 > h {
         return Err(SmirkError::Invalid(format!(
             "no face found: landmarks span ({x0:.0}, {y0:.0})–({x1:.0}, {y1:.0}) in a {w}x{h} photo; give a face box or landmarks"
@@ -1012,7 +1014,7 @@ fn check_found(points: &[[f32; 2]], image: &RgbImage) -> Result<()> {
 }
 
 /// The crop of a box (x, y, w, h): its corners as the crop box, at scale 1 (the box is the crop).
-fn box_crop(b: [f32; 4], image: &RgbImage, size: usize) -> Result<CropTransform> {
+fn box_crop(b: [f32; 4], image: Photo, size: usize) -> Result<CropTransform> {
     if b.iter().any(|v| !v.is_finite()) || b[2] < 4.0 || b[3] < 4.0 {
         return Err(SmirkError::Invalid(format!(
             "box {b:?}: need finite x, y and width, height ≥ 4"
@@ -1085,7 +1087,7 @@ impl Smirk {
         let crop = CropTransform {
             matrix: s.crop_transform,
         };
-        let crop_image = crop::crop_rgb_image(image, &crop, self.size)?;
+        let crop_image = crop::crop_photo(image, &crop, self.size)?;
         self.restore_crop(crop_image, s)
     }
 

@@ -21,7 +21,7 @@ use wasm_bindgen_futures::future_to_promise;
 
 use crate::bundle::{self, Bundle, ConvertInfo, Storage};
 use crate::error::SmirkError;
-use crate::image_io::RgbImage;
+use crate::image_io::{self, Pixels, RgbImage};
 use crate::io::AssetFiles;
 use crate::params::FaceParams;
 use crate::pipeline::{self, EditBase, FaceHint, MaskOptions, Smirk, Timings};
@@ -217,16 +217,9 @@ fn mask_options(seed: u32) -> MaskOptions {
     }
 }
 
-/// The photo and face hint of a reconstruct call.
-fn reconstruct_inputs(
-    pixels: &[u8],
-    width: usize,
-    height: usize,
-    landmarks: Option<Vec<f32>>,
-    bbox: Option<Vec<f32>>,
-) -> Result<(RgbImage, FaceHint), JsError> {
-    let image = RgbImage::from_pixels(pixels, width, height).map_err(js)?;
-    let hint = FaceHint {
+/// The face hint of a reconstruct call.
+fn face_hint(landmarks: Option<Vec<f32>>, bbox: Option<Vec<f32>>) -> Result<FaceHint, JsError> {
+    Ok(FaceHint {
         landmarks: landmarks
             .map(|l| FaceHint::landmarks_from_flat(&l))
             .transpose()
@@ -235,8 +228,7 @@ fn reconstruct_inputs(
             .map(|b| FaceHint::bbox_from_slice(&b))
             .transpose()
             .map_err(js)?,
-    };
-    Ok((image, hint))
+    })
 }
 
 /// `N x 2` points from a flat buffer; an odd length is an error saying so.
@@ -253,7 +245,7 @@ fn points2(flat: &[f32]) -> Result<Vec<[f32; 2]>, JsError> {
 
 fn reconstruction_core(
     smirk: &Smirk,
-    image: &RgbImage,
+    image: Pixels,
     rec: pipeline::Reconstruction,
 ) -> Result<ReconstructionCore, JsError> {
     let overlay = smirk
@@ -261,8 +253,8 @@ fn reconstruction_core(
         .map_err(js)?;
     Ok(ReconstructionCore {
         overlay,
-        width: image.width,
-        height: image.height,
+        width: image.width(),
+        height: image.height(),
         rec: Rc::new(rec),
     })
 }
@@ -425,34 +417,39 @@ impl SmirkCore {
         bbox: Option<Vec<f32>>,
         seed: u32,
     ) -> Result<ReconstructionCore, JsError> {
-        let (image, hint) = reconstruct_inputs(pixels, width, height, landmarks, bbox)?;
+        let image = Pixels::new(pixels, width, height).map_err(js)?;
+        let hint = face_hint(landmarks, bbox)?;
         let rec = self
             .smirk()
-            .reconstruct(&image, &hint, mask_options(seed))
+            .reconstruct(image, &hint, mask_options(seed))
             .map_err(|e| self.engine.fail(e))?;
-        reconstruction_core(self.smirk(), &image, rec)
+        reconstruction_core(self.smirk(), image, rec)
     }
 
     /// `reconstruct` on any backend: a Promise of a `ReconstructionCore`.
     #[wasm_bindgen(js_name = reconstructAsync)]
     pub fn reconstruct_async(
         &self,
-        pixels: &[u8],
+        pixels: Vec<u8>,
         width: usize,
         height: usize,
         landmarks: Option<Vec<f32>>,
         bbox: Option<Vec<f32>>,
         seed: u32,
     ) -> Result<js_sys::Promise, JsError> {
-        let (image, hint) = reconstruct_inputs(pixels, width, height, landmarks, bbox)?;
+        // Checked here, so that bad pixels throw rather than reject; the bytes move into the
+        // future (taken as a Vec: wasm-bindgen's copy into the wasm memory is the only one).
+        Pixels::new(&pixels, width, height).map_err(js)?;
+        let hint = face_hint(landmarks, bbox)?;
         let engine = self.engine.clone();
         Ok(future_to_promise(async move {
+            let image = Pixels::new(&pixels, width, height).map_err(js)?;
             let rec = engine
                 .smirk
-                .reconstruct_async(&image, &hint, mask_options(seed))
+                .reconstruct_async(image, &hint, mask_options(seed))
                 .await
                 .map_err(|e| engine.fail(e))?;
-            Ok(reconstruction_core(&engine.smirk, &image, rec)?.into())
+            Ok(reconstruction_core(&engine.smirk, image, rec)?.into())
         }))
     }
 
@@ -620,10 +617,11 @@ impl ReconstructionCore {
         self.rec.posed.screen_vertices.clone()
     }
 
-    /// RGBA, the photo's size.
-    #[wasm_bindgen(getter)]
-    pub fn overlay(&self) -> Vec<u8> {
-        self.overlay.clone()
+    /// The overlay (RGBA, the photo's size), moved out: a copy of a photo-sized buffer would
+    /// cost as much again in the wasm memory. Once; later calls give an empty array.
+    #[wasm_bindgen(js_name = takeOverlay)]
+    pub fn take_overlay(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.overlay)
     }
 
     #[wasm_bindgen(getter)]
@@ -750,11 +748,11 @@ pub fn convert(
 /// Decode PNG, JPEG, WebP or BMP bytes to RGBA (for callers without a canvas, e.g. Node).
 #[wasm_bindgen(js_name = decodeImage)]
 pub fn decode_image(bytes: &[u8]) -> Result<DecodedImage, JsError> {
-    let img = RgbImage::decode(bytes).map_err(js)?;
+    let (data, width, height) = image_io::decode_rgba8(bytes).map_err(js)?;
     Ok(DecodedImage {
-        data: img.to_rgba8(),
-        width: img.width,
-        height: img.height,
+        data,
+        width,
+        height,
     })
 }
 

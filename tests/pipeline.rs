@@ -12,7 +12,7 @@ use common::*;
 use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::camera::CROP_SIZE;
 use smirk::flame::FlameConfig;
-use smirk::image_io::RgbImage;
+use smirk::image_io::{Pixels, RgbImage};
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk::views::View;
@@ -72,6 +72,22 @@ fn reconstruct_gives_every_output_and_is_deterministic() {
     let r = smirk().restore(&img, &s).unwrap();
     assert_eq!(r.posed.vertices, a.posed.vertices);
     assert_eq!(r.crop_image, a.crop_image);
+    // The photo's bytes, read in place (the wasm package's path), give the same reconstruction
+    // and overlay as its floats.
+    let rgba = img.to_rgba8();
+    let px = Pixels::new(&rgba, img.width, img.height).unwrap();
+    let c = smirk()
+        .reconstruct(px, &hint, MaskOptions::default())
+        .unwrap();
+    assert_eq!(
+        (&c.crop_image, &c.params, &c.synth),
+        (&a.crop_image, &a.params, &a.synth)
+    );
+    let render = &a.posed.render;
+    assert_eq!(
+        smirk().overlay_rgba8(px, &a.crop, render).unwrap(),
+        smirk().overlay(&img, &a.crop, render).unwrap().to_rgba8()
+    );
 }
 
 #[test]

@@ -225,10 +225,11 @@ fn bad_input_is_a_js_error_and_the_instance_still_works() {
     console_log!("NaN landmarks: {e}");
     assert!(e.contains("landmark 3"), "{e}");
 
-    let rec = core.reconstruct(&rgba, w, h, None, None, 0).unwrap();
+    let mut rec = core.reconstruct(&rgba, w, h, None, None, 0).unwrap();
     assert_eq!(rec.vertices().len(), 5023 * 3);
     assert_eq!(rec.render().unwrap().len(), 224 * 224 * 4);
-    assert_eq!(rec.overlay().len(), w * h * 4);
+    assert_eq!(rec.take_overlay().len(), w * h * 4);
+    assert!(rec.take_overlay().is_empty());
     let params = rec.params().unwrap();
     let (crop, hull, screen) = (rec.crop_image(), rec.hull_points(), rec.screen_vertices());
     let edit = |crop: &[f32], hull: &[f32], screen: &[f32], changes: &str| {
