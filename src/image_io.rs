@@ -173,12 +173,7 @@ impl RgbImage {
 
     /// Encode as PNG.
     pub fn to_png(&self) -> Result<Vec<u8>> {
-        let buf = image::RgbImage::from_raw(self.width as u32, self.height as u32, self.to_u8())
-            .ok_or_else(|| SmirkError::Invalid("image buffer size".into()))?;
-        let mut out = Vec::new();
-        buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
-            .map_err(|e| SmirkError::format("png", e.to_string()))?;
-        Ok(out)
+        rgb8_png(self.to_u8(), self.width, self.height)
     }
 }
 
@@ -264,6 +259,24 @@ impl<'a> Pixels<'a> {
             data: out,
         }
     }
+}
+
+/// Encode interleaved RGB bytes as PNG.
+fn rgb8_png(rgb: Vec<u8>, width: usize, height: usize) -> Result<Vec<u8>> {
+    let buf = image::RgbImage::from_raw(width as u32, height as u32, rgb)
+        .ok_or_else(|| SmirkError::Invalid("image buffer size".into()))?;
+    let mut out = Vec::new();
+    buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+        .map_err(|e| SmirkError::format("png", e.to_string()))?;
+    Ok(out)
+}
+
+/// Encode interleaved RGBA bytes as an RGB PNG (alpha dropped): what [`RgbImage::to_png`]
+/// writes of the same picture.
+pub fn rgba8_to_rgb_png(rgba: &[u8], width: usize, height: usize) -> Result<Vec<u8>> {
+    Pixels::with_channels(rgba, width, height, 4)?;
+    let rgb = rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]);
+    rgb8_png(rgb.collect(), width, height)
 }
 
 /// A byte's value in [0, 1], as every conversion from bytes makes it.
@@ -468,6 +481,18 @@ mod tests {
             assert!(got == want, "{:?}", img.color());
         }
         assert!(decode_rgba8(b"not an image").is_err());
+    }
+
+    #[test]
+    fn an_rgba_png_is_the_rgb_images_png() {
+        let img = RgbImage {
+            width: 3,
+            height: 2,
+            data: (0..18).map(|i| i as f32 / 17.0).collect(),
+        };
+        let png = rgba8_to_rgb_png(&img.to_rgba8(), 3, 2).unwrap();
+        assert_eq!(png, img.to_png().unwrap());
+        assert!(rgba8_to_rgb_png(&[0; 23], 3, 2).is_err());
     }
 
     #[test]

@@ -14,7 +14,7 @@ use smirk::camera::{self, CROP_SIZE};
 use smirk::device::parse_device;
 use smirk::error::{Result, SmirkError};
 use smirk::flame::{Flame, FlameConfig, FlameParams};
-use smirk::image_io::RgbImage;
+use smirk::image_io::{self, Pixels, RgbImage};
 use smirk::io::{self, ArrayData, AssetFiles, NdArray, fs};
 use smirk::model_data::{FlameData, SmirkAssets};
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk, Summary};
@@ -417,14 +417,16 @@ fn run(cmd: Command) -> Result<()> {
             let device = parse_device(&device.device)?;
             let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
             read.apply(&smirk)?;
-            let photo = RgbImage::decode(&fs::read(&image)?)?;
+            // As bytes: a 12-megapixel photo is 36 MB so, 144 MB as floats.
+            let (bytes, width, height) = image_io::decode_rgba8(&fs::read(&image)?)?;
+            let photo = Pixels::new(&bytes, width, height)?;
             let landmarks = landmarks.map(|p| read_landmarks(&p)).transpose()?;
             let t = Instant::now();
             let mask = MaskOptions {
                 seed,
                 ..MaskOptions::default()
             };
-            let rec = smirk.reconstruct(&photo, &FaceHint { landmarks, bbox }, mask)?;
+            let rec = smirk.reconstruct(photo, &FaceHint { landmarks, bbox }, mask)?;
             let elapsed = t.elapsed();
             for w in &rec.warnings {
                 eprintln!("warning: {w}");
@@ -433,7 +435,7 @@ fn run(cmd: Command) -> Result<()> {
                 path: out.display().to_string(),
                 source,
             })?;
-            let summary = rec.summary(&photo, &b.assets.mediapipe_indices);
+            let summary = rec.summary(photo, &b.assets.mediapipe_indices);
             let json = serde_json::to_string_pretty(&summary)
                 .map_err(|e| SmirkError::Invalid(e.to_string()))?;
             fs::write(&out.join("params.json"), json.as_bytes())?;
@@ -443,11 +445,10 @@ fn run(cmd: Command) -> Result<()> {
             )?;
             write_chw(&out.join("render.png"), &rec.posed.render.image)?;
             write_chw(&out.join("crop.png"), &rec.crop_image)?;
+            let overlay = smirk.overlay_rgba8(photo, &rec.crop, &rec.posed.render)?;
             fs::write(
                 &out.join("overlay.png"),
-                &smirk
-                    .overlay(&photo, &rec.crop, &rec.posed.render)?
-                    .to_png()?,
+                &image_io::rgba8_to_rgb_png(&overlay, width, height)?,
             )?;
             if let (Some(m), Some(s)) = (&rec.masked, &rec.synth) {
                 write_chw(&out.join("masked.png"), m)?;

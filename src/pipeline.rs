@@ -1062,11 +1062,12 @@ impl Reconstruction {
         }
     }
 
-    pub fn summary(&self, image: &RgbImage, mediapipe_indices: &[u32]) -> Summary {
+    pub fn summary<'a>(&self, image: impl Into<Photo<'a>>, mediapipe_indices: &[u32]) -> Summary {
+        let image = image.into();
         Summary {
             params: self.params.clone(),
             crop_transform: self.crop.matrix,
-            image_size: [image.width, image.height],
+            image_size: [image.width(), image.height()],
             landmarks_mp_image: self.landmarks_mp_image.clone(),
             landmarks_mp_indices: mediapipe_indices.to_vec(),
             hull_points: self.hull_points.clone(),
