@@ -82,7 +82,7 @@ pub(super) const TILED: bool = cfg!(all(target_arch = "wasm32", target_feature =
 
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product
 /// `out[pixels×cout] = x[pixels×cin] · wᵀ`. Natively by the `gemm` crate, then bias, activation
-/// and skip in one pass (inside [`fused_block`] by [`pointwise_avx512`], which is slower than
+/// and skip in one pass (inside [`fused_block`] by `pointwise_avx512`, which is slower than
 /// gemm on the small deep maps it is not used for); in wasm by `kernels::tiled`, which is
 /// faster there than gemm's SIMD128.
 #[derive(Debug, Clone)]
