@@ -101,11 +101,15 @@ impl Drop for Fmap {
     }
 }
 
-// Buffers handed back by finished layers for the next ones (per thread, at most `POOL_MAX`
-// buffers and `POOL_MAX_FLOATS` floats):
-// in steady state a forward pass neither allocates nor zero-fills its maps.
-thread_local! {
-    static POOL: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+// Buffers handed back by finished layers for the next ones (at most `POOL_MAX` buffers and
+// `POOL_MAX_FLOATS` floats): in steady state a forward pass neither allocates nor zero-fills
+// its maps. One pool for all threads: with `threads`, maps made on one worker and dropped on
+// the other left a per-thread pool short on one side and full on the other.
+static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+
+fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<f32>>) -> R) -> R {
+    // A panic while the pool was held leaves it as consistent as ever (a list of buffers).
+    f(&mut POOL.lock().unwrap_or_else(|e| e.into_inner()))
 }
 const POOL_MAX: usize = 48;
 /// At most this many floats (64 MiB) held: beyond that, freed maps go back to the allocator.
@@ -115,8 +119,7 @@ const POOL_MAX_FLOATS: usize = 16 << 20;
 /// floats first (a layer of the last forward pass that asked for the same size), which
 /// [`scratch`] hands out without zero-filling.
 fn pooled(n: usize) -> Option<Vec<f32>> {
-    POOL.with(|p| {
-        let mut p = p.borrow_mut();
+    with_pool(|p| {
         let best = (0..p.len())
             .filter(|&i| p[i].capacity() >= n)
             .min_by_key(|&i| (p[i].len() != n, p[i].capacity()));
@@ -159,8 +162,7 @@ fn recycle(v: Vec<f32>) {
     if v.capacity() == 0 {
         return;
     }
-    POOL.with(|p| {
-        let mut p = p.borrow_mut();
+    with_pool(|p| {
         let held: usize = p.iter().map(Vec::capacity).sum();
         if p.len() < POOL_MAX && held + v.capacity() <= POOL_MAX_FLOATS {
             p.push(v);
