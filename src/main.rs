@@ -472,10 +472,11 @@ fn run(cmd: Command) -> Result<()> {
         } => {
             let device = parse_device(&device.device)?;
             let (_, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
-            let photo = RgbImage::decode(&fs::read(&image)?)?;
+            let (bytes, width, height) = image_io::decode_rgba8(&fs::read(&image)?)?;
+            let photo = Pixels::new(&bytes, width, height)?;
             let summary: Summary = serde_json::from_slice(&fs::read(&params)?)
                 .map_err(|e| SmirkError::format(params.display().to_string(), e.to_string()))?;
-            let rec = smirk.restore(&photo, &summary)?;
+            let rec = smirk.restore(photo, &summary)?;
             let mut edited = summary.params.clone();
             edited.apply_edits(&set)?;
             let t = Instant::now();
@@ -645,13 +646,15 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
         let pts: Vec<[f32; 2]> = (0..p)
             .map(|j| [lm[(i * p + j) * d], lm[(i * p + j) * d + 1]])
             .collect();
-        let photo = RgbImage::decode(&fs::read(&args.data.join("images").join(name))?)
-            .map_err(|e| SmirkError::format(name.clone(), e.to_string()))?;
+        let (bytes, width, height) =
+            image_io::decode_rgba8(&fs::read(&args.data.join("images").join(name))?)
+                .map_err(|e| SmirkError::format(name.clone(), e.to_string()))?;
+        let photo = Pixels::new(&bytes, width, height)?;
         let hint = FaceHint {
             landmarks: Some(pts.clone()),
             bbox: None,
         };
-        let rec = smirk.reconstruct(&photo, &hint, MaskOptions::default())?;
+        let rec = smirk.reconstruct(photo, &hint, MaskOptions::default())?;
         let e = nme(&rec.landmarks_mp_image, &pts, idx)?;
         let mouth = mouth_opening(&rec, idx)?;
         // NaN where the model lacks the nose base (then that correlation is n/a).

@@ -1077,12 +1077,14 @@ impl Reconstruction {
 
 impl Smirk {
     /// Rebuild a reconstruction of `image` from its summary (no encoder run).
-    pub fn restore(&self, image: &RgbImage, s: &Summary) -> Result<Reconstruction> {
-        if s.image_size != [image.width, image.height] {
+    pub fn restore<'a>(&self, image: impl Into<Photo<'a>>, s: &Summary) -> Result<Reconstruction> {
+        let image = image.into();
+        let (w, h) = (image.width(), image.height());
+        if s.image_size != [w, h] {
             return Err(SmirkError::shape(
                 "photo for these parameters",
                 format!("{}x{}", s.image_size[0], s.image_size[1]),
-                format!("{}x{}", image.width, image.height),
+                format!("{w}x{h}"),
             ));
         }
         let crop = CropTransform {
