@@ -141,7 +141,7 @@ async function pixelsOf(image) {
     return guard(() => {
       const d = decodeImage(bytesOf(image, "image"));
       try {
-        return { data: d.data, width: d.width, height: d.height };
+        return { data: d.takeData(), width: d.width, height: d.height };
       } finally {
         d.free(); // at once: the collector cannot see the wasm memory it holds (see coreOf)
       }

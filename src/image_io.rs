@@ -82,17 +82,21 @@ fn decode_dynamic(bytes: &[u8]) -> Result<DynamicImage> {
 pub fn decode_rgba8(bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
     let img = decode_dynamic(bytes)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let rgb = match img {
-        DynamicImage::ImageLuma8(_)
-        | DynamicImage::ImageLumaA8(_)
-        | DynamicImage::ImageRgb8(_)
-        | DynamicImage::ImageRgba8(_) => img.to_rgb8().into_raw(),
-        _ => return Ok((RgbImage::from_dynamic(&img).to_rgba8(), w, h)),
+    let opaque = |src: &[u8], stride: usize| {
+        let mut out = vec![255u8; w * h * 4];
+        for (o, p) in out.chunks_exact_mut(4).zip(src.chunks_exact(stride)) {
+            (o[0], o[1], o[2]) = (p[0], p[1], p[2]);
+        }
+        out
     };
-    let mut out = vec![255u8; w * h * 4];
-    for (o, p) in out.chunks_exact_mut(4).zip(rgb.chunks_exact(3)) {
-        o[..3].copy_from_slice(p);
-    }
+    let out = match &img {
+        DynamicImage::ImageRgb8(b) => opaque(b.as_raw(), 3),
+        DynamicImage::ImageRgba8(b) => opaque(b.as_raw(), 4),
+        DynamicImage::ImageLuma8(_) | DynamicImage::ImageLumaA8(_) => {
+            opaque(img.to_rgb8().as_raw(), 3)
+        }
+        _ => RgbImage::from_dynamic(&img).to_rgba8(),
+    };
     Ok((out, w, h))
 }
 

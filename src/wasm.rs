@@ -766,9 +766,11 @@ pub struct DecodedImage {
 
 #[wasm_bindgen]
 impl DecodedImage {
-    #[wasm_bindgen(getter)]
-    pub fn data(&self) -> Vec<u8> {
-        self.data.clone()
+    /// The pixels, moved out (a photo-sized copy would cost as much again in the wasm
+    /// memory). Once; later calls give an empty array.
+    #[wasm_bindgen(js_name = takeData)]
+    pub fn take_data(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.data)
     }
     #[wasm_bindgen(getter)]
     pub fn width(&self) -> usize {

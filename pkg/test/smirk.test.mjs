@@ -82,7 +82,7 @@ test("reconstruct gives typed arrays and pictures of the documented shapes", () 
 test("pixels and encoded bytes of the same photo give the same reconstruction", async () => {
   const { decodeImage } = await import("../wasm/smirk.js");
   const d = decodeImage(photoBytes());
-  const again = await smirk.reconstruct({ data: d.data, width: d.width, height: d.height });
+  const again = await smirk.reconstruct({ data: d.takeData(), width: d.width, height: d.height });
   assert.deepEqual(again.params, rec.params);
   assert.deepEqual(again.synth.data, rec.synth.data);
 });
