@@ -17,7 +17,7 @@ use smirk::device::to_host as host;
 use smirk::encoder::{EncoderConfig, SmirkEncoder};
 use smirk::error::{Result, SmirkError};
 use smirk::flame::FlameConfig;
-use smirk::image_io::RgbImage;
+use smirk::image_io::{self, Pixels};
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk::render;
@@ -356,24 +356,20 @@ pub fn run(
         Component::Pipeline => {
             let mut b = read_bundle(req.bundle.as_deref(), label)?;
             let smirk = Smirk::from_bundle_taking_weights(&mut b, device, device)?;
-            let photo = match &req.image {
-                Some(p) => RgbImage::decode(&smirk::io::fs::read(p)?)?,
-                None => {
-                    // A mid-grey 256x256 picture: the timings do not depend on the content.
-                    RgbImage {
-                        width: 256,
-                        height: 256,
-                        data: vec![0.5; 256 * 256 * 3],
-                    }
-                }
+            // As the CLI and the npm package read a photo: its bytes.
+            let (bytes, width, height) = match &req.image {
+                Some(p) => image_io::decode_rgba8(&smirk::io::fs::read(p)?)?,
+                // A mid-grey 256x256 picture: the timings do not depend on the content.
+                None => (vec![128; 256 * 256 * 4], 256, 256),
             };
+            let photo = Pixels::new(&bytes, width, height)?;
             let bbox = match &req.landmarks {
                 Some(_) => None,
                 None => Some([
-                    photo.width as f32 * 0.2,
-                    photo.height as f32 * 0.2,
-                    photo.width as f32 * 0.6,
-                    photo.height as f32 * 0.6,
+                    width as f32 * 0.2,
+                    height as f32 * 0.2,
+                    width as f32 * 0.6,
+                    height as f32 * 0.6,
                 ]),
             };
             let hint = FaceHint {
@@ -381,13 +377,13 @@ pub fn run(
                 bbox,
             };
             let mask = MaskOptions::default();
-            extra.insert("image".into(), json!([photo.width, photo.height]));
+            extra.insert("image".into(), json!([width, height]));
             extra.insert("landmarks".into(), json!(req.landmarks.is_some()));
             match &req.edit {
                 None => {
                     extra.insert("mode".into(), json!("reconstruct"));
                     measure(label, req.plan, || {
-                        let rec = smirk.reconstruct(&photo, &hint, mask)?;
+                        let rec = smirk.reconstruct(photo, &hint, mask)?;
                         Ok(rec.timings.stages)
                     })?
                 }
@@ -397,7 +393,7 @@ pub fn run(
                             "--edit needs a bundle with translator weights".into(),
                         ));
                     }
-                    let rec = smirk.reconstruct(&photo, &hint, mask)?;
+                    let rec = smirk.reconstruct(photo, &hint, mask)?;
                     let mut params = rec.params.clone();
                     params.apply_edits(edits)?;
                     extra.insert("mode".into(), json!("edit"));

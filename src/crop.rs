@@ -266,13 +266,32 @@ fn warp(
     let inv = tform.inverse().matrix;
     let n = size * size;
     let mut out = vec![0.0f32; channels * n];
+    let mut put = |k: usize, taps: Taps| {
+        for ch in 0..channels {
+            out[ch * n + k] = taps.sample(&at, ch) as f32;
+        }
+    };
+    if inv[0][1] == 0.0 && inv[1][0] == 0.0 {
+        // Unrotated (every crop of landmarks, a box or the test-time views): a column's taps
+        // are the same on every row and a row's on every column (see `paste_each`).
+        let cols: Vec<_> = (0..size)
+            .map(|c| axis(inv[0][0] * c as f64 + inv[0][1] + inv[0][2], width))
+            .collect();
+        for r in 0..size {
+            let (rows, dr) = axis(inv[1][1] * r as f64 + inv[1][0] + inv[1][2], height);
+            for (c, &(cols, dc)) in cols.iter().enumerate() {
+                put(
+                    r * size + c,
+                    Taps::of_axes(rows, cols, dr, dc, width, stride),
+                );
+            }
+        }
+        return out;
+    }
     for r in 0..size {
         for c in 0..size {
             let [x, y] = apply(&inv, [c as f64, r as f64]);
-            let taps = Taps::new(width, height, stride, x, y);
-            for ch in 0..channels {
-                out[ch * n + r * size + c] = taps.sample(&at, ch) as f32;
-            }
+            put(r * size + c, Taps::new(width, height, stride, x, y));
         }
     }
     out
@@ -303,6 +322,24 @@ impl Taps {
             ],
             dr: y - minr,
             dc: x - minc,
+        }
+    }
+
+    /// [`Taps::new`] from its two axes ([`axis`]) of an image `width` wide, `stride` values a
+    /// pixel.
+    fn of_axes(
+        [r0, r1]: [Option<usize>; 2],
+        [c0, c1]: [Option<usize>; 2],
+        dr: f64,
+        dc: f64,
+        width: usize,
+        stride: usize,
+    ) -> Taps {
+        let at = |r: Option<usize>, c: Option<usize>| Some((r? * width + c?) * stride);
+        Taps {
+            at: [at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)],
+            dr,
+            dc,
         }
     }
 
@@ -498,16 +535,14 @@ fn paste_each(
             .collect();
         for y in ys {
             let qy = m[1][1] * y as f64 + m[1][0] + m[1][2];
-            let Some(([r0, r1], dr)) = axis_taps(qy, qlo[1], qhi[1], size) else {
+            let Some((rows, dr)) = axis_taps(qy, qlo[1], qhi[1], size) else {
                 continue;
             };
             for (x, col) in xs.clone().zip(&cols) {
-                let Some(([c0, c1], dc)) = *col else {
+                let Some((cols, dc)) = *col else {
                     continue;
                 };
-                let at = |r: Option<usize>, c: Option<usize>| Some(r? * size + c?);
-                let at = [at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)];
-                visit(y * width + x, Taps { at, dr, dc });
+                visit(y * width + x, Taps::of_axes(rows, cols, dr, dc, size, 1));
             }
         }
         return;
@@ -526,12 +561,16 @@ fn paste_each(
 /// One axis of a [`Taps`] of a `size`-long axis at `q`: the two taps (`None` outside) and the
 /// fraction; `None` where `q` is not in the open range `(lo, hi)`.
 fn axis_taps(q: f64, lo: f64, hi: f64, size: usize) -> Option<([Option<usize>; 2], f64)> {
-    if q <= lo || q >= hi {
-        return None;
-    }
+    // Not `lo < q < hi`: a NaN position is not outside (as `paste_each`'s test of it).
+    (!(q <= lo || q >= hi)).then(|| axis(q, size))
+}
+
+/// One axis of [`Taps::new`] at `q` on a `len`-long axis: the two taps (`None` outside) and
+/// the fraction.
+fn axis(q: f64, len: usize) -> ([Option<usize>; 2], f64) {
     let (a, b) = floor_ceil(q);
-    let idx = |v: f64| (v >= 0.0 && v < size as f64).then_some(v as usize);
-    Some(([idx(a), idx(b)], q - a))
+    let idx = |v: f64| (v >= 0.0 && v < len as f64).then_some(v as usize);
+    ([idx(a), idx(b)], q - a)
 }
 
 /// The photo pixels (columns, rows) that can map into the crop positions of the box
@@ -710,8 +749,9 @@ mod tests {
         let (w, h) = (37usize, 29usize);
         let bytes: Vec<u8> = (0..w * h * 3).map(|i| (i * 7919 % 256) as u8).collect();
         let floats: Vec<f32> = bytes.iter().map(|&b| b as f32 - 100.0).collect();
-        // Boxes inside, across the border, outside; on whole-pixel and fractional grids.
-        for (i, lm) in [
+        // Boxes inside, across the border, outside; on whole-pixel and fractional grids
+        // (unrotated, as every crop of landmarks); and turned ones.
+        let boxes = [
             [[3.0f32, 2.0], [30.0, 25.0]],
             [[-6.5, -4.25], [20.0, 14.0]],
             [[10.0, 8.0], [50.0, 40.0]],
@@ -721,8 +761,14 @@ mod tests {
         ]
         .iter()
         .enumerate()
-        {
-            let t = CropTransform::from_landmarks(lm, 1.0 + 0.1 * i as f64, 24).unwrap();
+        .map(|(i, lm)| CropTransform::from_landmarks(lm, 1.0 + 0.1 * i as f64, 24).unwrap());
+        let turned = [
+            ([[4.0, 3.0], [30.0, 20.0]], [[0.0, 0.0], [23.0, 0.0]]),
+            ([[30.0, 2.0], [2.0, 27.0]], [[0.0, 0.0], [23.0, 0.0]]),
+            ([[-5.0, 10.0], [12.0, -3.0]], [[0.0, 0.0], [23.0, 0.0]]),
+        ]
+        .map(|(src, dst)| CropTransform::estimate_similarity(&src, &dst).unwrap());
+        for (i, t) in boxes.chain(turned).enumerate() {
             let as_f32: Vec<f32> = bytes.iter().map(|&b| b as f32).collect();
             let want: Vec<f32> = warp_by_definition(&as_f32, w, h, 3, &t, 24)
                 .iter()
