@@ -473,10 +473,11 @@ fn check_paste(crop_rgb: &[f32], alpha: &[f32], size: usize) -> Result<()> {
 
 /// The paste's per-pixel work: for each photo pixel whose crop position lies in the open square
 /// (−1, size)², `put(pixel index, [r·α, g·α, b·α, α])` sampled bilinearly from the
-/// premultiplied crop (as f32) — except where every tap has α = 0, whose sample is 0 and which
-/// `put` would leave as it is (a −0.0 photo value aside, which adding that 0 made +0.0): only
-/// crop positions within a pixel of the box of nonzero α are visited, and only the photo
-/// pixels that can map there ([`footprint`]).
+/// premultiplied crop (as f32) — except where every tap has α = 0, whose sample is 0 (for a
+/// finite crop) and which `put` would leave as it is (a −0.0 photo value aside, which adding
+/// that 0 made +0.0): only crop positions within a pixel of the box of nonzero α are visited,
+/// only the photo pixels that can map there ([`footprint`]), and those whose taps all have
+/// α = 0 are skipped.
 fn paste_each(
     width: usize,
     height: usize,
