@@ -183,12 +183,23 @@ impl RgbImage {
 
 /// Interleaved 8-bit RGB or RGBA pixels of a photo (a canvas's `ImageData`), size checked;
 /// alpha is ignored. Read as `byte / 255`, the values [`RgbImage::from_u8`] makes of them.
-#[derive(Debug, Clone, Copy)]
+#[derive(Clone, Copy)]
 pub struct Pixels<'a> {
     data: &'a [u8],
     width: usize,
     height: usize,
     channels: usize,
+}
+
+/// Its size, not its millions of bytes.
+impl std::fmt::Debug for Pixels<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Pixels({}x{}x{})",
+            self.width, self.height, self.channels
+        )
+    }
 }
 
 impl<'a> Pixels<'a> {
@@ -448,6 +459,7 @@ mod tests {
         assert!(RgbImage::from_pixels(&[], 0, 0).is_err());
         let px = Pixels::new(&[255, 0, 0, 9, 0, 255, 0, 9], 2, 1).unwrap();
         assert_eq!((px.width(), px.height(), px.channels()), (2, 1, 4));
+        assert_eq!(format!("{px:?}"), "Pixels(2x1x4)");
         assert_eq!(px.to_rgb_image(), rgb);
         assert!(Pixels::new(&[0; 99], 10, 10).is_err());
         assert!(Pixels::with_channels(&[0; 8], 2, 1, 2).is_err());
