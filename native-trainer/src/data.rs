@@ -27,10 +27,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
 use serde::{Deserialize, Serialize};
 use smirk::camera::pixel_to_ndc;
-use smirk::crop::{CropTransform, crop_rgb8};
+use smirk::crop::{CropTransform, crop_photo};
 use smirk::error::{Result, SmirkError};
 use smirk::evaluate::read_blendshapes;
-use smirk::image_io::RgbImage;
+use smirk::image_io::{self, Pixels};
 use smirk::io::{ArrayData, NdArray, fs, read_npy, read_npz, to_ndarray};
 use smirk::masking::hull_mask;
 
@@ -1179,15 +1179,17 @@ impl Loader {
                 }
             },
         };
-        let photo = RgbImage::decode(&fs::read(&item.image)?).map_err(ctx)?;
+        // As bytes, cropped where sampled (not the whole photo to floats and back to bytes).
+        let (bytes, width, height) =
+            image_io::decode_rgba8(&fs::read(&item.image)?).map_err(ctx)?;
+        let photo = Pixels::new(&bytes, width, height).map_err(ctx)?;
         let scale = if train {
             self.cfg.scale_min + (self.cfg.scale_max - self.cfg.scale_min) * uniform(rng)
         } else {
             self.cfg.test_scale
         };
         let tform = CropTransform::from_landmarks(&all, scale, size).map_err(ctx)?;
-        let mut image =
-            crop_rgb8(&photo.to_u8(), photo.width, photo.height, &tform, size).map_err(ctx)?;
+        let mut image = crop_photo(photo, &tform, size).map_err(ctx)?;
         let cropped = tform.points_to_crop(&all);
         let mut mask = hull_mask(&cropped, size).map_err(ctx)?;
         let mut mp: Vec<[f32; 2]> = self
