@@ -93,6 +93,13 @@ pub struct LossWeights {
     /// with the blendshape scores' ranks); needs `blendshapes` like `teacher`. 0 (off) by
     /// default.
     pub teacher_rank: f64,
+    /// Not in the official config: the jaw parameter pulled towards `teacher_jaw_gain ·
+    /// jawOpen` per photo (`losses::jaw_score_loss`, L1 in radians), so that a smile's parted
+    /// lips are not read as a dropped jaw; needs `blendshapes` like `teacher`. 0 (off) by
+    /// default.
+    pub teacher_jaw_param: f64,
+    /// Radians of jaw opening per unit of `jawOpen` for `teacher_jaw_param` (1).
+    pub teacher_jaw_gain: f64,
 }
 
 impl LossWeights {
@@ -126,6 +133,8 @@ impl Default for LossWeights {
             teacher_eye_scale: 1.0,
             teacher_jaw_scale: 0.0,
             teacher_rank: 0.0,
+            teacher_jaw_param: 0.0,
+            teacher_jaw_gain: 1.0,
         }
     }
 }
@@ -342,6 +351,8 @@ impl Config {
             w.teacher_eye_scale,
             w.teacher_jaw_scale,
             w.teacher_rank,
+            w.teacher_jaw_param,
+            w.teacher_jaw_gain,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
@@ -358,7 +369,11 @@ impl Config {
             "train.loss_weights.teacher > 0 but teacher_mouth_scale, teacher_eye_scale and \
              teacher_jaw_scale are all 0",
         )?;
-        for (name, weight) in [("teacher", w.teacher), ("teacher_rank", w.teacher_rank)] {
+        for (name, weight) in [
+            ("teacher", w.teacher),
+            ("teacher_rank", w.teacher_rank),
+            ("teacher_jaw_param", w.teacher_jaw_param),
+        ] {
             check(
                 weight == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
                 &format!(
@@ -461,11 +476,13 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.contains("all 0"), "{e}");
-        let e = Config::from_toml("[train.loss_weights]\nteacher_rank = 1.0\n").unwrap_err();
-        assert!(
-            e.contains("teacher_rank") && e.contains("blendshapes"),
-            "{e}"
-        );
+        for name in ["teacher_rank", "teacher_jaw_param"] {
+            let e =
+                Config::from_toml(&format!("[train.loss_weights]\n{name} = 1.0\n")).unwrap_err();
+            assert!(e.contains(name) && e.contains("blendshapes"), "{e}");
+        }
+        let e = Config::from_toml("[train.loss_weights]\nteacher_jaw_gain = -1.0\n").unwrap_err();
+        assert!(e.contains("≥ 0"), "{e}");
         let e = Config::from_toml("[train.loss_weights]\nteacher_jaw_scale = -1.0\n").unwrap_err();
         assert!(e.contains("≥ 0"), "{e}");
         let c = Config::from_toml("vgg16_weights = \"vgg16-397923af.pth\"\n").unwrap();

@@ -839,6 +839,9 @@ pub struct Batch {
     /// `len x 3`: the scores' training ranks ([`TeacherMap::ranks`]); zeros where
     /// `teacher_valid` is false.
     pub teacher_ranks: Vec<f32>,
+    /// `len x 3`: the scores themselves (`jawOpen`, `eyeBlinkLeft`, `eyeBlinkRight`, swapped
+    /// with the crop's mirroring); zeros where `teacher_valid` is false.
+    pub teacher_scores: Vec<f32>,
 }
 
 /// One processed sample.
@@ -847,7 +850,8 @@ struct Sample {
     mp: Vec<[f32; 2]>,
     fan: Option<Vec<[f32; 2]>>,
     mask: Vec<f32>,
-    teacher: Option<([f32; 4], [f32; 3])>,
+    /// Targets, ranks and the scores themselves (`jawOpen`, `eyeBlinkLeft`, `eyeBlinkRight`).
+    teacher: Option<([f32; 4], [f32; 3], [f32; 3])>,
     name: String,
     dataset: usize,
 }
@@ -1228,7 +1232,7 @@ impl Loader {
             .map(|s| if flipped { [s[0], s[2], s[1]] } else { s });
         let teacher = scores
             .zip(self.teacher.as_ref())
-            .map(|(s, t)| (t.target(s), t.ranks(s)));
+            .map(|(s, t)| (t.target(s), t.ranks(s), s));
         Ok(Sample {
             image,
             mp,
@@ -1259,6 +1263,7 @@ impl Loader {
             teacher: Vec::with_capacity(n * 4),
             teacher_valid: Vec::with_capacity(n),
             teacher_ranks: Vec::with_capacity(n * 3),
+            teacher_scores: Vec::with_capacity(n * 3),
         };
         for s in samples {
             b.images.extend_from_slice(&s.image);
@@ -1269,9 +1274,10 @@ impl Loader {
             }
             b.fan_valid.push(s.fan.is_some());
             b.hull_masks.extend_from_slice(&s.mask);
-            let (targets, ranks) = s.teacher.unwrap_or_default();
+            let (targets, ranks, scores) = s.teacher.unwrap_or_default();
             b.teacher.extend(targets);
             b.teacher_ranks.extend(ranks);
+            b.teacher_scores.extend(scores);
             b.teacher_valid.push(s.teacher.is_some());
             b.names.push(s.name);
             b.datasets.push(s.dataset);

@@ -196,6 +196,31 @@ pub fn teacher_rank_loss(params: Tensor<2>, ranks: &[f32], rows: &[usize]) -> Op
     Some(corr.mean().neg().add_scalar(1.0))
 }
 
+/// The jaw parameter against each photo's `jawOpen`: mean over `rows` of `|jaw − gain · score|`
+/// (`jaw`: `[N, 1]`, the opening after its floor; `scores`: the batch's `N x 3` blendshape
+/// scores, `jawOpen` first). Per photo, unlike [`teacher_rank_loss`]'s batch correlation, so a
+/// smile's parted lips with a closed jaw (`jawOpen` ≈ 0) ask for a closed jaw there. `None`
+/// without rows.
+pub fn jaw_score_loss(
+    jaw: Tensor<2>,
+    scores: &[f32],
+    rows: &[usize],
+    gain: f32,
+) -> Option<Tensor<1>> {
+    if rows.is_empty() {
+        return None;
+    }
+    let device = jaw.device();
+    let r = rows.len();
+    let target: Vec<f32> = rows.iter().map(|&i| gain * scores[3 * i]).collect();
+    let target = Tensor::<2>::from_data(TensorData::new(target, [r, 1]), &device);
+    let j = jaw.select(
+        0,
+        indices(rows.iter().map(|&i| i as i64).collect(), &device),
+    );
+    Some((j - target).abs().mean())
+}
+
 /// A parameter spread (standard deviation over a batch) whose square [`teacher_rank_loss`] adds
 /// to each column's variance: a hundredth of an eyelid's range.
 pub const RANK_SPREAD_FLOOR: f32 = 0.01;
@@ -459,6 +484,21 @@ mod tests {
             }
         }
         assert!(checked >= 6, "{checked}");
+    }
+
+    #[test]
+    fn jaw_score_loss_by_hand_over_the_rows() {
+        let d = Device::default();
+        let jaw = Tensor::<2>::from_data(TensorData::new(vec![0.1f32, 0.3, 0.0, 0.2], [4, 1]), &d);
+        // jawOpen 0.05, 0.4, (row 2 unscored), 0.0; the blinks must not count
+        let scores = [
+            0.05f32, 9.0, 9.0, 0.4, 9.0, 9.0, 7.0, 9.0, 9.0, 0.0, 9.0, 9.0,
+        ];
+        let l = scalar(jaw_score_loss(jaw.clone(), &scores, &[0, 1, 3], 0.5).unwrap());
+        // |0.1 − 0.025| + |0.3 − 0.2| + |0.2 − 0| over 3
+        let want = (0.075 + 0.1 + 0.2) / 3.0;
+        assert!((l - want).abs() < 1e-6, "{l} vs {want}");
+        assert!(jaw_score_loss(jaw, &scores, &[], 1.0).is_none());
     }
 
     #[test]

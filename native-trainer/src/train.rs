@@ -687,11 +687,25 @@ impl Trainer {
                 })
                 .flatten()
                 .map(|l| ("teacher_rank_loss", w.teacher_rank, l));
+            let jaw_score = (w.teacher_jaw_param > 0.0)
+                .then(|| {
+                    let scores = &batch.teacher_scores[3 * r.start..3 * r.end];
+                    let jaw = out.jaw_params.clone().slice([0..m, 0..1]);
+                    losses::jaw_score_loss(jaw, scores, &rows, w.teacher_jaw_gain as f32)
+                })
+                .flatten()
+                .map(|l| ("jaw_score_loss", w.teacher_jaw_param, l));
             let lmk_mp = losses::mse(lmk, gt_mp);
             add(&mut losses, "landmark_loss_mp", scalar(&lmk_mp)?, r);
             let mut total = lmk_mp * w.landmark_loss;
             let teacher = teacher.map(|l| ("teacher_loss", w.teacher, l));
-            for (name, weight, l) in gaps.into_iter().flatten().chain(teacher).chain(rank) {
+            for (name, weight, l) in gaps
+                .into_iter()
+                .flatten()
+                .chain(teacher)
+                .chain(rank)
+                .chain(jaw_score)
+            {
                 add(&mut losses, name, scalar(&l)?, r);
                 total = total + l * weight;
             }

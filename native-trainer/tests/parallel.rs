@@ -60,6 +60,7 @@ fn doubled(b: &smirk_trainer::data::Batch) -> smirk_trainer::data::Batch {
         teacher: twice(&b.teacher),
         teacher_valid: [b.teacher_valid.clone(), b.teacher_valid.clone()].concat(),
         teacher_ranks: twice(&b.teacher_ranks),
+        teacher_scores: twice(&b.teacher_scores),
     }
 }
 

@@ -291,6 +291,7 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
         .with_overrides(&[
             "train.loss_weights.teacher=10.0".into(),
             "train.loss_weights.teacher_rank=1.0".into(),
+            "train.loss_weights.teacher_jaw_param=1.0".into(),
             "train.batch_size=6".into(),
         ])
         .unwrap();
@@ -300,8 +301,26 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
         .teacher()
         .expect("a teacher from the scored items");
     assert!(t.len() > 10 && t.len() < 200, "{}", t.len());
+    // each scored photo's own scores in the batch (this table gives a photo three equal
+    // scores, its place in the table over its length), zeros for the others
+    let b = run.loader.batch(0, 6).unwrap();
+    for (j, s) in b.teacher_scores.chunks_exact(3).enumerate() {
+        if b.teacher_valid[j] {
+            assert!(
+                (0.0..1.0).contains(&s[0]) && s[1] == s[0] && s[2] == s[0],
+                "{s:?}"
+            );
+        } else {
+            assert_eq!(s, [0.0; 3]);
+        }
+    }
+    assert!(
+        b.teacher_scores.iter().any(|&v| v > 0.0),
+        "{:?}",
+        b.teacher_scores
+    );
     run.train(Arc::new(AtomicBool::new(false))).unwrap();
-    let mut ranked = 0;
+    let (mut ranked, mut jawed) = (0, 0);
     for x in losses(&out) {
         let v = x["teacher_loss"]
             .as_f64()
@@ -312,8 +331,14 @@ fn blendshape_teacher_trains_is_logged_and_needs_matching_scores() {
             assert!((0.0..=2.0).contains(&r), "{x}");
             ranked += 1;
         }
+        // mean |jaw − jawOpen| (radians)
+        if let Some(j) = x["jaw_score_loss"].as_f64() {
+            assert!(j.is_finite() && j >= 0.0, "{x}");
+            jawed += 1;
+        }
     }
     assert!(ranked > 0, "teacher_rank_loss never logged");
+    assert!(jawed > 0, "jaw_score_loss never logged");
     // a table whose names match none of the training photos
     let mut other = c.clone();
     other.data.train[0].include = vec!["smiling_front_".into()];
