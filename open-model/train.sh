@@ -16,7 +16,8 @@
 #      settings plus the blendshape teacher (train.loss_weights.teacher: MediaPipe's jawOpen /
 #      eyeBlink scores of the training photos);
 #  11. 500 more with the teacher's jawOpen on the jaw opening instead of the lip gap;
-#  12. 500 more with the scores' order on the jaw and eyelid parameters (teacher_rank);
+#  12. 500 more with the scores' order on the jaw and eyelid parameters (teacher_rank) and
+#      each photo's jaw pulled towards its jawOpen (teacher_jaw_param);
 #   then export as f16 into assets/, with the loss logs and the last grids in open-model/results/.
 # About 6.5 hours on this 2-core CPU (96 px, the last six stages 128; 3,600 pretraining + 800 +
 # 450 + 1,500 + 1,500 + 1,000 + 750 + 750 + 750 + 500 + 500 + 500 core iterations). Stages 8 to 12 need the
@@ -55,7 +56,7 @@ stage() {
   "$T" train "${args[@]}"
   "$T" export "${args[@]}" "${export[@]}"
 }
-WEIGHTS_NAME="smirk-rs open default v10: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher, then 500 with its jawOpen on the jaw opening, then 500 with the scores' order on the jaw and eyelid parameters"
+WEIGHTS_NAME="smirk-rs open default v11: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher, then 500 with its jawOpen on the jaw opening, then 500 with the scores' order on the jaw and eyelid parameters and each photo's jaw pulled towards its jawOpen"
 
 echo "== stage 1: pretraining the encoders" >&2
 stage pretrain pretrain "$WORK/open-face-model.bundle" "$WORK/open-pretrained.bundle" "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"
@@ -134,8 +135,11 @@ echo "== stage 11: the jaw teacher" >&2
 stage jaw128 core "$WORK/open-teacher128c.bundle" "$WORK/open-jaw128.bundle" "smirk-rs open default, stage 11 (v9: the jaw teacher)" "${JAW11[@]}"
 # Stage 12: 500 more from stage 11's bundle with the scores' order taught to the jaw-opening and
 # eyelid parameters themselves (train.loss_weights.teacher_rank: 1 - their correlation within
-# the batch with the scores' ranks), which carry no face's proportions.
-RANK12=("${JAW11[@]}" --set train.loss_weights.teacher_rank=10.0)
+# the batch with the scores' ranks), which carry no face's proportions, and each photo's jaw
+# parameter pulled towards its jawOpen (teacher_jaw_param: a smile's parted lips with the jaw
+# closed then ask for a closed jaw).
+RANK12=("${JAW11[@]}" --set train.loss_weights.teacher_rank=10.0
+  --set train.loss_weights.teacher_jaw_param=20.0)
 echo "== stage 12: the teacher's order on the parameters" >&2
 stage rank128 core "$WORK/open-jaw128.bundle" assets/smirk-open.bundle "$WEIGHTS_NAME" "${RANK12[@]}"
 for stage in pretrain core gaps gaps4 balance5 balance6 split128 teacher128 teacher128b teacher128c jaw128 rank128; do
