@@ -18,20 +18,7 @@ import csv
 
 import numpy as np
 
-
-def ranks(a):
-    """Ranks as fractions in [0, 1), ties sharing their mean rank."""
-    order = np.argsort(a, kind="stable")
-    r = np.empty(len(a))
-    r[order] = np.arange(len(a))
-    _, inv, count = np.unique(a, return_inverse=True, return_counts=True)
-    total = np.zeros(len(count))
-    np.add.at(total, inv, r)
-    return (total / count)[inv] / len(a)
-
-
-def spearman(a, b):
-    return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
+from compare import ranks, spearman  # average ranks, ties shared, as smirk evaluate
 
 
 def main():
