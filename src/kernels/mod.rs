@@ -355,15 +355,25 @@ fn matmul(
     }
 }
 
-/// Column-major `a` (`[k][m]` in memory) and `dst` (`dst[j·m + i] = (a · b)[i][j]`):
-/// gemm's preferred layouts, no transposition when packing.
-fn matmul_cm(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], b: &[f32], ldb: usize) {
+/// Column-major `a` (`[k][lda]` in memory, its first `m` of each column) and `dst`
+/// (`dst[j·m + i] = (a · b)[i][j]`): gemm's preferred layouts, no transposition when packing.
+#[allow(clippy::too_many_arguments)]
+fn matmul_cm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+) {
     if m == 0 || n == 0 {
         return;
     }
     assert!(dst.len() >= m * n, "matmul: dst too short");
     // SAFETY: `dst` holds every element written (row stride 1, column stride m).
-    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [1, m], a, [1, m], b, [ldb, 1]) }
+    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), [1, m], a, [1, lda], b, [ldb, 1]) }
 }
 
 /// [`matmul`] into a new `m×n` matrix.
@@ -925,6 +935,12 @@ impl Winograd3x3 {
     }
 
     pub fn forward(&self, x: &Fmap) -> Fmap {
+        self.forward_for(x, workers())
+    }
+
+    /// [`Self::forward`] with its work split for `workers` threads (run on as many as the
+    /// build has: the tests run the split of 2 on one).
+    fn forward_for(&self, x: &Fmap, workers: usize) -> Fmap {
         assert_eq!(x.c, self.cin, "3x3 conv input channels");
         let (h, w) = (x.h, x.w);
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
@@ -989,10 +1005,33 @@ impl Winograd3x3 {
         // large as U (a 14x14 512-channel layer had cut a 7-tile block, 16 MB of U for 7
         // tiles, off a 42-tile one: a third of its time); a layer's blocks balanced in size.
         let budget = WINOGRAD_BLOCK_BYTES.max(4 * self.u.len());
-        let rows_per_block = (budget / (4 * 16 * (cin + cout) * tw))
-            .min(th.div_ceil(workers()))
-            .clamp(1, th);
-        let rows_per_block = th.div_ceil(th.div_ceil(rows_per_block));
+        let rows_for = |cap: usize| {
+            let rows = (budget / (4 * 16 * (cin + cout) * tw))
+                .min(cap)
+                .clamp(1, th);
+            th.div_ceil(th.div_ceil(rows))
+        };
+        let mut rows_per_block = rows_for(th.div_ceil(workers));
+        // Where U outgrows the cache (from 256x256 channels) and the tile rows do not share
+        // out evenly (a 14x14 map's 7 on 2 threads went 4 + 3, each thread streaming all of
+        // U), the threads split the output channels instead, each streaming its share of U
+        // over all the tiles: 1.1–1.4x faster per 512-channel 14x14 layer on 2 threads. Where
+        // the rows do share out (28x28's 14), splitting by channels measured slower.
+        let blocks = th.div_ceil(rows_per_block);
+        let even_rows = blocks.is_multiple_of(workers) && th.is_multiple_of(rows_per_block);
+        let tile_major = !hwc::TILED && cout.is_multiple_of(64);
+        let co_parts = if workers > 1 && 4 * self.u.len() > WINOGRAD_BLOCK_BYTES && !even_rows {
+            workers
+        } else {
+            1
+        };
+        // Parts of whole 64-channel micro-tiles where the products are tile-major.
+        let unit = if tile_major { 64 } else { 1 };
+        let co_width = (cout.div_ceil(unit).div_ceil(co_parts) * unit).min(cout);
+        let co_parts = cout.div_ceil(co_width);
+        if co_parts > 1 {
+            rows_per_block = rows_for(th);
+        }
         let (oh2, ow2) = (2 * th, 2 * tw);
         let mut out_full = if (oh2, ow2) == (h, w) {
             Fmap::scratch(cout, h, w)
@@ -1008,16 +1047,19 @@ impl Winograd3x3 {
             (
                 [
                     Buf(scratch(16 * cin * max_t)),
-                    Buf(scratch(16 * cout * max_t)),
+                    Buf(scratch(16 * co_width * max_t)),
                 ],
-                Small::new(tw, cout),
+                Small::new(tw, co_width),
             )
         };
-        for_each_index_with(th.div_ceil(rows_per_block), bufs, |([v, m], small), b| {
+        let tasks = th.div_ceil(rows_per_block) * co_parts;
+        for_each_index_with(tasks, bufs, |([v, m], small), task| {
+            let (b, part) = (task / co_parts, task % co_parts);
             let ty0 = b * rows_per_block;
             let ty1 = (ty0 + rows_per_block).min(th);
-            // SAFETY: this block writes output rows 2·ty0..2·ty1 of each plane, no other block
-            // does, and out_full outlives the tasks.
+            let co0 = part * co_width;
+            // SAFETY: this task writes output rows 2·ty0..2·ty1 of planes co0..co0 + width,
+            // no other task does, and out_full outlives the tasks.
             unsafe {
                 self.block(
                     inputs,
@@ -1025,6 +1067,7 @@ impl Winograd3x3 {
                     small,
                     [hp, half, th, tw],
                     [ty0, ty1],
+                    [co0, (co0 + co_width).min(cout)],
                     out,
                     [oh2, ow2],
                 )
@@ -1046,11 +1089,12 @@ impl Winograd3x3 {
         out
     }
 
-    /// Tile rows `ty0..ty1` of [`Self::forward`]: input transform, the 16 products, output
-    /// transform into rows `2·ty0..2·ty1` of `out` (`[cout, oh2, ow2]`).
+    /// Tile rows `ty0..ty1` of [`Self::forward`] for output channels `co0..co1`: input
+    /// transform, the 16 products, output transform into rows `2·ty0..2·ty1` of those planes
+    /// of `out` (`[cout, oh2, ow2]`).
     ///
     /// # Safety
-    /// No other task writes those rows of `out` meanwhile.
+    /// No other task writes those rows of those planes of `out` meanwhile.
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         &self,
@@ -1059,10 +1103,13 @@ impl Winograd3x3 {
         small: &mut Small,
         [hp, half, _th, tw]: [usize; 4],
         [ty0, ty1]: [usize; 2],
+        [co0, co1]: [usize; 2],
         out: Shared,
         [oh2, ow2]: [usize; 2],
     ) {
-        let (cin, cout) = (self.cin, self.cout);
+        // `cout` is the channels this call computes (M's row length); `ld` U's.
+        let (cin, ld, cout) = (self.cin, self.cout, co1 - co0);
+        let bias = &self.b[co0..co1];
         let nt = (ty1 - ty0) * tw;
         let (v, m) = (&mut v[..16 * cin * nt], &mut m[..16 * cout * nt]);
         let Small {
@@ -1089,7 +1136,7 @@ impl Winograd3x3 {
         // Tile-major products (`M_ξ[t][co]`) where cout is a multiple of gemm's 64-row
         // micro-tile: few tiles per block (the deep levels) then waste no lanes. (wasm's
         // tiled products write channel-major.)
-        let tile_major = !hwc::TILED && cout.is_multiple_of(64);
+        let tile_major = !hwc::TILED && ld.is_multiple_of(64);
         for xi in 0..16 {
             let (dst, vv) = (
                 &mut m[xi * cout * nt..(xi + 1) * cout * nt],
@@ -1097,6 +1144,7 @@ impl Winograd3x3 {
             );
             #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
             {
+                debug_assert_eq!((co0, co1), (0, ld), "wasm: no channel split");
                 let plen = self.u.len() / 16;
                 tiled::matmul_tiled::<tiled::Simd128>(tiled::Operands {
                     out: dst,
@@ -1114,11 +1162,22 @@ impl Winograd3x3 {
                 continue;
             }
             #[allow(unreachable_code)]
-            let u = &self.u[xi * cout * cin..(xi + 1) * cout * cin];
+            let u = &self.u[xi * ld * cin..(xi + 1) * ld * cin];
             if tile_major {
-                matmul_cm(cout, nt, cin, dst, u, vv, nt);
+                // U_ξ is `[cin][ld]`: channels co0..co1 are its columns from co0.
+                matmul_cm(cout, nt, cin, dst, &u[co0..], ld, vv, nt);
             } else {
-                matmul(cout, nt, cin, dst, nt, u, cin, vv, nt);
+                matmul(
+                    cout,
+                    nt,
+                    cin,
+                    dst,
+                    nt,
+                    &u[co0 * cin..co1 * cin],
+                    cin,
+                    vv,
+                    nt,
+                );
             }
         }
         // Output transform Y = Aᵀ M A, Aᵀ = [[1,1,1,0],[0,1,−1,−1]], then bias/activation.
@@ -1140,19 +1199,19 @@ impl Winograd3x3 {
                         sum3(y0, col(0), col(1), col(2));
                         diff3(y1, col(1), col(2), col(3));
                     }
-                    bias_act(yt, &self.b, self.act);
+                    bias_act(&mut yt[..4 * cout], bias, self.act);
                     let o = (2 * ty) * ow2 + 2 * tx;
                     for co in 0..cout {
-                        let top = unsafe { out.slice(co * plane + o, 2) };
+                        let at = (co0 + co) * plane + o;
+                        let top = unsafe { out.slice(at, 2) };
                         top.copy_from_slice(&[yt[co], yt[cout + co]]);
-                        let bottom = unsafe { out.slice(co * plane + o + ow2, 2) };
+                        let bottom = unsafe { out.slice(at + ow2, 2) };
                         bottom.copy_from_slice(&[yt[2 * cout + co], yt[3 * cout + co]]);
                     }
                 }
             }
         } else {
-            for co in 0..cout {
-                let bias = self.b[co];
+            for (co, &bias) in bias.iter().enumerate() {
                 for ty in ty0..ty1 {
                     let t0 = (ty - ty0) * tw;
                     let ms = |xi: usize| {
@@ -1171,7 +1230,8 @@ impl Winograd3x3 {
                         sum3(y0, col(0), col(1), col(2));
                         diff3(y1, col(1), col(2), col(3));
                         epilogue(&mut y[2 * i * tw..(2 * i + 2) * tw], bias, self.act, None);
-                        let row = unsafe { out.slice(co * plane + (2 * ty + i) * ow2, 2 * tw) };
+                        let row = (co0 + co) * plane + (2 * ty + i) * ow2;
+                        let row = unsafe { out.slice(row, 2 * tw) };
                         let (y0, y1) = y[2 * i * tw..(2 * i + 2) * tw].split_at(tw);
                         interleave(row, y0, y1, 0.0);
                     }
@@ -1419,8 +1479,14 @@ mod tests {
             .iter()
             .zip(&b.data)
             .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
+            .fold(0.0f32, |m, d| if d.is_nan() || d > m { d } else { m });
         assert!(worst <= tol, "worst difference {worst}");
+    }
+
+    /// Fills the pooled buffers with NaN, so that a kernel leaving part of a reused map
+    /// unwritten fails [`assert_close`] instead of passing on the last call's values.
+    pub(crate) fn poison_pool() {
+        with_pool(|p| p.iter_mut().for_each(|v| v.fill(f32::NAN)));
     }
 
     /// The definition of a stride-1 3x3 convolution with one pixel of padding, then `act`
@@ -1500,7 +1566,8 @@ mod tests {
         let want = relu(reference_conv(&x, &k, &b, 3, 1, [1; 4], Pad::Zero, 1));
         assert_close(&got, &want, 1e-4);
         // U (16·cin·cout floats) past the cache budget: one block as large as U, with
-        // channel-major products (232 outputs) and tile-major ones (256).
+        // channel-major products (232 outputs) and tile-major ones (256); split for several
+        // threads, by output channels (3 parts of 78, 78, 76; 2 of 128 for 3 threads).
         for (cin, cout, h, w, act, pad) in [
             (224, 232, 13, 14, Act::None, Pad::Reflect),
             (256, 256, 9, 10, Act::Relu, Pad::Zero),
@@ -1508,8 +1575,12 @@ mod tests {
             let x = fmap(cin, h, w, 17);
             let k = rand(cout * cin * 9, 18);
             let b = rand(cout, 19);
-            let got = Winograd3x3::new(&k, b.clone(), cin, act, pad).forward(&x);
-            assert_close(&got, &reference_3x3(&x, &k, &b, act, pad), 1e-4);
+            let conv = Winograd3x3::new(&k, b.clone(), cin, act, pad);
+            let want = reference_3x3(&x, &k, &b, act, pad);
+            for workers in [1, 2, 3] {
+                poison_pool();
+                assert_close(&conv.forward_for(&x, workers), &want, 1e-4);
+            }
         }
     }
 
