@@ -58,6 +58,9 @@ def main():
     lscpu = sh("lscpu")
     model = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("Model name")), "?")
     cores = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("CPU(s)")), "?")
+    # Two vCPUs that are one core's SMT siblings share its vector units: the `threads` rows
+    # then say little about scaling.
+    smt = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("Thread(s) per core")), "?")
     flags = next((l for l in lscpu.splitlines() if l.startswith("Flags")), "")
     isa = ", ".join(x for x in ("avx2", "fma", "avx512f", "avx512_vnni", "amx_tile") if f" {x}" in flags)
     ort_v = get("native.encoder.ort1", "backend") or "onnxruntime"
@@ -71,7 +74,7 @@ def main():
       "**random weights** (the fixtures' and, for the released size, generated ones) — "
       "speed does not depend on the values. Every number below comes from this one run.")
     w("")
-    w(f"- Machine: {model}, {cores} CPUs ({isa}), {platform.system()} {platform.release()}; "
+    w(f"- Machine: {model}, {cores} CPUs ({smt} thread(s) per core as the OS sees it; {isa}), {platform.system()} {platform.release()}; "
       f"rustc `{sh('rustc', '--version')}`; {ort_v}; {ortw_v} in Node {node_v}.")
     w(f"- Load: the training job (`smirk-trainer`) was "
       f"{'paused (SIGSTOP) while timing' if a.paused == '1' else 'not paused (none was running, or BENCH_PAUSE_TRAINER unset)'}; timing took "
