@@ -169,6 +169,8 @@ pub struct Request {
     /// Folded networks on burn's modules even on the CPU (the kernels they were replaced by
     /// in `src/kernels` otherwise).
     pub burn_kernels: bool,
+    /// Translator: per-layer times as stages (CPU kernels only).
+    pub layers: bool,
     pub plan: Plan,
 }
 
@@ -179,6 +181,11 @@ pub fn run(
 ) -> Result<Value> {
     let label = req.component.name();
     let device = &req.device;
+    if req.layers && !matches!(req.component, Component::Translator) {
+        return Err(SmirkError::Invalid(format!(
+            "--layers times the translator's layers; --component {label} has none to time"
+        )));
+    }
     let mut extra = serde_json::Map::new();
     let samples = match req.component {
         Component::Encoder => {
@@ -305,16 +312,36 @@ pub fn run(
                 }),
             );
             let input = uniform(c.in_channels * CROP_SIZE * CROP_SIZE, 2);
+            let layers = match (&run, req.layers) {
+                (Run::Folded(f), true) if f.kernels() == "cpu kernels" => true,
+                (_, true) => {
+                    return Err(SmirkError::Invalid(
+                        "--layers needs the translator on the CPU kernels (--device cpu, without \
+                         --burn-kernels or --unfused)"
+                            .into(),
+                    ));
+                }
+                (_, false) => false,
+            };
             measure(label, req.plan, || {
                 let x = Tensor::<4>::from_data(
                     TensorData::new(input.clone(), [1, c.in_channels, CROP_SIZE, CROP_SIZE]),
                     device,
                 );
-                host(match &run {
+                let mut stages = vec![];
+                let y = match &run {
+                    Run::Folded(f) if layers => {
+                        let mut t = Instant::now();
+                        f.forward_laps(x, &mut |name| {
+                            stages.push((name, ms(t)));
+                            t = Instant::now();
+                        })?
+                    }
                     Run::Folded(f) => f.forward(x)?,
                     Run::Plain(g) => g.forward(x)?,
-                })?;
-                Ok(vec![])
+                };
+                host(y)?;
+                Ok(stages)
             })?
         }
         Component::Flame | Component::Render => {

@@ -221,6 +221,10 @@ struct BenchArgs {
     /// smirk's CPU kernels (src/kernels), to compare the two.
     #[arg(long)]
     burn_kernels: bool,
+    /// Translator on the CPU kernels: each layer's median too (`stages_median_ms`, PyTorch's
+    /// module names), to see which layers a machine or a build is slow on.
+    #[arg(long)]
+    layers: bool,
     #[command(flatten)]
     device: DeviceArg,
 }
@@ -520,6 +524,7 @@ fn run(cmd: Command) -> Result<()> {
                     edit: a.edit,
                     unfused: a.unfused,
                     burn_kernels: a.burn_kernels,
+                    layers: a.layers,
                     plan: bench::Plan {
                         iters: a.iters,
                         warmup: a.warmup,

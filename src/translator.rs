@@ -453,6 +453,24 @@ impl InferenceGenerator {
         }
     }
 
+    /// [`Self::forward`] on the CPU kernels, calling `lap` with each layer's name as it ends
+    /// (`smirk bench --layers`); an error on burn's modules, which run asynchronously.
+    pub fn forward_laps(
+        &self,
+        x: Tensor<4>,
+        lap: &mut crate::kernels::translator::Lap,
+    ) -> Result<Tensor<4>> {
+        check_input(&x, self.config)?;
+        match &self.form {
+            Form::Cpu(cpu) => cpu.forward_laps(x, lap),
+            Form::Burn(_) => Err(SmirkError::Invalid(
+                "per-layer times need the translator on the CPU kernels (not burn's modules: \
+                 --burn-kernels, --unfused or --device wgpu)"
+                    .into(),
+            )),
+        }
+    }
+
     /// As [`SmirkGenerator::forward`].
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         check_input(&x, self.config)?;

@@ -53,6 +53,55 @@ fn random_translator_prints_one_json_line() {
 }
 
 #[test]
+fn translator_layers_are_its_stages() {
+    let o = smirk(&[
+        "--component",
+        "translator",
+        "--random",
+        "6,3,2,2",
+        "--iters",
+        "2",
+        "--warmup",
+        "0",
+        "--layers",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let layers = v["stages_median_ms"].as_object().expect("stages_median_ms");
+    let mut want: Vec<String> = [
+        "bottleneck.conv1",
+        "bottleneck.conv2",
+        "resnet_blocks",
+        "conv",
+    ]
+    .map(String::from)
+    .into();
+    for level in 1..=4 {
+        want.extend([format!("pool{level}"), format!("upconv{level}")]);
+        for part in ["encoder", "decoder"] {
+            want.extend(["conv1", "conv2"].map(|c| format!("{part}{level}.{c}")));
+        }
+    }
+    let mut got: Vec<String> = layers.keys().cloned().collect();
+    got.sort_unstable();
+    want.sort_unstable();
+    assert_eq!(got, want);
+    assert!(
+        layers
+            .values()
+            .all(|t| t.as_f64().is_some_and(|t| t >= 0.0))
+    );
+    // Each call's laps cover the network: the layers' medians add up to no more than about
+    // the slowest call (a sum of medians is not a median, so only a loose bound).
+    let sum: f64 = layers.values().filter_map(|t| t.as_f64()).sum();
+    let slowest = v["median_ms"].as_f64().unwrap() * 2.0;
+    assert!(
+        sum <= slowest,
+        "layers {sum} ms against calls of {slowest} ms"
+    );
+}
+
+#[test]
 fn bad_arguments_are_errors_not_panics() {
     for (args, says) in [
         (
@@ -80,6 +129,23 @@ fn bad_arguments_are_errors_not_panics() {
         (
             &["--component", "encoder", "--checkpoint", "/nonexistent.pt"],
             "/nonexistent.pt",
+        ),
+        (
+            &["--component", "encoder", "--random", "", "--layers"],
+            "--layers times the translator's layers",
+        ),
+        (
+            &[
+                "--component",
+                "translator",
+                "--random",
+                "6,3,2,1",
+                "--iters",
+                "1",
+                "--layers",
+                "--burn-kernels",
+            ],
+            "--layers needs the translator on the CPU kernels",
         ),
     ] {
         let o = smirk(args);

@@ -93,7 +93,36 @@ impl Block {
     fn forward(&self, x: &Fmap) -> Fmap {
         self.conv2.forward(&self.conv1.forward(x))
     }
+
+    /// [`Self::forward`], calling `lap` with each convolution's name as it ends.
+    fn forward_laps(&self, x: &Fmap, lap: &mut Lap, [n1, n2]: [&'static str; 2]) -> Fmap {
+        let y = self.conv1.forward(x);
+        lap(n1);
+        let y = self.conv2.forward(&y);
+        lap(n2);
+        y
+    }
 }
+
+/// Called with a layer's name as the layer ends (per-layer timing, `smirk bench --layers`).
+pub type Lap<'a> = dyn FnMut(&'static str) + Send + 'a;
+
+/// The names [`CpuGenerator::forward_laps`] reports, in order (PyTorch's module names; the
+/// residual blocks together, each upconv with its concatenation).
+const CONV_NAMES: [[&str; 2]; 4] = [
+    ["encoder1.conv1", "encoder1.conv2"],
+    ["encoder2.conv1", "encoder2.conv2"],
+    ["encoder3.conv1", "encoder3.conv2"],
+    ["encoder4.conv1", "encoder4.conv2"],
+];
+const POOL_NAMES: [&str; 4] = ["pool1", "pool2", "pool3", "pool4"];
+const UP_NAMES: [&str; 4] = ["upconv4", "upconv3", "upconv2", "upconv1"];
+const DECODER_NAMES: [[&str; 2]; 4] = [
+    ["decoder4.conv1", "decoder4.conv2"],
+    ["decoder3.conv1", "decoder3.conv2"],
+    ["decoder2.conv1", "decoder2.conv2"],
+    ["decoder1.conv1", "decoder1.conv2"],
+];
 
 fn up(u: &ConvTranspose2d) -> Result<ConvTranspose2x2> {
     let [cin, cout, kh, kw] = u.weight.dims();
@@ -182,29 +211,53 @@ impl CpuGenerator {
         })
     }
 
-    fn forward_one(&self, x: &Fmap) -> Fmap {
-        let [enc1, enc2, enc3, enc4] = &self.encoders;
-        let e1 = enc1.forward(x);
-        let e2 = enc2.forward(&max_pool2(&e1));
-        let e3 = enc3.forward(&max_pool2(&e2));
-        let e4 = enc4.forward(&max_pool2(&e3));
-        let mut b = self.bottleneck.forward(&max_pool2(&e4));
+    fn forward_one(&self, x: &Fmap, lap: &mut Lap) -> Fmap {
+        let mut skips: Vec<Fmap> = Vec::with_capacity(4);
+        for (k, enc) in self.encoders.iter().enumerate() {
+            let pooled;
+            let input = match skips.last() {
+                None => x,
+                Some(prev) => {
+                    pooled = max_pool2(prev);
+                    lap(POOL_NAMES[k - 1]);
+                    &pooled
+                }
+            };
+            skips.push(enc.forward_laps(input, lap, CONV_NAMES[k]));
+        }
+        let pooled = max_pool2(skips.last().expect("four encoder levels"));
+        lap(POOL_NAMES[3]);
+        let mut b =
+            self.bottleneck
+                .forward_laps(&pooled, lap, ["bottleneck.conv1", "bottleneck.conv2"]);
+        drop(pooled);
         for r in &self.resnet_blocks {
             let mut y = r.forward(&b);
             y.data.iter_mut().zip(&b.data).for_each(|(a, s)| *a += s);
             b = y;
         }
-        let [up4, up3, up2, up1] = &self.upconvs;
-        let [dec4, dec3, dec2, dec1] = &self.decoders;
-        let d4 = dec4.forward(&up4.forward_concat(&b, &e4));
-        let d3 = dec3.forward(&up3.forward_concat(&d4, &e3));
-        let d2 = dec2.forward(&up2.forward_concat(&d3, &e2));
-        let d1 = dec1.forward(&up1.forward_concat(&d2, &e1));
-        self.conv.forward(&d1, None)
+        lap("resnet_blocks");
+        for (k, (up, dec)) in self.upconvs.iter().zip(&self.decoders).enumerate() {
+            let skip = skips.pop().expect("one skip per level");
+            let cat = up.forward_concat(&b, &skip);
+            drop(skip);
+            lap(UP_NAMES[k]);
+            b = dec.forward_laps(&cat, lap, DECODER_NAMES[k]);
+        }
+        let y = self.conv.forward(&b, None);
+        lap("conv");
+        y
     }
 
     /// `[N, in, H, W]` (checked by the caller) → `[N, out, H, W]` on the input's device.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        self.forward_laps(x, &mut |_| {})
+    }
+
+    /// [`Self::forward`], calling `lap` as each layer ends with its name (in order: encoder
+    /// convolutions and pools, bottleneck, the residual blocks together, each upconv with its
+    /// concatenation and its decoder's convolutions, the final 1x1).
+    pub fn forward_laps(&self, x: Tensor<4>, lap: &mut Lap) -> Result<Tensor<4>> {
         let [n, c, h, w] = x.dims();
         let device = x.device();
         let data = host(x)?;
@@ -217,7 +270,7 @@ impl CpuGenerator {
                 w,
                 data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
             };
-            let y = super::on_pool(|| self.forward_one(&img));
+            let y = super::on_pool(|| self.forward_one(&img, lap));
             cout = y.c;
             out.extend_from_slice(&y.data);
         }
