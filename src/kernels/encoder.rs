@@ -222,11 +222,8 @@ impl CpuEncoder {
         let [n, c, h, w] = images.dims();
         let device = images.device();
         let data = host(images)?;
-        let fmap = |data: &[f32], [c, h, w]: [usize; 3], i: usize| Fmap {
-            c,
-            h,
-            w,
-            data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
+        let fmap = |data: &[f32], [c, h, w]: [usize; 3], i: usize| {
+            Fmap::copied(c, h, w, &data[i * c * h * w..(i + 1) * c * h * w])
         };
         let small = match pose_shape {
             Some(t) => {

@@ -89,6 +89,16 @@ impl Fmap {
         }
     }
 
+    /// A copy of `src` (`c·h·w` floats) in a pooled buffer. A network's input made a fresh
+    /// buffer each call, which joined the pool when dropped and was never asked for again:
+    /// one more a call until the pool was full (the fixture translator's peak resident size
+    /// 62 → 115 MB over 40 calls).
+    fn copied(c: usize, h: usize, w: usize, src: &[f32]) -> Self {
+        let mut m = Fmap::scratch(c, h, w);
+        m.data.copy_from_slice(src);
+        m
+    }
+
     fn plane(&self, c: usize) -> &[f32] {
         let n = self.h * self.w;
         &self.data[c * n..(c + 1) * n]
@@ -156,6 +166,12 @@ unsafe fn scratch_written(n: usize, write: impl FnOnce(*mut f32)) -> Vec<f32> {
     // SAFETY: capacity ≥ n, and the caller's `write` initialised all n floats.
     unsafe { v.set_len(n) };
     v
+}
+
+/// Floats the CPU kernels' buffer pool holds now (idle maps kept for the next layers and
+/// calls): for tests and memory diagnostics.
+pub fn pooled_floats() -> usize {
+    with_pool(|p| p.iter().map(Vec::capacity).sum())
 }
 
 fn recycle(v: Vec<f32>) {

@@ -264,12 +264,7 @@ impl CpuGenerator {
         let mut out = Vec::new();
         let mut cout = 0;
         for i in 0..n {
-            let img = Fmap {
-                c,
-                h,
-                w,
-                data: data[i * c * h * w..(i + 1) * c * h * w].to_vec(),
-            };
+            let img = Fmap::copied(c, h, w, &data[i * c * h * w..(i + 1) * c * h * w]);
             let y = super::on_pool(|| self.forward_one(&img, lap));
             cout = y.c;
             out.extend_from_slice(&y.data);
