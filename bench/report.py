@@ -24,10 +24,21 @@ def main():
     ap.add_argument("--paused", default="0")
     a = ap.parse_args()
     d = Path(a.dir)
-    rows = {}
+    # A row recorded in several rounds (BENCH_ROUNDS) is its median round (the lower middle of
+    # an even count), with every round's median kept as `round_medians`.
+    recorded = {}
     for line in Path(a.results).read_text().splitlines():
         r = json.loads(line)
-        rows[r["id"]] = r.get("result") or {"error": r.get("error", "?")}
+        recorded.setdefault(r["id"], []).append(r.get("result") or {"error": r.get("error", "?")})
+    rows = {}
+    for id_, results in recorded.items():
+        ok = [r for r in results if "error" not in r and r.get("median_ms") is not None]
+        if not ok:
+            rows[id_] = results[-1]
+            continue
+        ok.sort(key=lambda r: r["median_ms"])
+        rows[id_] = dict(ok[(len(ok) - 1) // 2], round_medians=[r["median_ms"] for r in results if r in ok])
+    n_rounds = max(len(v) for v in recorded.values()) if recorded else 1
 
     def get(id_, key="median_ms"):
         r = rows.get(id_)
@@ -80,6 +91,20 @@ def main():
       f"{'paused (SIGSTOP) while timing' if a.paused == '1' else 'not paused (none was running, or BENCH_PAUSE_TRAINER unset)'}; timing took "
       f"{a.seconds} s. Other processes at the start: see `out/bench/load_before.txt` "
       f"(`{(d / 'load_before.txt').read_text().splitlines()[0].strip() if (d / 'load_before.txt').exists() else ''}`).")
+    if n_rounds > 1:
+        def per_round(ours, theirs):
+            o, t = (recorded.get(k, []) for k in (ours, theirs))
+            rs = [a_["median_ms"] / b_["median_ms"] for a_, b_ in zip(o, t)
+                  if a_.get("median_ms") and b_.get("median_ms")]
+            return f"{min(rs):.2f}–{max(rs):.2f}x" if rs else "—"
+        pairs = [("encoder", "encoder", "ort1"), ("fixture translator", "tr_fixture", "ort1"),
+                 ("released translator", "tr_released", "ort1")]
+        spread = ", ".join(f"{name} {per_round(f'native.{k}.ours', f'native.{k}.{t}')}" for name, k, t in pairs)
+        spread_t = ", ".join(f"{name} {per_round(f'native.{k}.threads', f'native.{k}.ortN')}"
+                             for name, k, _ in pairs)
+        w(f"- Rounds: the native ours / onnxruntime rows ran {n_rounds} times over, every row once a "
+          "round (`BENCH_ROUNDS`); each is its median round. Ours / onnxruntime round by round, "
+          f"1 thread: {spread}; `threads` against onnxruntime's default: {spread_t}.")
     agreement = (d / "agreement.txt").read_text().strip() if (d / "agreement.txt").exists() else ""
     w("- Same network, same weights: " + "; ".join(agreement.splitlines()) + ".")
     for fname, what in [("agreement_wasm_scalar.txt", "wasm: the shipped SIMD128 build against the scalar one")]:

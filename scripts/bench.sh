@@ -10,6 +10,7 @@
 #   scripts/bench.sh                      # everything
 #   BENCH_PAUSE_TRAINER=1 scripts/bench.sh  # SIGSTOP a running `smirk-trainer` while timing, SIGCONT after
 #   BENCH_ITERS=20 BENCH_ITERS_BIG=5 BENCH_WGPU=0 BENCH_VARIANTS=0 ...
+#   BENCH_ROUNDS=3 scripts/bench.sh       # the native ours / onnxruntime rows 3 times, interleaved
 #
 # BENCH_VARIANTS=1 (default) also times what the shipped builds replaced, for before/after in
 # one run: natively the same binary with `--burn-kernels` (the folded networks on burn flex's
@@ -148,7 +149,12 @@ record() {
 ortpy() { "$py" bench/ort_bench.py "$@"; }
 node_bench() { (cd bench/wasm && node bench.mjs "$@"); }
 
-step "native CPU"
+# BENCH_ROUNDS=N runs the ours / onnxruntime rows N times over, every row once a round, and
+# the report takes each row's median round: a slow spell of the VM then falls on both sides
+# (rounds of 8-40 calls here moved by 10-30% from one to the next).
+rounds="${BENCH_ROUNDS:-1}"
+for round in $(seq 1 "$rounds"); do
+step "native CPU$([[ "$rounds" == 1 ]] || echo ", round $round of $rounds")"
 record native.encoder.ours "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.encoder.ort1 ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 1 --iters "$iters"
 record native.encoder.ortN ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 0 --iters "$iters"
@@ -159,12 +165,15 @@ record native.tr_released.ours "$smirk" bench --component translator --checkpoin
 record native.tr_released.ort1 ortpy "$out/generator_released.onnx" --component translator --threads 1 --iters "$big"
 record native.tr_released.ortN ortpy "$out/generator_released.onnx" --component translator --threads 0 --iters "$big"
 if [[ "$variants" == 1 ]]; then
-  record native.encoder.burn "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
-  record native.tr_fixture.burn "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
-  record native.tr_released.burn "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --burn-kernels
   record native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
   record native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
   record native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
+fi
+done
+if [[ "$variants" == 1 ]]; then
+  record native.encoder.burn "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_fixture.burn "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_released.burn "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --burn-kernels
 fi
 record native.flame.ours "$smirk" bench --component flame --bundle "$out/fixture.bundle" --iters "$iters"
 record native.render.ours "$smirk" bench --component render --bundle "$out/fixture.bundle" --iters "$iters"
