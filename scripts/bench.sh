@@ -148,6 +148,8 @@ record() {
 }
 ortpy() { "$py" bench/ort_bench.py "$@"; }
 node_bench() { (cd bench/wasm && node bench.mjs "$@"); }
+# A `threads` build's row, where BENCH_VARIANTS asks for them.
+threads_row() { if [[ "$variants" == 1 ]]; then record "$@"; fi; }
 
 # BENCH_ROUNDS=N runs the ours / onnxruntime rows N times over, every row once a round, and
 # the report takes each row's median round: a slow spell of the VM then falls on both sides
@@ -155,20 +157,20 @@ node_bench() { (cd bench/wasm && node bench.mjs "$@"); }
 rounds="${BENCH_ROUNDS:-1}"
 for round in $(seq 1 "$rounds"); do
 step "native CPU$([[ "$rounds" == 1 ]] || echo ", round $round of $rounds")"
+# Each network's rows side by side: ours, onnxruntime on 1 thread, onnxruntime's default, ours
+# with `threads`, so that each ratio compares runs seconds apart.
 record native.encoder.ours "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.encoder.ort1 ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 1 --iters "$iters"
 record native.encoder.ortN ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 0 --iters "$iters"
+threads_row native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.tr_fixture.ours "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.tr_fixture.ort1 ortpy "$ref/smirk_generator_random.onnx" --component translator --threads 1 --iters "$iters"
 record native.tr_fixture.ortN ortpy "$ref/smirk_generator_random.onnx" --component translator --threads 0 --iters "$iters"
+threads_row native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.tr_released.ours "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 record native.tr_released.ort1 ortpy "$out/generator_released.onnx" --component translator --threads 1 --iters "$big"
 record native.tr_released.ortN ortpy "$out/generator_released.onnx" --component translator --threads 0 --iters "$big"
-if [[ "$variants" == 1 ]]; then
-  record native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-  record native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-  record native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
-fi
+threads_row native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 done
 if [[ "$variants" == 1 ]]; then
   record native.encoder.burn "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
