@@ -109,7 +109,7 @@ pub type Lap<'a> = dyn FnMut(&'static str) + Send + 'a;
 
 /// The names [`CpuGenerator::forward_laps`] reports, in order (PyTorch's module names; the
 /// residual blocks together, each upconv with its concatenation).
-const CONV_NAMES: [[&str; 2]; 4] = [
+const ENCODER_NAMES: [[&str; 2]; 4] = [
     ["encoder1.conv1", "encoder1.conv2"],
     ["encoder2.conv1", "encoder2.conv2"],
     ["encoder3.conv1", "encoder3.conv2"],
@@ -223,7 +223,7 @@ impl CpuGenerator {
                     &pooled
                 }
             };
-            skips.push(enc.forward_laps(input, lap, CONV_NAMES[k]));
+            skips.push(enc.forward_laps(input, lap, ENCODER_NAMES[k]));
         }
         let pooled = max_pool2(skips.last().expect("four encoder levels"));
         lap(POOL_NAMES[3]);
