@@ -25,7 +25,7 @@ def main():
     a = ap.parse_args()
     d = Path(a.dir)
     # A row recorded in several rounds (BENCH_ROUNDS) is its median round (the lower middle of
-    # an even count), with every round's median kept as `round_medians`.
+    # an even count); the rounds themselves stay in `recorded` for their spread.
     recorded = {}
     for line in Path(a.results).read_text().splitlines():
         r = json.loads(line)
@@ -37,7 +37,7 @@ def main():
             rows[id_] = results[-1]
             continue
         ok.sort(key=lambda r: r["median_ms"])
-        rows[id_] = dict(ok[(len(ok) - 1) // 2], round_medians=[r["median_ms"] for r in results if r in ok])
+        rows[id_] = ok[(len(ok) - 1) // 2]
     n_rounds = max(len(v) for v in recorded.values()) if recorded else 1
 
     def get(id_, key="median_ms"):
