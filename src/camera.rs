@@ -1,4 +1,5 @@
-//! Camera and image-coordinate conventions of SMIRK (SPEC §4), in one place.
+//! Camera and image-coordinate conventions of SMIRK (the official `src/renderer/renderer.py` and
+//! `demo.py`), in one place.
 //!
 //! Three frames are involved:
 //! - *model space*: FLAME vertices in metres, y up, z towards the viewer;

@@ -5,9 +5,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SmirkError};
-use crate::flame::FlameParams;
 
-/// One face's parameters (SPEC §1, §3).
+/// One face's parameters: what the encoder reads and the FLAME layer takes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FaceParams {
     pub shape: Vec<f32>,
@@ -220,6 +219,22 @@ impl FaceParams {
     pub fn cam3(&self) -> [f32; 3] {
         [self.cam[0], self.cam[1], self.cam[2]]
     }
+}
+
+/// A batch of FLAME parameters, each `[N, k]`. Shorter shape/expression are zero-padded.
+#[derive(Debug, Clone)]
+pub struct FlameParams {
+    pub shape: Tensor<2>,
+    pub expression: Tensor<2>,
+    /// Global rotation, axis-angle.
+    pub pose: Tensor<2>,
+    pub jaw: Tensor<2>,
+    /// [left, right] closure.
+    pub eyelid: Tensor<2>,
+    /// Zero when absent.
+    pub neck: Option<Tensor<2>>,
+    /// Both eyes, 6 values; zero when absent.
+    pub eyes: Option<Tensor<2>>,
 }
 
 #[cfg(test)]

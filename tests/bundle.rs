@@ -7,9 +7,9 @@ mod common;
 use std::sync::OnceLock;
 
 use common::*;
-use smirk::bundle::{Bundle, Provenance, Storage};
-use smirk::flame::FlameConfig;
-use smirk::weights::checkpoint;
+use smirk::model::bundle::{Bundle, Provenance, Storage};
+use smirk::model::flame::FlameConfig;
+use smirk::model::weights::checkpoint;
 
 fn provenance() -> (Provenance, Provenance, Option<Provenance>) {
     let p = |n: &str| Provenance {
@@ -80,7 +80,8 @@ fn f16_bundle_is_smaller_and_close() {
     // The f16 model's vertices stay within 1e-4 m of the official layer.
     let device = device();
     let r = npz("flame_ref.npz");
-    let f = smirk::flame::Flame::new(&b.flame, &b.assets, FlameConfig::default(), &device).unwrap();
+    let f = smirk::model::flame::Flame::new(&b.flame, &b.assets, FlameConfig::default(), &device)
+        .unwrap();
     let v = to_vec(f.forward(&params(&r, &device)).unwrap().vertices);
     let e = rel_err(&v, &f32s(&r, "vertices"));
     assert!(e < 1e-4, "f16 vertices off by {e}");
@@ -107,7 +108,7 @@ fn from_vec_reads_what_from_bytes_reads_and_take_moves_the_weights() {
         let taken = owned.take_networks(&device()).unwrap().unwrap();
         assert!(owned.weights.is_none());
         assert!(owned.take_networks(&device()).unwrap().is_none());
-        let w = |n: &smirk::weights::Networks| {
+        let w = |n: &smirk::model::weights::Networks| {
             to_vec(n.smirk_generator.as_ref().unwrap().conv.weight.val())
         };
         assert_eq!(w(&taken), w(&shared));
@@ -124,7 +125,7 @@ fn from_vec_reads_what_from_bytes_reads_and_take_moves_the_weights() {
 #[test]
 fn bad_tensors_in_the_weights_are_named() {
     use safetensors::tensor::{Dtype, TensorView};
-    use smirk::weights::Networks;
+    use smirk::model::weights::Networks;
     let b = Bundle::from_bytes(bundle_bytes(Storage::F16)).unwrap();
     let blob = b.weights.as_ref().unwrap();
     let st = safetensors::SafeTensors::deserialize(blob).unwrap();

@@ -116,7 +116,7 @@ fn reconstruct_and_edit_a_photo() {
         "--out",
         s(&edited),
     ]);
-    assert!(smirk::image_io::RgbImage::decode(&std::fs::read(&edited).unwrap()).is_ok());
+    assert!(smirk::io::image::RgbImage::decode(&std::fs::read(&edited).unwrap()).is_ok());
     let e = fails(&[
         "edit",
         "--bundle",
@@ -132,8 +132,8 @@ fn reconstruct_and_edit_a_photo() {
     ]);
     assert!(e.contains("nose"), "{e}");
     // The parameters belong to a photo of another size: a 200x200 cut of the same photo.
-    let photo = smirk::image_io::RgbImage::decode(&std::fs::read(&image).unwrap()).unwrap();
-    let cut = smirk::image_io::RgbImage {
+    let photo = smirk::io::image::RgbImage::decode(&std::fs::read(&image).unwrap()).unwrap();
+    let cut = smirk::io::image::RgbImage {
         width: 200,
         height: 200,
         data: (0..200)
@@ -508,7 +508,7 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
         let i = header.iter().position(|h| *h == name).unwrap() - 1;
         rows.iter().map(|r| r[i]).collect::<Vec<f64>>()
     };
-    let want = smirk::evaluate::spearman(&col("jaw_param"), &col("jawOpen"));
+    let want = smirk::eval::spearman(&col("jaw_param"), &col("jawOpen"));
     match (want, r["jaw_param_vs_jawOpen_spearman"].as_f64()) {
         (Some(a), Some(b)) => assert!((a - b).abs() < 1e-3, "{a} vs {b}"),
         (None, None) => assert!(r["jaw_param_vs_jawOpen_spearman"].is_null()),

@@ -1,4 +1,4 @@
-//! The differentiable renderer (`smirk::diff_render`): its forward pass against the exact CPU
+//! The differentiable renderer (`smirk::render::diff`): its forward pass against the exact CPU
 //! render on the official fixture's meshes, its gradients against central finite differences
 //! (screen-space positions through the barycentrics, model-space vertices through the normals),
 //! and the gradient from an image loss back to FLAME's expression coefficients.
@@ -14,9 +14,9 @@ use std::time::Instant;
 use burn::tensor::{Device, Tensor, TensorData};
 use common::{assets, f32s, flame, flame_data, npz, params, to_vec};
 use smirk::camera::{self, CROP_SIZE};
-use smirk::diff_render::{self, DiffRenderer};
-use smirk::flame::FlameParams;
+use smirk::params::FlameParams;
 use smirk::render;
+use smirk::render::diff::{self, DiffRenderer};
 
 const V: usize = 5023;
 const ROWS: usize = 8;
@@ -58,7 +58,7 @@ impl Scene {
     fn forward(&self, screen: &[f32], model: &[f32]) -> (Vec<f32>, Vec<i32>) {
         let device = Device::default();
         let nv = self.nv();
-        let out = diff_render::render(
+        let out = diff::render(
             t3(screen.to_vec(), [1, nv, 3], &device),
             t3(model.to_vec(), [1, nv, 3], &device),
             &self.faces,
@@ -81,8 +81,7 @@ impl Scene {
         let nv = self.nv();
         let s = t3(self.screen.clone(), [1, nv, 3], &device).require_grad();
         let m = t3(self.model.clone(), [1, nv, 3], &device).require_grad();
-        let out =
-            diff_render::render(s.clone(), m.clone(), &self.faces, &self.tris, self.size).unwrap();
+        let out = diff::render(s.clone(), m.clone(), &self.faces, &self.tris, self.size).unwrap();
         let w = Tensor::<4>::from_data(
             TensorData::new(w.to_vec(), [1, 3, self.size, self.size]),
             &device,
@@ -245,7 +244,7 @@ fn forward_matches_cpu_render() {
     let (sv, mv) = (to_vec(screen.clone()), to_vec(out.vertices.clone()));
     let (faces, tris) = (&flame_data().faces, face_triangles());
     let t0 = Instant::now();
-    let d = diff_render::render(screen, out.vertices, faces, &tris, CROP_SIZE).unwrap();
+    let d = diff::render(screen, out.vertices, faces, &tris, CROP_SIZE).unwrap();
     let (img, mask) = (to_vec(d.image), to_vec(d.mask));
     println!("8 x 224² forward: {:.1?}", t0.elapsed());
     let cams = f32s(&r, "cam");
@@ -475,7 +474,7 @@ fn bad_input_is_an_error() {
     let faces = [[0u32, 1, 2]];
     let v = t3(vec![0.0; 9], [1, 3, 3], &device);
     assert!(
-        diff_render::render(
+        diff::render(
             v.clone(),
             t3(vec![0.0; 6], [1, 2, 3], &device),
             &faces,
@@ -484,12 +483,12 @@ fn bad_input_is_an_error() {
         )
         .is_err()
     );
-    assert!(diff_render::render(v.clone(), v.clone(), &faces, &[1], 8).is_err());
-    assert!(diff_render::render(v.clone(), v.clone(), &faces, &[0], 0).is_err());
+    assert!(diff::render(v.clone(), v.clone(), &faces, &[1], 8).is_err());
+    assert!(diff::render(v.clone(), v.clone(), &faces, &[0], 0).is_err());
     let nan = t3(vec![f32::NAN; 9], [1, 3, 3], &device);
-    assert!(diff_render::render(nan, v.clone(), &faces, &[0], 8).is_err());
+    assert!(diff::render(nan, v.clone(), &faces, &[0], 8).is_err());
     // A degenerate triangle draws nothing: zero image and mask, no error.
-    let d = diff_render::render(v.clone(), v, &faces, &[0], 8).unwrap();
+    let d = diff::render(v.clone(), v, &faces, &[0], 8).unwrap();
     assert!(to_vec(d.image).iter().all(|&x| x == 0.0));
     assert!(d.pix_to_face.iter().all(|&t| t < 0));
 }

@@ -8,8 +8,9 @@ mod common;
 use burn::tensor::Tensor;
 use common::*;
 use smirk::camera;
-use smirk::flame::{Flame, FlameConfig, FlameParams};
 use smirk::io::{fs, load_flame};
+use smirk::model::flame::{Flame, FlameConfig};
+use smirk::params::FlameParams;
 
 #[test]
 fn matches_official_flame_layer() {
@@ -41,7 +42,7 @@ fn matches_official_flame_layer() {
         2e-6,
     );
 
-    // Screen-space projection with each row's camera (SPEC §4).
+    // Screen-space projection with each row's camera (smirk::camera).
     let cam = f32s(&r, "cam");
     let verts = to_vec(out.vertices);
     let lmk = to_vec(out.landmarks_mp);

@@ -15,14 +15,14 @@ use burn::tensor::Device;
 use common::{assets, f32s, flame_data, npz, shared};
 
 use burn::tensor::wgpu::wgpu;
-use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::camera::CROP_SIZE;
-use smirk::flame::FlameConfig;
-use smirk::gpu_render::GpuRenderer;
-use smirk::image_io::RgbImage;
+use smirk::io::image::RgbImage;
+use smirk::model::bundle::{Bundle, Provenance, Storage};
+use smirk::model::flame::FlameConfig;
+use smirk::model::weights::checkpoint;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
+use smirk::render::gpu::GpuRenderer;
 use smirk::render::{self, Render};
-use smirk::weights::checkpoint;
 
 const V: usize = 5023;
 const ROWS: usize = 8;

@@ -7,12 +7,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use smirk::error::SmirkError;
+use smirk::io::model_data::FlameData;
 use smirk::io::pickle::{Value, arrays_in_dict, loads};
 use smirk::io::{
     ArrayData, AssetFiles, NdArray, check_assets, check_components, load_assets, load_flame,
     read_npy, read_npz, write_npz,
 };
-use smirk::model_data::FlameData;
 
 fn shared(p: &str) -> PathBuf {
     let root = std::env::var_os("SMIRK_SHARED")

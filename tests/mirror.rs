@@ -9,12 +9,12 @@
 mod common;
 
 use common::*;
-use smirk::bundle::Bundle;
-use smirk::image_io::RgbImage;
-use smirk::mirror::Symmetry;
+use smirk::image::views::View;
+use smirk::io::image::RgbImage;
+use smirk::model::bundle::Bundle;
+use smirk::model::flame::mirror::Symmetry;
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
-use smirk::views::View;
 
 fn open() -> (Bundle, Smirk) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/smirk-open.bundle");
@@ -133,7 +133,7 @@ fn with_mirror_averaging_a_mirrored_photo_gives_the_mirrored_face() {
         let f = smirk
             .reconstruct(&flipped, &hint(&mirrored_pts), MaskOptions::default())
             .unwrap();
-        let fc = smirk::mirror::flip_chw(&a.crop_image, smirk.image_size());
+        let fc = smirk::model::flame::mirror::flip_chw(&a.crop_image, smirk.image_size());
         assert_eq!(fc, f.crop_image, "the crops mirror each other");
         let d: Vec<f32> = partner
             .iter()
@@ -212,7 +212,7 @@ fn a_moved_or_zoomed_view_read_back_lands_on_the_face() {
         };
         let plain = fit(&[View::CENTRE]);
         let nme = |r: &smirk::pipeline::Reconstruction| {
-            smirk::evaluate::nme(&r.landmarks_mp_image, &pts, idx).unwrap()
+            smirk::eval::nme(&r.landmarks_mp_image, &pts, idx).unwrap()
         };
         let base = nme(&plain);
         // One view alone, off the main crop: its read, re-framed, fits about as well (+0.01

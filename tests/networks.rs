@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 
 use burn::tensor::{Tensor, TensorData};
 use common::*;
-use smirk::weights::{Networks, checkpoint, checkpoint_from_bytes};
+use smirk::model::weights::{Networks, checkpoint, checkpoint_from_bytes};
 
 fn checkpoint_path() -> PathBuf {
     shared("reference/smirk_random.pt")
@@ -169,7 +169,7 @@ fn sizes_are_inferred_from_the_checkpoint() {
         (t.in_channels, t.out_channels, t.init_features, t.res_blocks),
         (6, 3, 8, 2)
     );
-    // SPEC §1: 3,599,921 encoder parameters; burn also counts BatchNorm running statistics.
+    // The official encoder has 3,599,921 parameters; burn also counts BatchNorm running statistics.
     let enc = burn::module::Module::num_params(networks().smirk_encoder.as_ref().unwrap());
     assert!(enc >= 3_599_921, "{enc}");
 }

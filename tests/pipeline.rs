@@ -9,14 +9,14 @@ mod common;
 use std::sync::OnceLock;
 
 use common::*;
-use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::camera::CROP_SIZE;
-use smirk::flame::FlameConfig;
-use smirk::image_io::{Pixels, RgbImage};
+use smirk::image::views::View;
+use smirk::io::image::{Pixels, RgbImage};
+use smirk::model::bundle::{Bundle, Provenance, Storage};
+use smirk::model::flame::FlameConfig;
+use smirk::model::weights::checkpoint;
 use smirk::params::FaceParams;
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
-use smirk::views::View;
-use smirk::weights::checkpoint;
 
 fn bundle() -> &'static Bundle {
     static B: OnceLock<Bundle> = OnceLock::new();

@@ -5,8 +5,8 @@
 //! process.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use smirk::encoder::{EncoderConfig, SmirkEncoder};
-use smirk::translator::{SmirkGenerator, TranslatorConfig};
+use smirk::model::encoder::{EncoderConfig, SmirkEncoder};
+use smirk::model::translator::{Translator, TranslatorConfig};
 
 fn uniform(n: usize, seed: u32) -> Vec<f32> {
     (0..n as u32)
@@ -24,9 +24,7 @@ fn repeated_calls_leave_the_pool_as_it_was() {
         init_features: 4,
         res_blocks: 1,
     };
-    let translator = SmirkGenerator::new(config, &device)
-        .into_inference()
-        .unwrap();
+    let translator = Translator::new(config, &device).into_inference().unwrap();
     assert_eq!(translator.kernels(), "cpu kernels");
     let encoder = SmirkEncoder::new(EncoderConfig::default(), &device)
         .for_inference()

@@ -17,9 +17,9 @@ use common::{assets, f32s, flame, flame_data, npz, params, to_vec};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 use smirk::camera::{self, CROP_SIZE};
-use smirk::flame::FlameParams;
+use smirk::image::mask::{self, MaskingNoise, MeshSamples, PixelPoint};
 use smirk::io::NdArray;
-use smirk::masking::{self, MaskingNoise, MeshSamples, PixelPoint};
+use smirk::params::FlameParams;
 use smirk::render;
 
 // ---------------------------------------------------------------------------------------------
@@ -102,7 +102,7 @@ fn row<T: Clone>(a: &[T], r: usize, len: usize) -> &[T] {
     &a[r * len..(r + 1) * len]
 }
 
-/// SPEC §4 comparison: coverage on ≥ 99.5% of the union, interior values within 2e-3 on ≥ 99.5%.
+/// The render comparison of `reference/render_ref.md`: coverage on ≥ 99.5% of the union, interior values within 2e-3 on ≥ 99.5%.
 fn compare_render(name: &str, ours: &render::Render, ref_img: &[f32], ref_mask: &[f32]) {
     let (mut union, mut agree, mut both, mut close) = (0usize, 0usize, 0usize, 0usize);
     let mut worst = 0.0f32;
@@ -234,9 +234,9 @@ fn sampling_weights_match_official() {
         f32s(&r, "sampling_weights"),
     );
     let nf = inputs.faces.len();
-    let region = masking::region_weights(&inputs.triangle_masks, nf).unwrap();
+    let region = mask::region_weights(&inputs.triangle_masks, nf).unwrap();
     for i in 0..ROWS {
-        let w = masking::sampling_weights(row(&tv, i, 3 * V), &inputs.faces, &region).unwrap();
+        let w = mask::sampling_weights(row(&tv, i, 3 * V), &inputs.faces, &region).unwrap();
         let rw = row(&ref_w, i, nf);
         let scale = rw.iter().fold(0.0f32, |m, v| m.max(v.abs()));
         let mut bad = 0;
@@ -319,7 +319,7 @@ fn points_and_transfer_match_official() {
     for i in 0..ROWS {
         let s = samples(&r, i);
         let screen = row(&tv, i, 3 * V);
-        let p1 = masking::locate_points(screen, &inputs.faces, &s, CROP_SIZE).unwrap();
+        let p1 = mask::locate_points(screen, &inputs.faces, &s, CROP_SIZE).unwrap();
         compare_points(
             &format!("row {i} npoints"),
             &p1,
@@ -329,7 +329,7 @@ fn points_and_transfer_match_official() {
 
         let c = [cam[3 * i], cam[3 * i + 1], cam[3 * i + 2]];
         let screen2 = camera::project_vertices(row(&inputs.vertices_2, i, 3 * V), c).unwrap();
-        let p2 = masking::locate_points(&screen2, &inputs.faces, &s, CROP_SIZE).unwrap();
+        let p2 = mask::locate_points(&screen2, &inputs.faces, &s, CROP_SIZE).unwrap();
         compare_points(
             &format!("row {i} npoints_2"),
             &p2,
@@ -351,7 +351,7 @@ fn points_and_transfer_match_official() {
             to_points(row(&np1, i, 3 * N_SAMPLES)),
             to_points(row(&np2, i, 3 * N_SAMPLES)),
         );
-        let out = masking::transfer_pixels(&image, CROP_SIZE, &f, &t).unwrap();
+        let out = mask::transfer_pixels(&image, CROP_SIZE, &f, &t).unwrap();
         let refimg = row(&transferred, i, 3 * N_PIX);
         let differ = out.iter().zip(refimg).filter(|(a, b)| a != b).count();
         assert_eq!(differ, 0, "row {i}: transferred differs in {differ} values");
@@ -367,7 +367,7 @@ fn hull_mask_matches_official() {
             .chunks_exact(2)
             .map(|p| [p[0], p[1]])
             .collect();
-        let ours = masking::hull_mask(&pts, CROP_SIZE).unwrap();
+        let ours = mask::hull_mask(&pts, CROP_SIZE).unwrap();
         let refm = row(&hull, i, N_PIX);
         let differ = ours.iter().zip(refm).filter(|(a, b)| a != b).count();
         let frac = 1.0 - differ as f64 / N_PIX as f64;
@@ -403,17 +403,17 @@ fn masked_image_matches_official() {
                 z: p[2],
             })
             .collect();
-        let extra = masking::transfer_pixels(&image, CROP_SIZE, &pts, &pts).unwrap();
+        let extra = mask::transfer_pixels(&image, CROP_SIZE, &pts, &pts).unwrap();
         let refimg = row(&masked, i, 3 * N_PIX);
         // (a) From the official hull and render masks: isolates dilation and compositing.
-        let mask = masking::face_hole_mask(
+        let mask = mask::face_hole_mask(
             row(&hull, i, N_PIX),
             row(&rmask, i, N_PIX),
             CROP_SIZE,
-            masking::DILATION_RADIUS,
+            mask::DILATION_RADIUS,
         )
         .unwrap();
-        let ours = masking::masked_image(
+        let ours = mask::masked_image(
             &image,
             &mask,
             &extra,
@@ -432,7 +432,7 @@ fn masked_image_matches_official() {
             .chunks_exact(2)
             .map(|p| [p[0], p[1]])
             .collect();
-        let hull_ours = masking::hull_mask(&lmk, CROP_SIZE).unwrap();
+        let hull_ours = mask::hull_mask(&lmk, CROP_SIZE).unwrap();
         let rend = render::render(
             row(&tv, i, 3 * V),
             row(&verts, i, 3 * V),
@@ -442,9 +442,8 @@ fn masked_image_matches_official() {
         )
         .unwrap();
         let mask =
-            masking::face_hole_mask(&hull_ours, &rend.mask, CROP_SIZE, masking::DILATION_RADIUS)
-                .unwrap();
-        let ours = masking::masked_image(
+            mask::face_hole_mask(&hull_ours, &rend.mask, CROP_SIZE, mask::DILATION_RADIUS).unwrap();
+        let ours = mask::masked_image(
             &image,
             &mask,
             &extra,
@@ -467,14 +466,14 @@ fn sampled_points_land_on_weighted_triangles() {
     let inputs = test_inputs();
     let r = render_ref();
     let tv = f32s(&r, "transformed_vertices");
-    let region = masking::region_weights(&inputs.triangle_masks, inputs.faces.len()).unwrap();
-    let w = masking::sampling_weights(row(&tv, 3, 3 * V), &inputs.faces, &region).unwrap();
-    let n = masking::num_sample_points(masking::MASK_RATIO, CROP_SIZE);
+    let region = mask::region_weights(&inputs.triangle_masks, inputs.faces.len()).unwrap();
+    let w = mask::sampling_weights(row(&tv, 3, 3 * V), &inputs.faces, &region).unwrap();
+    let n = mask::num_sample_points(mask::MASK_RATIO, CROP_SIZE);
     let mut rng = ChaCha8Rng::seed_from_u64(42);
-    let s = masking::sample_mesh_points(&w, n, &mut rng).unwrap();
+    let s = mask::sample_mesh_points(&w, n, &mut rng).unwrap();
     assert_eq!(s.faces.len(), N_SAMPLES);
     assert!(s.faces.iter().all(|&f| w[f as usize] > 0.0));
-    let p = masking::locate_points(row(&tv, 3, 3 * V), &inputs.faces, &s, CROP_SIZE).unwrap();
+    let p = mask::locate_points(row(&tv, 3, 3 * V), &inputs.faces, &s, CROP_SIZE).unwrap();
     assert!(p.iter().all(|q| q.x < CROP_SIZE && q.y < CROP_SIZE));
 }
 

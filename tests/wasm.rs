@@ -11,11 +11,11 @@ use std::sync::OnceLock;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use common::*;
-use smirk::bundle::{self, ConvertInfo, Storage};
 use smirk::camera::{self, CROP_SIZE};
+use smirk::model::bundle::{self, ConvertInfo, Storage};
+use smirk::model::weights::{Networks, checkpoint_from_bytes};
 use smirk::render;
 use smirk::wasm::SmirkCore;
-use smirk::weights::{Networks, checkpoint_from_bytes};
 use wasm_bindgen::{JsCast, JsError, JsValue};
 use wasm_bindgen_test::{console_log, wasm_bindgen_test};
 
@@ -113,7 +113,7 @@ fn translator_matches_official() {
     check("translator", &y, &f32s(&r, "output"), 2e-4);
 }
 
-/// SPEC §4 / render_ref.md: coverage agrees on ≥ 99.5% of the union, interior shading within
+/// `reference/render_ref.md`: coverage agrees on ≥ 99.5% of the union, interior shading within
 /// 2e-3 on ≥ 99.5% of the pixels both cover.
 #[wasm_bindgen_test]
 fn render_matches_official() {
@@ -202,7 +202,7 @@ fn bad_input_is_a_js_error_and_the_instance_still_works() {
 
     let core = SmirkCore::new(bytes.to_vec()).unwrap();
     let photo =
-        smirk::image_io::RgbImage::decode(&read(&shared("assets/smirk/samples/test_image2.png")))
+        smirk::io::image::RgbImage::decode(&read(&shared("assets/smirk/samples/test_image2.png")))
             .unwrap();
     let (w, h) = (photo.width, photo.height);
     let rgba = photo.to_rgba8();

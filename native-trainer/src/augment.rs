@@ -21,8 +21,8 @@
 
 use rand_core::RngCore;
 use serde::{Deserialize, Serialize};
-use smirk::crop::{CropTransform, warp_to_crop};
 use smirk::error::{Result, SmirkError};
+use smirk::image::crop::{CropTransform, warp_to_crop};
 
 /// Probabilities and ranges of each augmentation; the defaults are the official ones
 /// (albumentations' defaults for the transforms listed in `base_dataset.py`).

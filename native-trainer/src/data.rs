@@ -27,12 +27,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
 use serde::{Deserialize, Serialize};
 use smirk::camera::pixel_to_ndc;
-use smirk::crop::{CropTransform, crop_photo};
 use smirk::error::{Result, SmirkError};
-use smirk::evaluate::read_blendshapes;
-use smirk::image_io::{self, Pixels};
+use smirk::eval::read_blendshapes;
+use smirk::image::crop::{CropTransform, crop_photo};
+use smirk::image::mask::hull_mask;
+use smirk::io::image::{self as image_io, Pixels};
 use smirk::io::{ArrayData, NdArray, fs, read_npy, read_npz, to_ndarray};
-use smirk::masking::hull_mask;
 
 use crate::augment::{AugmentConfig, augment, uniform};
 
@@ -179,7 +179,7 @@ struct Item {
     image: PathBuf,
     mediapipe: Points,
     fan: Option<Points>,
-    /// [`smirk::evaluate::BLENDSHAPE_COLUMNS`] scores, when the dataset's blendshape table has
+    /// [`smirk::eval::BLENDSHAPE_COLUMNS`] scores, when the dataset's blendshape table has
     /// this name.
     scores: Option<[f32; 3]>,
 }
@@ -430,9 +430,7 @@ impl Dataset {
 /// to lower inner lip / inter-ocular distance]` (`smirk evaluate`'s mouth opening, mesh eye
 /// closures and jaw opening), each taught from the score [`TEACHER_SCORE`] names.
 pub fn teacher_measure(points: &[[f32; 2]]) -> Option<[f32; 4]> {
-    use smirk::evaluate::{
-        EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, landmark_ratio,
-    };
+    use smirk::eval::{EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, landmark_ratio};
     let all: Vec<u32> = (0..points.len() as u32).collect();
     let ratio = |g, n| landmark_ratio(points, &all, g, n).ok();
     let m = [
@@ -457,7 +455,7 @@ pub struct TeacherMap {
     measures: [Vec<f32>; 4],
 }
 
-/// For each [`teacher_measure`] column, the [`smirk::evaluate::BLENDSHAPE_COLUMNS`] score
+/// For each [`teacher_measure`] column, the [`smirk::eval::BLENDSHAPE_COLUMNS`] score
 /// that orders it: `jawOpen` for the lip gap and the jaw opening, `eyeBlinkLeft/Right` for
 /// the eyes.
 pub const TEACHER_SCORE: [usize; 4] = [0, 1, 2, 0];
@@ -524,7 +522,7 @@ impl TeacherMap {
 /// Detected expression of MediaPipe's 478 points, measured as `smirk evaluate` measures a
 /// reconstruction: `[mean eye closure of both eyes, inner-lip gap / inter-ocular distance]`.
 pub fn expression_measure(points: &[[f32; 2]]) -> Option<[f32; 2]> {
-    use smirk::evaluate::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, landmark_ratio};
+    use smirk::eval::{EYES, INNER_LIP_MIDPOINTS, OUTER_EYE_CORNERS, landmark_ratio};
     let all: Vec<u32> = (0..points.len() as u32).collect();
     let ratio = |g, n| landmark_ratio(points, &all, g, n).ok();
     let eyes = EYES
@@ -804,8 +802,8 @@ pub fn mirror_crop(
     size: usize,
 ) {
     use smirk::camera::{crop_mirror_axis, ndc_to_pixel};
-    *image = smirk::mirror::flip_chw(image, size);
-    *mask = smirk::mirror::flip_chw(mask, size);
+    *image = smirk::model::flame::mirror::flip_chw(image, size);
+    *mask = smirk::model::flame::mirror::flip_chw(mask, size);
     let axis = crop_mirror_axis(scale, size);
     let x = |p: f32| ndc_to_pixel(2.0 * axis - pixel_to_ndc(p, size), size);
     *landmarks = partners

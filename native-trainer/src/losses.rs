@@ -61,7 +61,7 @@ pub fn gap_loss(pred: Tensor<3>, gt: Tensor<3>, pairs: &[[usize; 2]]) -> Option<
 /// opening (nose base to lower inner lip) over the eye corners (`smirk evaluate`'s points;
 /// `data::teacher_measure` is `[mouth, 1 − left, 1 − right, jaw]`).
 pub const TEACHER_RATIOS: [[usize; 4]; 4] = {
-    use smirk::evaluate::{
+    use smirk::eval::{
         EYES, INNER_LIP_MIDPOINTS as LIP, JAW_POINTS as JAW, OUTER_EYE_CORNERS as IOD,
     };
     let ((lg, ln), (rg, rn)) = (EYES[1], EYES[0]);

@@ -9,17 +9,17 @@ use std::time::Instant;
 
 use burn::tensor::Device;
 use clap::{Parser, Subcommand};
-use smirk::bundle::{Provenance, Storage};
 use smirk::device::parse_device;
 use smirk::error::{Result, SmirkError};
 use smirk::io::fs;
+use smirk::model::bundle::{Provenance, Storage};
 use smirk_trainer::config::Config;
 use smirk_trainer::run::Run;
 
 /// Cache-line-aligned large allocations: the CPU kernels' vector loads and stores stay
-/// within one line (see `smirk::alloc`).
+/// within one line (see `smirk::kernels::alloc`).
 #[global_allocator]
-static ALLOC: smirk::alloc::CacheAligned = smirk::alloc::CacheAligned;
+static ALLOC: smirk::kernels::alloc::CacheAligned = smirk::kernels::alloc::CacheAligned;
 
 #[derive(Parser)]
 #[command(

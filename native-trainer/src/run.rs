@@ -12,11 +12,11 @@ use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::error::{Result, SmirkError};
-use smirk::flame::FlameConfig;
-use smirk::image_io::RgbImage;
 use smirk::io::fs;
+use smirk::io::image::RgbImage;
+use smirk::model::bundle::{Bundle, Provenance, Storage};
+use smirk::model::flame::FlameConfig;
 
 use crate::config::{Config, DataSource};
 use crate::cycle::TemplateBank;
@@ -79,7 +79,7 @@ fn trim_log(log: &Path, iteration: u64) -> Result<()> {
 
 /// For each MediaPipe landmark of the loss, the one it becomes when the face is mirrored:
 /// their positions on the face model's template (the landmark embedding), paired by the
-/// template's plane of symmetry (`smirk::mirror::Symmetry`).
+/// template's plane of symmetry (`smirk::model::flame::mirror::Symmetry`).
 fn landmark_partners(bundle: &Bundle) -> Result<Vec<usize>> {
     let (e, f, t) = (
         &bundle.assets.mediapipe,
@@ -97,7 +97,7 @@ fn landmark_partners(bundle: &Bundle) -> Result<Vec<usize>> {
             points.push((0..3).map(|c| b[c] * t[corners[c] as usize * 3 + k]).sum());
         }
     }
-    Ok(smirk::mirror::Symmetry::of(&points).map)
+    Ok(smirk::model::flame::mirror::Symmetry::of(&points).map)
 }
 
 fn datasets(sources: &[DataSource]) -> Result<Vec<Dataset>> {

@@ -14,17 +14,18 @@ use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 
-use smirk::bundle::Bundle;
 use smirk::camera;
 use smirk::device::to_host as host;
-use smirk::diff_render::{DiffRender, DiffRenderer};
-use smirk::encoder::{EncoderConfig, EncoderOutput, SmirkEncoder};
 use smirk::error::{Result, SmirkError};
-use smirk::flame::{Flame, FlameConfig, FlameParams};
-use smirk::masking::{self, MaskingNoise};
+use smirk::image::mask::{self, MaskingNoise};
+use smirk::model::bundle::Bundle;
+use smirk::model::encoder::{EncoderConfig, EncoderOutput, SmirkEncoder};
+use smirk::model::flame::{Flame, FlameConfig};
+use smirk::model::translator::{Translator, TranslatorConfig};
+use smirk::model::weights::Networks;
+use smirk::params::FlameParams;
 use smirk::render;
-use smirk::translator::{SmirkGenerator, TranslatorConfig};
-use smirk::weights::Networks;
+use smirk::render::diff::{DiffRender, DiffRenderer};
 
 use crate::config::{Config, Stage};
 use crate::cycle::{self, CycleParams, TemplateBank};
@@ -73,7 +74,7 @@ pub struct Trainer {
     render_triangles: Vec<u32>,
     region_weights: Vec<f32>,
     pub encoder: Option<SmirkEncoder>,
-    pub translator: Option<SmirkGenerator>,
+    pub translator: Option<Translator>,
     pub encoder_optim: ModuleOptimizer,
     pub translator_optim: ModuleOptimizer,
     pub bank: TemplateBank,
@@ -312,7 +313,7 @@ impl Trainer {
                 device: dev,
             });
         }
-        let region_weights = masking::region_weights(&bundle.assets.triangle_masks, faces.len())?;
+        let region_weights = mask::region_weights(&bundle.assets.triangle_masks, faces.len())?;
         let enc_cfg = EncoderConfig {
             n_shape: a.num_shape,
             n_exp: a.num_expression,
@@ -344,7 +345,7 @@ impl Trainer {
         encoder.visit(&mut Materialise);
         let encoder = Some(encoder);
         let translator = if a.enable_fuse_generator && cfg.train.stage == Stage::Core {
-            let g = translator.unwrap_or_else(|| SmirkGenerator::new(gen_cfg, &device));
+            let g = translator.unwrap_or_else(|| Translator::new(gen_cfg, &device));
             g.visit(&mut Materialise);
             Some(g)
         } else {
@@ -478,26 +479,26 @@ impl Trainer {
     ) -> Result<Vec<f32>> {
         let (s, n) = (batch.size, batch.len);
         let v3 = from.len() / n;
-        let count = masking::num_sample_points(self.cfg.train.mask_ratio as f32, s);
+        let count = mask::num_sample_points(self.cfg.train.mask_ratio as f32, s);
         let mut out = Vec::with_capacity(n * 3 * s * s);
         for i in 0..n {
             let (a, b) = (&from[i * v3..(i + 1) * v3], &to[i * v3..(i + 1) * v3]);
             let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
-            let weights = masking::sampling_weights(a, &self.faces, &self.region_weights)?;
-            let samples = match masking::sample_mesh_points(&weights, count, rng) {
+            let weights = mask::sampling_weights(a, &self.faces, &self.region_weights)?;
+            let samples = match mask::sample_mesh_points(&weights, count, rng) {
                 Ok(x) => x,
-                Err(_) => masking::MeshSamples {
+                Err(_) => mask::MeshSamples {
                     faces: vec![],
                     bary: vec![],
                 },
             };
-            let p1 = masking::locate_points(a, &self.faces, &samples, s)?;
-            let p2 = masking::locate_points(b, &self.faces, &samples, s)?;
-            let extra = masking::transfer_pixels(img, s, &p1, &p2)?;
+            let p1 = mask::locate_points(a, &self.faces, &samples, s)?;
+            let p2 = mask::locate_points(b, &self.faces, &samples, s)?;
+            let extra = mask::transfer_pixels(img, s, &p1, &p2)?;
             let hull = &batch.hull_masks[i * s * s..(i + 1) * s * s];
             let rmask = &rendered_masks[i * s * s..(i + 1) * s * s];
-            let hole = masking::face_hole_mask(hull, rmask, s, self.dilation_radius(s))?;
-            out.extend(masking::masked_image(img, &hole, &extra, s, noise, rng)?);
+            let hole = mask::face_hole_mask(hull, rmask, s, self.dilation_radius(s))?;
+            out.extend(mask::masked_image(img, &hole, &extra, s, noise, rng)?);
         }
         Ok(out)
     }
@@ -599,7 +600,7 @@ impl Trainer {
         let mut encoder = self.encoder.take().expect("encoder present");
         let mut translator = self.translator.take();
         let encs = replicate(&encoder, &self.replicas, shards.len());
-        let gens: Option<Vec<SmirkGenerator>> = translator
+        let gens: Option<Vec<Translator>> = translator
             .as_ref()
             .map(|g| replicate(g, &self.replicas, shards.len()));
         struct Rec {
@@ -1060,7 +1061,7 @@ mod tests {
             init_features: 4,
             res_blocks: 1,
         };
-        let g = SmirkGenerator::new(cfg, &device);
+        let g = Translator::new(cfg, &device);
         // As the trainer does: parameters materialised before any copy is taken.
         g.visit(&mut Materialise);
         let x = Tensor::<4>::random(

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
-use smirk::crop::CropTransform;
-use smirk::image_io::RgbImage;
+use smirk::image::crop::CropTransform;
+use smirk::image::mask::hull_mask;
+use smirk::io::image::RgbImage;
 use smirk::io::{ArrayData, NdArray, read_npz, write_npy, write_npz};
-use smirk::masking::hull_mask;
 use smirk_trainer::augment::{AugmentConfig, ShiftScaleRotate, warp_mask};
 use smirk_trainer::data::{Batch, Dataset, DatasetConfig, Loader, LoaderConfig};
 

@@ -7,9 +7,9 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use burn::tensor::Device;
-use smirk::bundle::{Bundle, Provenance, Storage};
-use smirk::image_io::RgbImage;
 use smirk::io::fs;
+use smirk::io::image::RgbImage;
+use smirk::model::bundle::{Bundle, Provenance, Storage};
 use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
 use smirk_trainer::config::Config;
 use smirk_trainer::run::Run;

@@ -7,7 +7,7 @@ use super::npy::{read_npy, read_npz};
 use super::pickle::{arrays_in_dict, loads};
 use super::{ArrayData, NdArray, in_key};
 use crate::error::{Result, SmirkError};
-use crate::model_data::{FlameData, LandmarkEmbedding, SmirkAssets};
+use crate::io::model_data::{FlameData, LandmarkEmbedding, SmirkAssets};
 
 /// The bytes of each asset file.
 #[derive(Debug, Clone, Copy)]

@@ -8,7 +8,7 @@ use super::npy::{is_zip, read_npz};
 use super::pickle::{arrays_in_dict, loads};
 use super::{NdArray, in_key};
 use crate::error::{Result, SmirkError};
-use crate::model_data::FlameData;
+use crate::io::model_data::FlameData;
 
 /// How many leading `shapedirs` components are identity. FLAME (2017–2023 releases) stores
 /// 300 shape then 100 expression blendshapes (K = 400) and SMIRK indexes expression from 300;

@@ -1,10 +1,15 @@
 //! Readers for the files users have: Python pickles (FLAME `generic_model.pkl`, SMIRK assets),
-//! NumPy `.npy`/`.npz`, and the torch tensors pickled inside them. Everything works on byte
+//! NumPy `.npy`/`.npz`, the torch tensors pickled inside them, photos ([`image`]) and meshes out
+//! ([`obj`]); the arrays a face model is made of ([`model_data`]). Everything works on byte
 //! slices so that the same code runs natively and in wasm; callers read the files.
 
 pub mod assets;
+mod dtype;
 pub mod flame_file;
+pub mod image;
+pub mod model_data;
 pub mod npy;
+pub mod obj;
 pub mod pickle;
 pub mod torch;
 
@@ -312,7 +317,7 @@ pub mod fs {
 
     use super::{ASSET_FILE_NAMES, AssetFiles, load_assets};
     use crate::error::{Result, SmirkError};
-    use crate::model_data::SmirkAssets;
+    use crate::io::model_data::SmirkAssets;
 
     /// Read a whole file, with the path in the error.
     pub fn read(path: &Path) -> Result<Vec<u8>> {

@@ -70,7 +70,7 @@ pub fn read_checkpoint(bytes: &[u8]) -> Result<BTreeMap<String, NdArray>> {
                 raw.len()
             )));
         }
-        super::npy::decode(dt, &raw, n)
+        super::dtype::decode(dt, &raw, n)
     };
     let mut out = BTreeMap::new();
     for (k, v) in items {

@@ -8,9 +8,10 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use smirk::flame::{Flame, FlameConfig, FlameParams};
+use smirk::io::model_data::{FlameData, SmirkAssets};
 use smirk::io::{ASSET_FILE_NAMES, AssetFiles, NdArray, load_assets, load_flame, read_npz};
-use smirk::model_data::{FlameData, SmirkAssets};
+use smirk::model::flame::{Flame, FlameConfig};
+use smirk::params::FlameParams;
 
 #[cfg(not(target_arch = "wasm32"))]
 pub mod scratch;

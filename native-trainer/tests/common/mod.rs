@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use smirk::bundle::{Bundle, Provenance, Storage};
 use smirk::io::{fs, load_flame};
+use smirk::model::bundle::{Bundle, Provenance, Storage};
 
 /// `$SMIRK_SHARED/p`, else `../shared/p` beside the checkout.
 pub fn shared(p: &str) -> PathBuf {

@@ -1,0 +1,74 @@
+//! `smirk edit`: a reconstruction (`params.json`) re-synthesised with edited parameters.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+
+use smirk::device::parse_device;
+use smirk::error::{Result, SmirkError};
+use smirk::io::fs;
+use smirk::io::image::{self as image_io, Pixels};
+use smirk::pipeline::{MaskOptions, Summary};
+
+use crate::{DeviceArg, bundle_or_default, load_bundle, write_chw};
+
+/// Neural re-render of a reconstruction with edited parameters.
+#[derive(Args)]
+pub struct EditArgs {
+    /// The bundle (default: $SMIRK_BUNDLE, else the open model in assets/).
+    #[arg(long)]
+    pub bundle: Option<PathBuf>,
+    #[arg(long)]
+    pub image: PathBuf,
+    /// params.json written by `reconstruct`.
+    #[arg(long)]
+    pub params: PathBuf,
+    /// Edits: `jaw=0.3,expression.3=1.5,eyelid.0=1` (a bare name sets every element, except
+    /// `jaw`, which means the opening jaw.0).
+    #[arg(long)]
+    pub set: String,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+pub fn run(args: EditArgs) -> Result<()> {
+    let EditArgs {
+        bundle,
+        image,
+        params,
+        set,
+        out,
+        seed,
+        device,
+    } = args;
+    let device = parse_device(&device.device)?;
+    let (_, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
+    let (bytes, width, height) = image_io::decode_rgba8(&fs::read(&image)?)?;
+    let photo = Pixels::new(&bytes, width, height)?;
+    let summary: Summary = serde_json::from_slice(&fs::read(&params)?)
+        .map_err(|e| SmirkError::format(params.display().to_string(), e.to_string()))?;
+    let rec = smirk.restore(photo, &summary)?;
+    let mut edited = summary.params.clone();
+    edited.apply_edits(&set)?;
+    let t = Instant::now();
+    let e = smirk.edit(
+        &rec,
+        &edited,
+        MaskOptions {
+            seed,
+            ..MaskOptions::default()
+        },
+    )?;
+    write_chw(&out, &e.synth)?;
+    eprintln!(
+        "edited in {:.0} ms; wrote {}",
+        t.elapsed().as_secs_f64() * 1e3,
+        out.display()
+    );
+    Ok(())
+}
