@@ -112,7 +112,7 @@ def main():
             w(f"- {what}: " + "; ".join((d / fname).read_text().strip().splitlines()) + ".")
     threads = get("native.encoder.ours", "threads")
     w(f"- Ours runs on the CPU natively on **{threads or '?'} thread(s)** "
-      "(`threads` in the JSON; see the README's Speed section): the encoder and translator in "
+      "(`threads` in the JSON; see docs/performance.md): the encoder and translator in "
       "inference form (BatchNorm folded into the convolutions) on smirk's CPU kernels "
       "(`src/kernels`: depthwise/pointwise convolutions, Winograd F(2x2,3x3), gemm with AVX-512; "
       "SIMD128 in wasm), the rest on burn's `flex` backend; \"before\" is the same networks on "

@@ -333,7 +333,7 @@ export class Smirk extends EventTarget {
     if (backend !== CPU) {
       try {
         // "auto" leaves a software adapter alone: measured in chromium, SwiftShader runs the
-        // networks some 20x slower than the CPU backend (README); "webgpu" takes it anyway.
+        // networks far slower than the CPU backend (docs/usage.md); "webgpu" takes it anyway.
         if (backend === "auto" && isFallbackAdapter(await webGpuAdapter())) {
           throw new Error('the only WebGPU adapter is a software fallback (slower than the CPU backend); ask for backend "webgpu" to use it anyway');
         }

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Speed side by side (issue 6), batch 1, 224x224, on this machine: our encoder and translator
+# Speed side by side, batch 1, 224x224, on this machine: our encoder and translator
 # against onnxruntime natively (Python, 1 thread and its default) and in Node (onnxruntime-web's
 # wasm backend, 1 thread) on the same networks and weights; FLAME, renderer and the pipeline;
 # the wgpu path natively (lavapipe where there is no GPU) with first-run cost apart from the
