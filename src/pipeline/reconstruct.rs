@@ -241,25 +241,7 @@ impl Smirk {
         let mut timings = Timings::default();
         let mut clock = Instant::now();
         let crop_of = |t: &CropTransform| crop::crop_photo(image, t, self.size);
-        let (tform, hull_image_points) = match (&hint.landmarks, hint.bbox) {
-            (Some(l), _) => {
-                check_landmarks(l, image)?;
-                (
-                    CropTransform::from_landmarks(l, INFERENCE_SCALE, self.size)?,
-                    Some(l.clone()),
-                )
-            }
-            (None, Some(b)) => (box_crop(b, image, self.size)?, None),
-            (None, None) => (
-                box_crop(
-                    [0.0, 0.0, image.width() as f32, image.height() as f32],
-                    image,
-                    self.size,
-                )?,
-                None,
-            ),
-        };
-        let mut tform = tform;
+        let (mut tform, hull_image_points) = first_crop(image, hint, self.size)?;
         let mut crop_image = crop_of(&tform)?;
         timings.lap("crop", &mut clock);
         // Without landmarks the first read only finds the face: the views are for the last.
@@ -298,33 +280,15 @@ impl Smirk {
             None => placed.landmarks_mp_crop.clone(),
         };
         let landmarks_mp_image = tform.points_to_image(&placed.landmarks_mp_crop);
-        let (posed, masked, synth) = if self.translator.is_some() {
-            let samples = self.sample(&placed.screen_vertices, mask)?;
-            let pts = mask::locate_points(
-                &placed.screen_vertices,
-                self.flame.faces(),
-                &samples,
-                self.size,
-            )?;
-            let t = self
-                .render_and_translate(
-                    placed,
-                    &crop_image,
-                    &hull_points,
-                    &pts,
-                    &pts,
-                    mask,
-                    (&mut timings, &mut clock),
-                )
-                .await?;
-            (t.posed, Some(t.masked), Some(t.synth))
-        } else {
-            let render = self
-                .rasterize(&placed.screen_vertices, &placed.vertices)
-                .await?;
-            timings.lap("flame+render", &mut clock);
-            (placed.with_render(render), None, None)
-        };
+        let (posed, masked, synth) = self
+            .render_reconstruction(
+                placed,
+                &crop_image,
+                &hull_points,
+                mask,
+                (&mut timings, &mut clock),
+            )
+            .await?;
         Ok(Reconstruction {
             params,
             crop: tform,
@@ -337,6 +301,44 @@ impl Smirk {
             warnings,
             timings,
         })
+    }
+
+    /// The render of a reconstruction's mesh and, when the model has a translator, its masked
+    /// photo and re-synthesis (the unedited re-render).
+    pub(super) async fn render_reconstruction(
+        &self,
+        placed: Placed,
+        crop_image: &[f32],
+        hull_points: &[[f32; 2]],
+        mask: MaskOptions,
+        (timings, clock): (&mut Timings, &mut Instant),
+    ) -> Result<(Posed, Option<Vec<f32>>, Option<Vec<f32>>)> {
+        if self.translator.is_none() {
+            let render = self
+                .rasterize(&placed.screen_vertices, &placed.vertices)
+                .await?;
+            timings.lap("flame+render", clock);
+            return Ok((placed.with_render(render), None, None));
+        }
+        let samples = self.sample(&placed.screen_vertices, mask)?;
+        let pts = mask::locate_points(
+            &placed.screen_vertices,
+            self.flame.faces(),
+            &samples,
+            self.size,
+        )?;
+        let t = self
+            .render_and_translate(
+                placed,
+                crop_image,
+                hull_points,
+                &pts,
+                &pts,
+                mask,
+                (timings, clock),
+            )
+            .await?;
+        Ok((t.posed, Some(t.masked), Some(t.synth)))
     }
 
     /// The render pasted onto the photo where it covers the face.
@@ -372,6 +374,33 @@ impl Smirk {
     ) -> Result<Vec<u8>> {
         crop::paste_to_rgba8(image, &render.image, &render.mask, self.size, crop)
     }
+}
+
+/// The crop the first read is made in, and the landmarks the hull mask comes from when the
+/// caller gave them: the landmarks' box, else the caller's box, else the whole photo.
+pub(super) fn first_crop(
+    image: Photo,
+    hint: &FaceHint,
+    size: usize,
+) -> Result<(CropTransform, Option<Vec<[f32; 2]>>)> {
+    Ok(match (&hint.landmarks, hint.bbox) {
+        (Some(l), _) => {
+            check_landmarks(l, image)?;
+            (
+                CropTransform::from_landmarks(l, INFERENCE_SCALE, size)?,
+                Some(l.clone()),
+            )
+        }
+        (None, Some(b)) => (box_crop(b, image, size)?, None),
+        (None, None) => (
+            box_crop(
+                [0.0, 0.0, image.width() as f32, image.height() as f32],
+                image,
+                size,
+            )?,
+            None,
+        ),
+    })
 }
 
 /// MediaPipe landmarks: 478 finite points, at least partly inside the photo.

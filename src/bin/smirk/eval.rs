@@ -122,116 +122,127 @@ fn model(args: &ModelArgs) -> Result<(FlameData, SmirkAssets)> {
 
 pub fn run(e: Eval) -> Result<()> {
     match e {
-        Eval::Flame(args) => {
-            let device = parse_device(&args.device.device)?;
-            let (out, cam, _, _) = run_flame(&args, &device)?;
-            let transformed = project_batch(&out.vertices, &cam)?;
-            let lmk2d = project_batch(&out.landmarks_mp, &cam)?;
-            let [n, l, _] = lmk2d.dims();
-            let lmk2d = lmk2d.slice([0..n, 0..l, 0..2]);
-            write_npz_file(
-                &args.out,
-                vec![
-                    ("vertices", array(out.vertices)?),
-                    ("landmarks_fan", array(out.landmarks_fan)?),
-                    ("landmarks_fan_3d", array(out.landmarks_fan_3d)?),
-                    ("landmarks_mp", array(out.landmarks_mp)?),
-                    ("transformed_vertices", array(transformed)?),
-                    ("landmarks_mp_2d", array(lmk2d)?),
-                ],
-            )
-        }
-        Eval::Render(args) => {
-            let device = parse_device(&args.device.device)?;
-            let (out, cam, flame, faces_mask) = run_flame(&args, &device)?;
-            let [n, v, _] = out.vertices.dims();
-            let verts = array(out.vertices.clone())?.to_f32()?;
-            let cam = cam.to_f32()?;
-            let tris = render::face_region_triangles(flame.faces(), &faces_mask);
-            let (mut img, mut mask, mut tv) = (Vec::new(), Vec::new(), Vec::new());
-            for b in 0..n {
-                let vb = &verts[b * v * 3..(b + 1) * v * 3];
-                let screen =
-                    camera::project_vertices(vb, [cam[3 * b], cam[3 * b + 1], cam[3 * b + 2]])?;
-                let r = render::render(&screen, vb, flame.faces(), &tris, CROP_SIZE)?;
-                img.extend(r.image);
-                mask.extend(r.mask);
-                tv.extend(screen);
-            }
-            let s = CROP_SIZE;
-            write_npz_file(
-                &args.out,
-                vec![
-                    (
-                        "vertices",
-                        NdArray::new(vec![n, v, 3], ArrayData::F32(verts))?,
-                    ),
-                    (
-                        "transformed_vertices",
-                        NdArray::new(vec![n, v, 3], ArrayData::F32(tv))?,
-                    ),
-                    (
-                        "rendered_img",
-                        NdArray::new(vec![n, 3, s, s], ArrayData::F32(img))?,
-                    ),
-                    (
-                        "rendered_mask",
-                        NdArray::new(vec![n, 1, s, s], ArrayData::F32(mask))?,
-                    ),
-                ],
-            )
-        }
+        Eval::Flame(args) => flame(&args),
+        Eval::Render(args) => render(&args),
         Eval::Encoder {
             checkpoint,
             images,
             out,
             device,
-        } => {
-            let device = parse_device(&device.device)?;
-            let net = networks(&checkpoint, &device)?;
-            let enc = net.smirk_encoder.ok_or_else(|| {
-                SmirkError::missing(
-                    checkpoint.display().to_string(),
-                    vec!["smirk_encoder.*".into()],
-                )
-            })?;
-            let a = read_npz_file(&images)?;
-            let x: Tensor<4> = tensor(&a, "images", "images npz", &device)?;
-            let o = enc.forward(x)?;
-            write_npz_file(
-                &out,
-                vec![
-                    ("pose_params", array(o.pose_params)?),
-                    ("cam", array(o.cam)?),
-                    ("shape_params", array(o.shape_params)?),
-                    ("expression_params", array(o.expression_params)?),
-                    ("eyelid_params", array(o.eyelid_params)?),
-                    ("jaw_params", array(o.jaw_params)?),
-                    ("features_pose", array(o.features_pose)?),
-                    ("features_shape", array(o.features_shape)?),
-                    ("features_expression", array(o.features_expression)?),
-                ],
-            )
-        }
+        } => encoder(&checkpoint, &images, &out, &device),
         Eval::Translator {
             checkpoint,
             input,
             out,
             device,
-        } => {
-            let device = parse_device(&device.device)?;
-            let net = networks(&checkpoint, &device)?;
-            let g = net.smirk_generator.ok_or_else(|| {
-                SmirkError::missing(
-                    checkpoint.display().to_string(),
-                    vec!["smirk_generator.*".into()],
-                )
-            })?;
-            let a = read_npz_file(&input)?;
-            let x: Tensor<4> = tensor(&a, "input", "translator input npz", &device)?;
-            write_npz_file(&out, vec![("output", array(g.forward(x)?)?)])
-        }
+        } => translator(&checkpoint, &input, &out, &device),
     }
+}
+
+/// `smirk eval flame`: FLAME outputs and their projections.
+fn flame(args: &ModelArgs) -> Result<()> {
+    let device = parse_device(&args.device.device)?;
+    let (out, cam, _, _) = run_flame(args, &device)?;
+    let transformed = project_batch(&out.vertices, &cam)?;
+    let lmk2d = project_batch(&out.landmarks_mp, &cam)?;
+    let [n, l, _] = lmk2d.dims();
+    let lmk2d = lmk2d.slice([0..n, 0..l, 0..2]);
+    write_npz_file(
+        &args.out,
+        vec![
+            ("vertices", array(out.vertices)?),
+            ("landmarks_fan", array(out.landmarks_fan)?),
+            ("landmarks_fan_3d", array(out.landmarks_fan_3d)?),
+            ("landmarks_mp", array(out.landmarks_mp)?),
+            ("transformed_vertices", array(transformed)?),
+            ("landmarks_mp_2d", array(lmk2d)?),
+        ],
+    )
+}
+
+/// `smirk eval render`: the CPU render of FLAME meshes.
+fn render(args: &ModelArgs) -> Result<()> {
+    let device = parse_device(&args.device.device)?;
+    let (out, cam, flame, faces_mask) = run_flame(args, &device)?;
+    let [n, v, _] = out.vertices.dims();
+    let verts = array(out.vertices.clone())?.to_f32()?;
+    let cam = cam.to_f32()?;
+    let tris = render::face_region_triangles(flame.faces(), &faces_mask);
+    let (mut img, mut mask, mut tv) = (Vec::new(), Vec::new(), Vec::new());
+    for b in 0..n {
+        let vb = &verts[b * v * 3..(b + 1) * v * 3];
+        let screen = camera::project_vertices(vb, [cam[3 * b], cam[3 * b + 1], cam[3 * b + 2]])?;
+        let r = render::render(&screen, vb, flame.faces(), &tris, CROP_SIZE)?;
+        img.extend(r.image);
+        mask.extend(r.mask);
+        tv.extend(screen);
+    }
+    let s = CROP_SIZE;
+    write_npz_file(
+        &args.out,
+        vec![
+            (
+                "vertices",
+                NdArray::new(vec![n, v, 3], ArrayData::F32(verts))?,
+            ),
+            (
+                "transformed_vertices",
+                NdArray::new(vec![n, v, 3], ArrayData::F32(tv))?,
+            ),
+            (
+                "rendered_img",
+                NdArray::new(vec![n, 3, s, s], ArrayData::F32(img))?,
+            ),
+            (
+                "rendered_mask",
+                NdArray::new(vec![n, 1, s, s], ArrayData::F32(mask))?,
+            ),
+        ],
+    )
+}
+
+/// `smirk eval encoder`: the encoder's outputs and pooled features.
+fn encoder(checkpoint: &Path, images: &Path, out: &Path, device: &DeviceArg) -> Result<()> {
+    let device = parse_device(&device.device)?;
+    let net = networks(checkpoint, &device)?;
+    let enc = net.smirk_encoder.ok_or_else(|| {
+        SmirkError::missing(
+            checkpoint.display().to_string(),
+            vec!["smirk_encoder.*".into()],
+        )
+    })?;
+    let a = read_npz_file(images)?;
+    let x: Tensor<4> = tensor(&a, "images", "images npz", &device)?;
+    let o = enc.forward(x)?;
+    write_npz_file(
+        out,
+        vec![
+            ("pose_params", array(o.pose_params)?),
+            ("cam", array(o.cam)?),
+            ("shape_params", array(o.shape_params)?),
+            ("expression_params", array(o.expression_params)?),
+            ("eyelid_params", array(o.eyelid_params)?),
+            ("jaw_params", array(o.jaw_params)?),
+            ("features_pose", array(o.features_pose)?),
+            ("features_shape", array(o.features_shape)?),
+            ("features_expression", array(o.features_expression)?),
+        ],
+    )
+}
+
+/// `smirk eval translator`: the translator's output.
+fn translator(checkpoint: &Path, input: &Path, out: &Path, device: &DeviceArg) -> Result<()> {
+    let device = parse_device(&device.device)?;
+    let net = networks(checkpoint, &device)?;
+    let g = net.smirk_generator.ok_or_else(|| {
+        SmirkError::missing(
+            checkpoint.display().to_string(),
+            vec!["smirk_generator.*".into()],
+        )
+    })?;
+    let a = read_npz_file(input)?;
+    let x: Tensor<4> = tensor(&a, "input", "translator input npz", &device)?;
+    write_npz_file(out, vec![("output", array(g.forward(x)?)?)])
 }
 
 /// FLAME on the parameters of an .npz (fixture names); returns outputs, cams and the layer.

@@ -148,6 +148,92 @@ pub fn rodrigues(r: Tensor<2>) -> Tensor<3> {
     eye + k.clone() * sin + k.clone().matmul(k) * (-cos + 1.0)
 }
 
+/// The model's arrays and SMIRK's assets have the sizes the model says, the components asked
+/// for exist, and the joint tree and faces are valid; returns each joint's parent.
+fn check_model(data: &FlameData, assets: &SmirkAssets, config: FlameConfig) -> Result<Vec<usize>> {
+    let (v, j) = (data.num_vertices, data.num_joints);
+    let k_total = data.shape_total + data.exp_total;
+    if config.n_shape > data.shape_total || config.n_exp > data.exp_total {
+        return Err(SmirkError::Invalid(format!(
+            "FLAME model has {} shape and {} expression components, {} and {} were asked for",
+            data.shape_total, data.exp_total, config.n_shape, config.n_exp
+        )));
+    }
+    let p = 9 * (j - 1);
+    let checks = [
+        ("v_template", data.v_template.len(), v * 3),
+        ("shapedirs", data.shapedirs.len(), v * 3 * k_total),
+        ("posedirs", data.posedirs.len(), v * 3 * p),
+        ("J_regressor", data.j_regressor.len(), j * v),
+        ("weights", data.weights.len(), v * j),
+        ("parents", data.parents.len(), j),
+        ("l_eyelid", assets.l_eyelid.len(), v * 3),
+        ("r_eyelid", assets.r_eyelid.len(), v * 3),
+        (
+            "dynamic contour",
+            assets.fan_dynamic.faces.len(),
+            CONTOUR_ROWS * CONTOUR_POINTS,
+        ),
+    ];
+    for (what, got, want) in checks {
+        if got != want {
+            return Err(SmirkError::shape(
+                what,
+                format!("{want} values"),
+                format!("{got}"),
+            ));
+        }
+    }
+    let mut parents = Vec::with_capacity(j);
+    for (i, &par) in data.parents.iter().enumerate() {
+        match (i, par) {
+            (0, _) => parents.push(0),
+            (_, q) if q >= 0 && (q as usize) < i => parents.push(q as usize),
+            _ => {
+                return Err(SmirkError::Invalid(format!(
+                    "kintree: joint {i} has parent {par}; parents must precede children"
+                )));
+            }
+        }
+    }
+    if let Some(bad) = data.faces.iter().flatten().find(|&&x| x as usize >= v) {
+        return Err(SmirkError::Invalid(format!(
+            "faces: vertex index {bad} out of range ({v} vertices)"
+        )));
+    }
+    Ok(parents)
+}
+
+/// Rows of the kept shape and expression blendshapes: `shapedirs[:, :, 0:n_shape]` and
+/// `[:, :, shape_total:shape_total + n_exp]`, each `[V·3]`.
+fn kept_blendshapes(data: &FlameData, config: FlameConfig) -> Vec<f32> {
+    let v = data.num_vertices;
+    let k_total = data.shape_total + data.exp_total;
+    let n = config.n_shape + config.n_exp;
+    let mut dirs = vec![0f32; n * v * 3];
+    let cols: Vec<usize> = (0..config.n_shape)
+        .chain(data.shape_total..data.shape_total + config.n_exp)
+        .collect();
+    for (row, &col) in cols.iter().enumerate() {
+        for e in 0..v * 3 {
+            dirs[row * v * 3 + e] = data.shapedirs[e * k_total + col];
+        }
+    }
+    dirs
+}
+
+/// The pose blendshapes as rows `[9·(J − 1), V·3]`.
+fn pose_blendshapes(data: &FlameData) -> Vec<f32> {
+    let (v, p) = (data.num_vertices, 9 * (data.num_joints - 1));
+    let mut posedirs = vec![0f32; p * v * 3];
+    for e in 0..v * 3 {
+        for q in 0..p {
+            posedirs[q * v * 3 + e] = data.posedirs[e * p + q];
+        }
+    }
+    posedirs
+}
+
 impl Flame {
     /// Put a model and SMIRK's assets on `device`, keeping `config.n_shape` identity and
     /// `config.n_exp` expression components.
@@ -158,73 +244,10 @@ impl Flame {
         device: &Device,
     ) -> Result<Self> {
         let (v, j) = (data.num_vertices, data.num_joints);
-        let k_total = data.shape_total + data.exp_total;
-        if config.n_shape > data.shape_total || config.n_exp > data.exp_total {
-            return Err(SmirkError::Invalid(format!(
-                "FLAME model has {} shape and {} expression components, {} and {} were asked for",
-                data.shape_total, data.exp_total, config.n_shape, config.n_exp
-            )));
-        }
+        let parents = check_model(data, assets, config)?;
         let p = 9 * (j - 1);
-        let checks = [
-            ("v_template", data.v_template.len(), v * 3),
-            ("shapedirs", data.shapedirs.len(), v * 3 * k_total),
-            ("posedirs", data.posedirs.len(), v * 3 * p),
-            ("J_regressor", data.j_regressor.len(), j * v),
-            ("weights", data.weights.len(), v * j),
-            ("parents", data.parents.len(), j),
-            ("l_eyelid", assets.l_eyelid.len(), v * 3),
-            ("r_eyelid", assets.r_eyelid.len(), v * 3),
-            (
-                "dynamic contour",
-                assets.fan_dynamic.faces.len(),
-                CONTOUR_ROWS * CONTOUR_POINTS,
-            ),
-        ];
-        for (what, got, want) in checks {
-            if got != want {
-                return Err(SmirkError::shape(
-                    what,
-                    format!("{want} values"),
-                    format!("{got}"),
-                ));
-            }
-        }
-        let mut parents = Vec::with_capacity(j);
-        for (i, &par) in data.parents.iter().enumerate() {
-            match (i, par) {
-                (0, _) => parents.push(0),
-                (_, q) if q >= 0 && (q as usize) < i => parents.push(q as usize),
-                _ => {
-                    return Err(SmirkError::Invalid(format!(
-                        "kintree: joint {i} has parent {par}; parents must precede children"
-                    )));
-                }
-            }
-        }
-        if let Some(bad) = data.faces.iter().flatten().find(|&&x| x as usize >= v) {
-            return Err(SmirkError::Invalid(format!(
-                "faces: vertex index {bad} out of range ({v} vertices)"
-            )));
-        }
-
-        // Keep shapedirs[:, :, 0:n_shape] and [:, :, shape_total:shape_total+n_exp], as rows.
         let n = config.n_shape + config.n_exp;
-        let mut dirs = vec![0f32; n * v * 3];
-        let cols: Vec<usize> = (0..config.n_shape)
-            .chain(data.shape_total..data.shape_total + config.n_exp)
-            .collect();
-        for (row, &col) in cols.iter().enumerate() {
-            for e in 0..v * 3 {
-                dirs[row * v * 3 + e] = data.shapedirs[e * k_total + col];
-            }
-        }
-        let mut posedirs = vec![0f32; p * v * 3];
-        for e in 0..v * 3 {
-            for q in 0..p {
-                posedirs[q * v * 3 + e] = data.posedirs[e * p + q];
-            }
-        }
+        let (dirs, posedirs) = (kept_blendshapes(data, config), pose_blendshapes(data));
         Ok(Flame {
             config,
             num_vertices: v,
