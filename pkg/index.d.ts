@@ -1,5 +1,5 @@
 // smirk: SMIRK 3D face reconstruction in WebAssembly. (The API of pkg/index.js, over the wasm
-// core of src/wasm.rs; keep the three in sync.)
+// core of src/wasm/; keep the three in sync.)
 
 export type Backend = "auto" | "webgpu" | "cpu";
 

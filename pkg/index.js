@@ -1,7 +1,7 @@
 // smirk: SMIRK 3D face reconstruction in WebAssembly — the public API (see index.d.ts).
 //
 // This file is the JavaScript half of the package, over the wasm core's low-level classes
-// (src/wasm.rs): it turns browser images into pixels, downloads a bundle with progress,
+// (src/wasm/): it turns browser images into pixels, downloads a bundle with progress,
 // starts the wasm (in browsers from a URL beside this file, in Node from the file system),
 // shapes results as index.d.ts says (typed arrays, ImageData) and makes every failure an
 // `Error`. All numerical work, validation of values and error messages are the core's.

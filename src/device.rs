@@ -29,3 +29,14 @@ pub fn to_host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
         .try_into_vec::<f32>()
         .map_err(|e| SmirkError::Backend(format!("{e:?}")))
 }
+
+/// [`to_host`] awaited, for backends that read back asynchronously (a browser's WebGPU); a GPU
+/// failure is a [`SmirkError::Backend`].
+pub async fn to_host_async<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data_async()
+        .await
+        .map_err(|e| SmirkError::Backend(format!("reading a result back: {e:?}")))?
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
+}

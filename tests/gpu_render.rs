@@ -1,4 +1,4 @@
-//! The GPU rasterizer (`src/gpu_render.rs`, feature `wgpu`) against the CPU rasterizer and the
+//! The GPU rasterizer (`src/render/gpu/`, feature `wgpu`) against the CPU rasterizer and the
 //! official render fixtures (`render_ref.npz`), with the tolerances of `render_ref.md`: coverage
 //! agreeing on ≥ 99.5% of the union of covered pixels, and on pixels covered by both, values
 //! within 2e-3 on ≥ 99.5% of them. Natively on burn's own wgpu device (lavapipe in CI:

@@ -22,6 +22,7 @@ use rand_core::SeedableRng;
 use web_time::Instant;
 
 use crate::camera::{self, CROP_SIZE};
+use crate::device::to_host_async as host;
 use crate::error::{Result, SmirkError};
 use crate::image::crop::{self, CropTransform, INFERENCE_SCALE};
 use crate::image::mask::{self, MaskingNoise, MeshSamples};
@@ -133,16 +134,6 @@ pub struct Smirk {
     views: std::sync::RwLock<Vec<View>>,
 }
 
-/// A tensor's values on the host, awaited (a GPU failure is a [`SmirkError::Backend`]).
-async fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data_async()
-        .await
-        .map_err(|e| SmirkError::Backend(format!("reading a result back: {e:?}")))?
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| SmirkError::Backend(format!("{e:?}")))
-}
-
 /// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
 /// once (the CPU backend), else an error pointing at the async method — a misuse, not a failure
 /// of the backend (so not [`SmirkError::Backend`], which the wasm API takes for a GPU failure).
@@ -202,7 +193,7 @@ impl Smirk {
             }
             None => bundle.manifest.flame,
         };
-        let mut s = Self::new(
+        let mut s = Self::from_parts(
             &bundle.flame,
             &bundle.assets,
             config,
@@ -225,7 +216,9 @@ impl Smirk {
         self
     }
 
-    pub fn new(
+    /// The pipeline from a face model, its assets and the networks in training form (each turned
+    /// into its inference form here). The bundle constructors above are the public way in.
+    fn from_parts(
         flame: &crate::io::model_data::FlameData,
         assets: &crate::io::model_data::SmirkAssets,
         config: FlameConfig,

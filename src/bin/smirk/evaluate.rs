@@ -52,41 +52,10 @@ pub struct EvaluateArgs {
 }
 
 pub fn run(args: EvaluateArgs) -> Result<()> {
-    let EvaluateArgs {
-        bundle,
-        data,
-        include,
-        exclude,
-        blendshapes,
-        limit,
-        csv,
-        read,
-        device,
-    } = args;
-    let device = parse_device(&device.device)?;
-    let (b, smirk) = load_bundle(&bundle_or_default(bundle)?, &device)?;
-    read.apply(&smirk)?;
-    evaluate_folder(
-        &b,
-        &smirk,
-        &EvalArgs {
-            data,
-            include,
-            exclude,
-            blendshapes,
-            limit,
-            csv,
-        },
-    )
-}
-
-struct EvalArgs {
-    data: PathBuf,
-    include: Vec<String>,
-    exclude: Vec<String>,
-    blendshapes: Option<PathBuf>,
-    limit: Option<usize>,
-    csv: Option<PathBuf>,
+    let device = parse_device(&args.device.device)?;
+    let (b, smirk) = load_bundle(&bundle_or_default(args.bundle.clone())?, &device)?;
+    args.read.apply(&smirk)?;
+    evaluate_folder(&b, &smirk, &args)
 }
 
 /// `*` / `?` patterns match the whole name; anything else is a prefix.
@@ -140,7 +109,7 @@ struct Folder {
 }
 
 impl Folder {
-    fn read(args: &EvalArgs) -> Result<Self> {
+    fn read(args: &EvaluateArgs) -> Result<Self> {
         let (names, shape, landmarks) = npz_table(&args.data.join("landmarks.npz"), "landmarks")?;
         if shape.len() != 3 || shape[1] != 478 || !(2..=3).contains(&shape[2]) {
             return Err(SmirkError::shape(
@@ -295,7 +264,7 @@ struct Totals {
     theirs: Vec<[f64; 3]>,
 }
 
-fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
+fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()> {
     let folder = Folder::read(args)?;
     let idx = &b.assets.mediapipe_indices;
     let mut csv = String::from(CSV_HEADER);
@@ -336,7 +305,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvalArgs) -> Result<()> {
 /// The JSON summary: means, the NME's median, and Spearman correlations (with 95% bootstrap
 /// intervals for the headline ones) of the measures against the blendshape scores.
 fn summary(
-    args: &EvalArgs,
+    args: &EvaluateArgs,
     smirk: &Smirk,
     photos: usize,
     landmarks: usize,
@@ -400,7 +369,7 @@ fn summary(
 }
 
 /// The summary for a person, on stderr.
-fn print_summary(report: &serde_json::Value, photos: usize, args: &EvalArgs, scored: usize) {
+fn print_summary(report: &serde_json::Value, photos: usize, args: &EvaluateArgs, scored: usize) {
     let show = |v: &serde_json::Value| match v.as_f64() {
         Some(x) => format!("{x:.3}"),
         None => "n/a".into(),
