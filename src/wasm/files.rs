@@ -3,7 +3,7 @@
 
 use wasm_bindgen::prelude::*;
 
-use super::js;
+use super::{cpu, js};
 use crate::io::AssetFiles;
 use crate::io::image as image_io;
 use crate::model::bundle::{self, ConvertInfo, Storage};

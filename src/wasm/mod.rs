@@ -26,9 +26,8 @@ pub use files::{DecodedImage, asset_file_names, convert, decode_image};
 pub use results::{EditCore, ReconstructionCore};
 
 use crate::error::SmirkError;
-use crate::io::AssetFiles;
-use crate::io::image::{self as image_io, Pixels, RgbImage};
-use crate::model::bundle::{self, Bundle, ConvertInfo, Storage};
+use crate::io::image::{Pixels, RgbImage};
+use crate::model::bundle::Bundle;
 use crate::params::FaceParams;
 use crate::pipeline::{self, EditBase, FaceHint, MaskOptions, Smirk, Timings};
 
