@@ -511,7 +511,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn tmp(name: &str) -> std::path::PathBuf {
-        crate::scratch::file(&format!("emotion-{name}"))
+        smirk_test_support::file(&format!("emotion-{name}"))
     }
 
     fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -10,8 +10,3 @@ pub mod losses;
 pub mod run;
 pub mod train;
 pub mod vgg;
-
-/// The test suites' scratch folders (one per test process, stale ones swept).
-#[cfg(test)]
-#[path = "../../tests/common/scratch.rs"]
-mod scratch;

@@ -239,7 +239,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn tmp(name: &str) -> std::path::PathBuf {
-        crate::scratch::file(&format!("vgg-{name}"))
+        smirk_test_support::file(&format!("vgg-{name}"))
     }
 
     fn host(t: Tensor<1>) -> Vec<f32> {

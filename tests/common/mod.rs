@@ -13,7 +13,8 @@ use smirk::io::{ASSET_FILE_NAMES, AssetFiles, NdArray, load_assets, load_flame, 
 use smirk::model_data::{FlameData, SmirkAssets};
 
 #[cfg(not(target_arch = "wasm32"))]
-pub mod scratch;
+#[allow(unused_imports)] // not every suite uses it
+pub use smirk_test_support as scratch;
 
 /// The device the parity tests run on: `$SMIRK_TEST_DEVICE` (`cpu`, the default, or `wgpu` in
 /// a build with the `wgpu` feature — `scripts/test-wgpu.sh` runs them on lavapipe).

@@ -15,8 +15,7 @@ pub fn shared(p: &str) -> PathBuf {
         .join(p)
 }
 
-#[path = "../../../tests/common/scratch.rs"]
-pub mod scratch;
+pub use smirk_test_support as scratch;
 
 /// An empty folder `{prefix}-{name}` in this test process's scratch root.
 pub fn tmp(prefix: &str, name: &str) -> PathBuf {

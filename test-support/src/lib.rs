@@ -1,9 +1,8 @@
-//! Scratch folders for tests: all of one test process's files go under
+//! Scratch folders for the workspace's tests: all of one test process's files go under
 //! `<temp>/smirk-test-<pid>/`, and the first call in a process removes the folders of test
-//! processes that are no longer running. Tests used to leave pid-named folders behind, and
-//! reruns piled them up until the disk was full; now at most the last run's stay.
+//! processes that are no longer running, so reruns do not pile folders up until the disk is
+//! full; at most the last run's stay.
 
-#![allow(dead_code)] // each suite uses some of these
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
