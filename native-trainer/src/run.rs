@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -21,6 +20,7 @@ use smirk::io::fs;
 use crate::config::{Config, DataSource};
 use crate::cycle::TemplateBank;
 use crate::data::{Dataset, Loader, LoaderConfig};
+pub use crate::train::load_checkpoint;
 use crate::train::{Trainer, Visuals};
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
@@ -333,33 +333,15 @@ impl Run {
             .collect())
     }
 
-    /// `checkpoints/iter_NNNNNN/`: networks and optimiser state (burnpack, which keeps parameter
-    /// ids so Adam's moments reattach), the template bank and the iteration.
+    /// `checkpoints/iter_NNNNNN/` with the trainer's checkpoint (see [`Trainer::save_checkpoint`]),
+    /// and `checkpoints/latest` naming it.
     pub fn save_checkpoint(&self) -> Result<PathBuf> {
         let dir = self
             .out
             .join("checkpoints")
             .join(format!("iter_{:06}", self.trainer.iteration));
         std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
-        let tr = &self.trainer;
-        let pack = |name: &str| BurnpackStore::from_file(dir.join(name)).overwrite(true);
-        let err = |e: String| SmirkError::format("checkpoint", e);
-        if let Some(e) = &tr.encoder {
-            e.save_into(&mut pack("encoder.bpk"))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        if let Some(g) = &tr.translator {
-            g.save_into(&mut pack("translator.bpk"))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        tr.encoder_optim
-            .save(dir.join("encoder_optim.bpk"))
-            .map_err(|e| err(format!("{e:?}")))?;
-        tr.translator_optim
-            .save(dir.join("translator_optim.bpk"))
-            .map_err(|e| err(format!("{e:?}")))?;
-        let state = serde_json::json!({ "iteration": tr.iteration, "templates": tr.bank.vectors });
-        fs::write(&dir.join("state.json"), state.to_string().as_bytes())?;
+        self.trainer.save_checkpoint(&dir)?;
         fs::write(
             &self.out.join("checkpoints").join("latest"),
             dir.file_name().unwrap().to_string_lossy().as_bytes(),
@@ -388,79 +370,6 @@ impl Run {
         b.manifest.pose_shape_image_size = self.cfg.data.pose_shape_image_size;
         Ok(b)
     }
-}
-
-/// Restore networks, optimiser state, template bank and iteration from a checkpoint directory
-/// (or a run's output directory, whose `checkpoints/latest` names the newest).
-pub fn load_checkpoint(trainer: &mut Trainer, dir: &Path) -> Result<()> {
-    let latest = dir.join("checkpoints").join("latest");
-    let dir = if latest.is_file() {
-        dir.join("checkpoints")
-            .join(String::from_utf8_lossy(&fs::read(&latest)?).trim())
-    } else {
-        dir.to_path_buf()
-    };
-    let err = |e: String| SmirkError::format(format!("checkpoint {}", dir.display()), e);
-    let state: serde_json::Value = serde_json::from_slice(&fs::read(&dir.join("state.json"))?)
-        .map_err(|e| err(e.to_string()))?;
-    let load = |m: &mut dyn FnMut(&mut BurnpackStore) -> std::result::Result<(), String>,
-                name: &str| {
-        let p = dir.join(name);
-        if !p.is_file() {
-            return Err(SmirkError::missing(
-                format!("checkpoint {}", dir.display()),
-                vec![name.to_string()],
-            ));
-        }
-        m(&mut BurnpackStore::from_file(p)).map_err(err)
-    };
-    if let Some(e) = trainer.encoder.as_mut() {
-        load(
-            &mut |s| e.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
-            "encoder.bpk",
-        )?;
-    }
-    if let Some(g) = trainer.translator.as_mut() {
-        load(
-            &mut |s| g.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
-            "translator.bpk",
-        )?;
-    }
-    let opt = |name: &str, o: burn::optim::ModuleOptimizer| {
-        o.load(dir.join(name))
-            .map_err(|e| err(format!("{name}: {e:?}")))
-    };
-    trainer.encoder_optim = opt(
-        "encoder_optim.bpk",
-        std::mem::replace(
-            &mut trainer.encoder_optim,
-            burn::optim::AdamConfig::new().init(),
-        ),
-    )?;
-    trainer.translator_optim = opt(
-        "translator_optim.bpk",
-        std::mem::replace(
-            &mut trainer.translator_optim,
-            burn::optim::AdamConfig::new().init(),
-        ),
-    )?;
-    trainer.iteration = state["iteration"]
-        .as_u64()
-        .ok_or_else(|| err("state.json has no iteration".into()))?;
-    if let Some(v) = state["templates"].as_array() {
-        trainer.bank.vectors = v
-            .iter()
-            .filter_map(|r| {
-                r.as_array().map(|r| {
-                    r.iter()
-                        .filter_map(|x| x.as_f64())
-                        .map(|x| x as f32)
-                        .collect()
-                })
-            })
-            .collect();
-    }
-    Ok(())
 }
 
 /// The official visualisation as one PNG: per sample a row of input, render, masked input,

@@ -5,6 +5,7 @@
 //! freezing (even iterations train the translator through a frozen encoder, odd ones the encoder
 //! on a frozen translator's output).
 
+mod checkpoint;
 mod cycle_path;
 mod masked;
 mod optim;
@@ -37,6 +38,7 @@ use crate::emotion::EmotionLoss;
 use crate::losses;
 use crate::vgg::VggPerceptual;
 
+pub use checkpoint::load_checkpoint;
 pub use optim::{clip_global_norm, cosine_lr};
 pub use parallel::shard_ranges;
 
