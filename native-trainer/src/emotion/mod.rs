@@ -24,151 +24,25 @@
 //! silently keep random weights). The stem's width is read from `backbone.conv1.weight`, so
 //! narrower networks of the same layout load too (the tests use them); EMOCA's is 64.
 
+mod resnet;
+mod torch_zip;
+
 use std::path::Path;
 
 use burn::module::Module;
-use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::store::{ModuleSnapshot, ModuleStore, PytorchStore};
-use burn::tensor::activation::relu;
-use burn::tensor::module::{avg_pool2d, interpolate, max_pool2d};
-use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions, MaxPoolOptions};
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
 use smirk::error::{Result, SmirkError};
 
-/// Bottlenecks per stage (ResNet-50).
-pub const BLOCKS: [usize; 4] = [3, 4, 6, 3];
-/// Channel expansion of a bottleneck.
-const EXPANSION: usize = 4;
-/// The official network's stem width.
-pub const EMOCA_WIDTH: usize = 64;
+pub use resnet::{BLOCKS, Bottleneck, Downsample, EMOCA_WIDTH, ResNet50};
+
+use resnet::EXPANSION;
+
 /// The key of the checkpoint's tensors inside a PyTorch-Lightning `.ckpt`.
 pub const TOP_LEVEL_KEY: &str = "state_dict";
-
-fn conv(c_in: usize, c_out: usize, k: usize, stride: usize, device: &Device) -> Conv2d {
-    let p = k / 2;
-    Conv2dConfig::new([c_in, c_out], [k, k])
-        .with_stride([stride, stride])
-        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
-        .with_bias(false)
-        .init(device)
-}
-
-fn bn(c: usize, device: &Device) -> BatchNorm {
-    // PyTorch's default epsilon (1e-5).
-    BatchNormConfig::new(c).with_epsilon(1e-5).init(device)
-}
-
-/// `downsample = Sequential(conv1x1(stride), BatchNorm)`; `conv` is torchvision's
-/// `downsample.0`, `bn` its `downsample.1`.
-#[derive(Module, Debug)]
-pub struct Downsample {
-    pub conv: Conv2d,
-    pub bn: BatchNorm,
-}
-
-/// torchvision's `Bottleneck` as EMOCA builds it (stride on the 3×3 convolution).
-#[derive(Module, Debug)]
-pub struct Bottleneck {
-    pub conv1: Conv2d,
-    pub bn1: BatchNorm,
-    pub conv2: Conv2d,
-    pub bn2: BatchNorm,
-    pub conv3: Conv2d,
-    pub bn3: BatchNorm,
-    pub downsample: Option<Downsample>,
-}
-
-impl Bottleneck {
-    fn new(c_in: usize, planes: usize, stride: usize, device: &Device) -> Self {
-        let out = planes * EXPANSION;
-        Bottleneck {
-            conv1: conv(c_in, planes, 1, 1, device),
-            bn1: bn(planes, device),
-            conv2: conv(planes, planes, 3, stride, device),
-            bn2: bn(planes, device),
-            conv3: conv(planes, out, 1, 1, device),
-            bn3: bn(out, device),
-            downsample: (stride != 1 || c_in != out).then(|| Downsample {
-                conv: conv(c_in, out, 1, stride, device),
-                bn: bn(out, device),
-            }),
-        }
-    }
-
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(self.bn1.forward(self.conv1.forward(x.clone())));
-        let y = relu(self.bn2.forward(self.conv2.forward(y)));
-        let y = self.bn3.forward(self.conv3.forward(y));
-        let skip = match &self.downsample {
-            Some(d) => d.bn.forward(d.conv.forward(x)),
-            None => x,
-        };
-        relu(y + skip)
-    }
-}
-
-/// The ResNet-50 trunk (torchvision names: `conv1`, `bn1`, `layer1`..`layer4`).
-#[derive(Module, Debug)]
-pub struct ResNet50 {
-    pub conv1: Conv2d,
-    pub bn1: BatchNorm,
-    pub layer1: Vec<Bottleneck>,
-    pub layer2: Vec<Bottleneck>,
-    pub layer3: Vec<Bottleneck>,
-    pub layer4: Vec<Bottleneck>,
-}
-
-impl ResNet50 {
-    /// Randomly initialised with stem width `width` (64 for the real network).
-    pub fn new(width: usize, device: &Device) -> Self {
-        let mut c_in = width;
-        let mut stage = |s: usize| {
-            let planes = width << s;
-            let stride = if s == 0 { 1 } else { 2 };
-            let blocks: Vec<Bottleneck> = (0..BLOCKS[s])
-                .map(|b| {
-                    let blk =
-                        Bottleneck::new(c_in, planes, if b == 0 { stride } else { 1 }, device);
-                    c_in = planes * EXPANSION;
-                    blk
-                })
-                .collect();
-            blocks
-        };
-        let (layer1, layer2, layer3, layer4) = (stage(0), stage(1), stage(2), stage(3));
-        ResNet50 {
-            conv1: conv(3, width, 7, 2, device),
-            bn1: bn(width, device),
-            layer1,
-            layer2,
-            layer3,
-            layer4,
-        }
-    }
-
-    /// `avgpool(layer4(...))` flattened: `[N, 32·width]` (2048 for EMOCA's).
-    pub fn features(&self, x: Tensor<4>) -> Tensor<2> {
-        let x = relu(self.bn1.forward(self.conv1.forward(x)));
-        let mut x = max_pool2d(
-            x,
-            MaxPoolOptions::new([3, 3])
-                .with_stride([2, 2])
-                .with_padding([1, 1]),
-        );
-        for layer in [&self.layer1, &self.layer2, &self.layer3, &self.layer4] {
-            for b in layer {
-                x = b.forward(x);
-            }
-        }
-        // `AvgPool2d(7, stride=1)`: at 224 the 7×7 map pools to 1×1. Smaller maps (tiny test
-        // inputs that are not resized) pool over all of it.
-        let [_, _, h, w] = x.dims();
-        let k = [h.min(7), w.min(7)];
-        avg_pool2d(x, AvgPoolOptions::new(k).with_stride([1, 1])).flatten::<2>(1, 3)
-    }
-}
 
 /// The official `ExpressionLoss` module: its `backbone`.
 #[derive(Module, Debug)]
@@ -336,178 +210,10 @@ impl EmotionLoss {
     }
 }
 
-/// A minimal writer of `torch.save`'s zip format (stored entries, pickle protocol 2), enough
-/// for a `{"state_dict": OrderedDict(name → tensor), "epoch": 1}` checkpoint.
-mod torch_zip {
-    pub enum Values {
-        F32(Vec<f32>),
-        I64(Vec<i64>),
-    }
-
-    pub struct Entry {
-        pub name: String,
-        pub shape: Vec<usize>,
-        pub values: Values,
-    }
-
-    impl Entry {
-        pub fn float(name: String, shape: Vec<usize>, v: Vec<f32>) -> Self {
-            Entry {
-                name,
-                shape,
-                values: Values::F32(v),
-            }
-        }
-        pub fn long(name: String, shape: Vec<usize>, v: Vec<i64>) -> Self {
-            Entry {
-                name,
-                shape,
-                values: Values::I64(v),
-            }
-        }
-    }
-
-    fn unicode(p: &mut Vec<u8>, s: &str) {
-        p.push(b'X');
-        p.extend((s.len() as u32).to_le_bytes());
-        p.extend(s.as_bytes());
-    }
-
-    fn int(p: &mut Vec<u8>, v: usize) {
-        p.push(b'J');
-        p.extend((v as i32).to_le_bytes());
-    }
-
-    fn global(p: &mut Vec<u8>, module: &str, name: &str) {
-        p.push(b'c');
-        p.extend(format!("{module}\n{name}\n").as_bytes());
-    }
-
-    fn int_tuple(p: &mut Vec<u8>, v: &[usize]) {
-        p.push(b'(');
-        for x in v {
-            int(p, *x);
-        }
-        p.push(b't');
-    }
-
-    fn tensor(p: &mut Vec<u8>, key: usize, e: &Entry) {
-        let (class, numel) = match &e.values {
-            Values::F32(v) => ("FloatStorage", v.len()),
-            Values::I64(v) => ("LongStorage", v.len()),
-        };
-        global(p, "torch._utils", "_rebuild_tensor_v2");
-        p.push(b'(');
-        // Persistent id ('storage', class, key, 'cpu', numel).
-        p.push(b'(');
-        unicode(p, "storage");
-        global(p, "torch", class);
-        unicode(p, &key.to_string());
-        unicode(p, "cpu");
-        int(p, numel);
-        p.push(b't');
-        p.push(b'Q');
-        int(p, 0);
-        int_tuple(p, &e.shape);
-        let mut stride = vec![1usize; e.shape.len()];
-        for i in (0..e.shape.len().saturating_sub(1)).rev() {
-            stride[i] = stride[i + 1] * e.shape[i + 1];
-        }
-        int_tuple(p, &stride);
-        p.push(0x89); // False: requires_grad
-        global(p, "collections", "OrderedDict");
-        p.extend(b")R");
-        p.push(b't');
-        p.push(b'R');
-    }
-
-    fn crc32(data: &[u8]) -> u32 {
-        let mut c = !0u32;
-        for &b in data {
-            c ^= b as u32;
-            for _ in 0..8 {
-                c = if c & 1 != 0 {
-                    (c >> 1) ^ 0xEDB8_8320
-                } else {
-                    c >> 1
-                };
-            }
-        }
-        !c
-    }
-
-    /// Stored (uncompressed) zip of `files`.
-    fn zip(files: &[(String, Vec<u8>)]) -> Vec<u8> {
-        let (mut out, mut central) = (Vec::new(), Vec::new());
-        let u16s = |v: &mut Vec<u8>, xs: &[u16]| xs.iter().for_each(|x| v.extend(x.to_le_bytes()));
-        for (name, data) in files {
-            let offset = out.len() as u32;
-            let crc = crc32(data);
-            let len = data.len() as u32;
-            out.extend(0x0403_4b50u32.to_le_bytes());
-            u16s(&mut out, &[20, 0, 0, 0, 0]);
-            for v in [crc, len, len] {
-                out.extend(v.to_le_bytes());
-            }
-            u16s(&mut out, &[name.len() as u16, 0]);
-            out.extend(name.as_bytes());
-            out.extend(data);
-            central.extend(0x0201_4b50u32.to_le_bytes());
-            u16s(&mut central, &[20, 20, 0, 0, 0, 0]);
-            for v in [crc, len, len] {
-                central.extend(v.to_le_bytes());
-            }
-            u16s(&mut central, &[name.len() as u16, 0, 0, 0, 0]);
-            central.extend(0u32.to_le_bytes());
-            central.extend(offset.to_le_bytes());
-            central.extend(name.as_bytes());
-        }
-        let cd_offset = out.len() as u32;
-        let cd_len = central.len() as u32;
-        out.extend(central);
-        out.extend(0x0605_4b50u32.to_le_bytes());
-        let n = files.len() as u16;
-        u16s(&mut out, &[0, 0, n, n]);
-        out.extend(cd_len.to_le_bytes());
-        out.extend(cd_offset.to_le_bytes());
-        u16s(&mut out, &[0]);
-        out
-    }
-
-    /// `torch.save({top: OrderedDict(entries), "epoch": 1})`.
-    pub fn checkpoint(top: &str, entries: &[Entry]) -> Vec<u8> {
-        let mut p = vec![0x80, 2, b'}', b'('];
-        unicode(&mut p, top);
-        global(&mut p, "collections", "OrderedDict");
-        p.extend(b")R");
-        p.push(b'(');
-        for (i, e) in entries.iter().enumerate() {
-            unicode(&mut p, &e.name);
-            tensor(&mut p, i, e);
-        }
-        p.push(b'u');
-        unicode(&mut p, "epoch");
-        int(&mut p, 1);
-        p.extend(b"u.");
-        let mut files = vec![
-            ("archive/data.pkl".to_string(), p),
-            ("archive/byteorder".to_string(), b"little".to_vec()),
-            ("archive/version".to_string(), b"3\n".to_vec()),
-        ];
-        for (i, e) in entries.iter().enumerate() {
-            let bytes: Vec<u8> = match &e.values {
-                Values::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                Values::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            };
-            files.push((format!("archive/data/{i}"), bytes));
-        }
-        zip(&files)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::nn::BatchNorm;
     use burn::tensor::Distribution;
 
     fn tmp(name: &str) -> std::path::PathBuf {
