@@ -164,8 +164,26 @@ pub fn augment(
     use_eyelids: bool,
     rng: &mut ChaCha8Rng,
 ) -> (CycleParams, Vec<Group>) {
-    let b = p.expression.len();
     let mut out = p.clone();
+    let groups = assign_groups(p.expression.len(), bank, rng);
+    new_expressions(p, &groups, bank, &mut out, rng);
+    perturb_jaw_and_eyelids(&mut out, use_eyelids, rng);
+    // The zero group: noise only, closed jaw, eyelids anywhere.
+    for (i, group) in groups.iter().enumerate() {
+        if *group == Group::Zero {
+            let row = &mut out.expression[i];
+            row.iter_mut().for_each(|x| *x = 0.0);
+            add_noise(row, rng);
+            out.jaw[i] = [0.0; 3];
+            out.eyelid[i] = [uniform(rng), uniform(rng)];
+        }
+    }
+    (out, groups)
+}
+
+/// Four equal groups of `b` samples in a random order (the template group is random when the
+/// bank is empty).
+fn assign_groups(b: usize, bank: &TemplateBank, rng: &mut ChaCha8Rng) -> Vec<Group> {
     let order = permutation(b, rng);
     let mut groups = vec![Group::Random; b];
     for (k, &i) in order.iter().enumerate() {
@@ -177,12 +195,26 @@ pub fn augment(
             _ => Group::Zero,
         };
     }
-    let noise = |row: &mut Vec<f32>, rng: &mut ChaCha8Rng| {
-        let s = 0.2 * uniform(rng);
-        row.iter_mut().for_each(|x| *x += s * normal(rng));
-    };
+    groups
+}
+
+/// Noise of a random scale, `0.2 · U(0, 1) · N(0, 1)` per coefficient.
+fn add_noise(row: &mut [f32], rng: &mut ChaCha8Rng) {
+    let s = 0.2 * uniform(rng);
+    row.iter_mut().for_each(|x| *x += s * normal(rng));
+}
+
+/// The random, permutation and template groups' expressions, each plus noise (the zero group's
+/// come last, after the jaw and eyelids).
+fn new_expressions(
+    p: &CycleParams,
+    groups: &[Group],
+    bank: &TemplateBank,
+    out: &mut CycleParams,
+    rng: &mut ChaCha8Rng,
+) {
     // Permutation within its group, as the official code indexes `[gids[1]][randperm]`.
-    let perm_members: Vec<usize> = (0..b)
+    let perm_members: Vec<usize> = (0..groups.len())
         .filter(|&i| groups[i] == Group::Permutation)
         .collect();
     let shuffled = permutation(perm_members.len(), rng);
@@ -199,14 +231,14 @@ pub fn augment(
                     };
                     *x = (*x + delta).clamp(-4.0, 4.0);
                 }
-                noise(row, rng);
+                add_noise(row, rng);
             }
             Group::Permutation => {
                 let k = perm_members.iter().position(|&m| m == i).expect("member");
                 let src = &p.expression[perm_members[shuffled[k]]];
                 let scale = 0.25 + 1.25 * uniform(rng);
                 *row = src.iter().map(|x| x * scale).collect();
-                noise(row, rng);
+                add_noise(row, rng);
             }
             Group::Template => {
                 let t = &bank.vectors[(rng.next_u64() % bank.vectors.len() as u64) as usize];
@@ -214,12 +246,16 @@ pub fn augment(
                 for (x, t) in row.iter_mut().zip(t.iter().chain(std::iter::repeat(&0.0))) {
                     *x = t * scale;
                 }
-                noise(row, rng);
+                add_noise(row, rng);
             }
             Group::Zero => {}
         }
     }
-    // Jaw for everyone: half the samples get N(0, 0.2)·[1, .1, .1]; the opening stays in [0, 0.5].
+}
+
+/// Jaw for everyone: half the samples get N(0, 0.2)·[1, .1, .1]; the opening stays in
+/// [0, 0.5]. With eyelids, each moves by U(±0.25) within [0, 1].
+fn perturb_jaw_and_eyelids(out: &mut CycleParams, use_eyelids: bool, rng: &mut ChaCha8Rng) {
     for j in out.jaw.iter_mut() {
         if bernoulli(rng) {
             for (c, s) in [1.0, 0.1, 0.1].into_iter().enumerate() {
@@ -235,17 +271,6 @@ pub fn augment(
             }
         }
     }
-    // The zero group: noise only, closed jaw, eyelids anywhere.
-    for (i, group) in groups.iter().enumerate() {
-        if *group == Group::Zero {
-            let row = &mut out.expression[i];
-            row.iter_mut().for_each(|x| *x = 0.0);
-            noise(row, rng);
-            out.jaw[i] = [0.0; 3];
-            out.eyelid[i] = [uniform(rng), uniform(rng)];
-        }
-    }
-    (out, groups)
 }
 
 #[cfg(test)]
