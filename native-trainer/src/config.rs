@@ -285,16 +285,28 @@ impl Config {
         Self::from_toml(&toml::to_string(&doc).map_err(|e| e.to_string())?)
     }
 
+    /// Checks the values a run needs to be sensible; the error says which key and why.
     pub fn validate(&self) -> Result<(), String> {
+        self.validate_train()?;
+        self.validate_data()?;
+        check(
+            self.arch.num_expression >= 1 && self.arch.num_shape >= 1,
+            "arch sizes must be positive",
+        )?;
+        self.validate_loss_weights()?;
+        check(
+            self.emotion_network.as_ref().is_none_or(|p| !p.is_empty()),
+            "emotion_network is an empty path",
+        )?;
+        check(
+            self.vgg16_weights.as_ref().is_none_or(|p| !p.is_empty()),
+            "vgg16_weights is an empty path",
+        )
+    }
+
+    /// The optimiser's and the masking's settings.
+    fn validate_train(&self) -> Result<(), String> {
         let t = &self.train;
-        let d = &self.data;
-        let check = |ok: bool, msg: &str| {
-            if ok {
-                Ok(())
-            } else {
-                Err(format!("config: {msg}"))
-            }
-        };
         check(t.batch_size >= 1, "train.batch_size must be at least 1")?;
         check(t.lr > 0.0 && t.lr.is_finite(), "train.lr must be positive")?;
         check(
@@ -308,7 +320,12 @@ impl Config {
         check(
             (0.0..=1.0).contains(&t.mask_ratio),
             "train.mask_ratio must be in [0, 1]",
-        )?;
+        )
+    }
+
+    /// The crop sizes and scales, and the datasets' percentages.
+    fn validate_data(&self) -> Result<(), String> {
+        let d = &self.data;
         check(
             d.image_size >= 32 && d.image_size.is_multiple_of(16),
             "data.image_size must be a multiple of 16, at least 32",
@@ -329,12 +346,13 @@ impl Config {
                 .chain(&d.validation)
                 .all(|s| s.percentage >= 0.0),
             "data percentages must be ≥ 0",
-        )?;
-        check(
-            self.arch.num_expression >= 1 && self.arch.num_shape >= 1,
-            "arch sizes must be positive",
-        )?;
-        let w = &t.loss_weights;
+        )
+    }
+
+    /// Every weight finite and ≥ 0, and what the weighted terms need: an emotion network, a
+    /// teacher column, blendshape scores.
+    fn validate_loss_weights(&self) -> Result<(), String> {
+        let w = &self.train.loss_weights;
         let weights = [
             w.landmark_loss,
             w.perceptual_vgg_loss,
@@ -375,7 +393,7 @@ impl Config {
             ("teacher_jaw_param", w.teacher_jaw_param),
         ] {
             check(
-                weight == 0.0 || d.train.iter().any(|s| s.blendshapes.is_some()),
+                weight == 0.0 || self.data.train.iter().any(|s| s.blendshapes.is_some()),
                 &format!(
                     "train.loss_weights.{name} > 0 needs blendshape scores: set blendshapes on \
                      a training dataset (an .npz from open-model/blendshapes.py), or set {name} \
@@ -383,15 +401,16 @@ impl Config {
                 ),
             )?;
         }
-        check(
-            self.emotion_network.as_ref().is_none_or(|p| !p.is_empty()),
-            "emotion_network is an empty path",
-        )?;
-        check(
-            self.vgg16_weights.as_ref().is_none_or(|p| !p.is_empty()),
-            "vgg16_weights is an empty path",
-        )?;
         Ok(())
+    }
+}
+
+/// `Ok` when `ok`, else the config error `msg`.
+fn check(ok: bool, msg: &str) -> Result<(), String> {
+    if ok {
+        Ok(())
+    } else {
+        Err(format!("config: {msg}"))
     }
 }
 
