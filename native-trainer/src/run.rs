@@ -21,7 +21,7 @@ use crate::config::{Config, DataSource};
 use crate::cycle::TemplateBank;
 use crate::data::{Dataset, Loader, LoaderConfig};
 pub use crate::train::load_checkpoint;
-use crate::train::{Trainer, Visuals};
+use crate::train::{Losses, Trainer, Visuals};
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
     move |source| SmirkError::Io {
@@ -75,6 +75,44 @@ fn trim_log(log: &Path, iteration: u64) -> Result<()> {
         std::fs::write(log, t).map_err(io_err(log))?;
     }
     Ok(())
+}
+
+/// The run's JSONL log (`losses.jsonl`), appended to, one value a line.
+struct Log {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl Log {
+    fn open(path: PathBuf) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        Ok(Log { file, path })
+    }
+
+    fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+        writeln!(self.file, "{value}").map_err(io_err(&self.path))
+    }
+}
+
+/// The progress bar's message: the main losses of an iteration.
+fn progress_message(losses: &Losses) -> String {
+    let show = |k: &str| {
+        losses
+            .get(k)
+            .map(|v| format!("{k} {v:.4} "))
+            .unwrap_or_default()
+    };
+    format!(
+        "{}{}{}{}",
+        show("landmark_loss_mp"),
+        show("reconstruction_loss"),
+        show("cycle_loss"),
+        show("total_first_path")
+    )
 }
 
 /// For each MediaPipe landmark of the loss, the one it becomes when the face is mirrored:
@@ -234,12 +272,7 @@ impl Run {
         self.start()?;
         let t = self.cfg.train.clone();
         let until = until.min(t.iterations);
-        let log_path = self.out.join("losses.jsonl");
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .map_err(io_err(&log_path))?;
+        let mut log = Log::open(self.out.join("losses.jsonl"))?;
         let pb = ProgressBar::new(t.iterations);
         pb.set_style(
             ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
@@ -263,21 +296,9 @@ impl Run {
             for (k, v) in &losses {
                 line.insert(k.clone(), (*v).into());
             }
-            writeln!(log, "{}", serde_json::Value::Object(line)).map_err(io_err(&log_path))?;
+            log.write(&serde_json::Value::Object(line))?;
             if t.log_losses_every > 0 && it.is_multiple_of(t.log_losses_every) {
-                let show = |k: &str| {
-                    losses
-                        .get(k)
-                        .map(|v| format!("{k} {v:.4} "))
-                        .unwrap_or_default()
-                };
-                pb.set_message(format!(
-                    "{}{}{}{}",
-                    show("landmark_loss_mp"),
-                    show("reconstruction_loss"),
-                    show("cycle_loss"),
-                    show("total_first_path")
-                ));
+                pb.set_message(progress_message(&losses));
             }
             if let Some(v) = vis {
                 let p = self.out.join("grids").join(format!("iter_{it:06}.png"));
@@ -286,23 +307,7 @@ impl Run {
             for w in self.loader.drain_warnings() {
                 pb.println(format!("warning: {w}"));
             }
-            let done = self.trainer.iteration;
-            if t.validate_every > 0
-                && done.is_multiple_of(t.validate_every)
-                && !self.validation.is_empty()
-            {
-                let v = self.validate()?;
-                writeln!(
-                    log,
-                    "{}",
-                    serde_json::json!({ "iteration": done, "validation": v })
-                )
-                .map_err(io_err(&log_path))?;
-                pb.println(format!("iteration {done}: validation {v}"));
-            }
-            if t.save_every > 0 && done.is_multiple_of(t.save_every) {
-                self.save_checkpoint()?;
-            }
+            self.validate_and_save_when_due(&mut log, &pb)?;
             pb.inc(1);
         }
         pb.finish_with_message(format!(
@@ -310,6 +315,25 @@ impl Run {
             (self.trainer.iteration - first) as f64 / started.elapsed().as_secs_f64().max(1e-9)
         ));
         self.save_checkpoint()?;
+        Ok(())
+    }
+
+    /// After an iteration: validation (logged) and a checkpoint, each when its
+    /// `train.*_every` says it is due.
+    fn validate_and_save_when_due(&self, log: &mut Log, pb: &ProgressBar) -> Result<()> {
+        let t = &self.cfg.train;
+        let done = self.trainer.iteration;
+        if t.validate_every > 0
+            && done.is_multiple_of(t.validate_every)
+            && !self.validation.is_empty()
+        {
+            let v = self.validate()?;
+            log.write(&serde_json::json!({ "iteration": done, "validation": v }))?;
+            pb.println(format!("iteration {done}: validation {v}"));
+        }
+        if t.save_every > 0 && done.is_multiple_of(t.save_every) {
+            self.save_checkpoint()?;
+        }
         Ok(())
     }
 
