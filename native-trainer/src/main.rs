@@ -1,7 +1,7 @@
 //! `smirk-trainer`: train SMIRK's encoder and translator (SPEC §6), benchmark iterations, and
 //! export the weights as a bundle the library loads.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -122,67 +122,8 @@ fn config(c: &Common) -> Result<Config> {
 
 fn run(cmd: Command) -> Result<()> {
     match cmd {
-        Command::Train { common, resume } => {
-            let devs = devices(&common)?;
-            let cfg = config(&common)?;
-            let mut run = Run::open_multi(cfg, resume.as_deref(), &devs)?;
-            eprintln!(
-                "training {:?} from iteration {} to {} on {} device(s): perceptual loss = {}; emotion loss = {}; logs in {}",
-                run.cfg.train.stage,
-                run.trainer.iteration,
-                run.cfg.train.iterations,
-                run.trainer.num_devices(),
-                run.trainer.perceptual_description(),
-                run.trainer.emotion_description(),
-                run.out.display()
-            );
-            let stop = Arc::new(AtomicBool::new(false));
-            let flag = stop.clone();
-            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).map_err(|e| {
-                SmirkError::Invalid(format!("cannot install the Ctrl-C handler: {e}"))
-            })?;
-            run.train(stop)
-        }
-        Command::Bench { common, iterations } => {
-            let devs = devices(&common)?;
-            let mut cfg = config(&common)?;
-            let n = cfg.train.batch_size;
-            let mut out = serde_json::Map::new();
-            for (name, cycle) in [
-                ("reconstruction", 0.0),
-                (
-                    "reconstruction+cycle",
-                    cfg.train.loss_weights.cycle_loss.max(1.0),
-                ),
-            ] {
-                cfg.train.loss_weights.cycle_loss = cycle;
-                cfg.train.visualize_every = 0;
-                let mut run = Run::open_multi(cfg.clone(), None, &devs)?;
-                let batches: Vec<_> = (0..iterations + 1)
-                    .map(|i| run.loader.batch(i, n))
-                    .collect::<Result<_>>()?;
-                run.trainer.step(&batches[0], false)?; // warm-up
-                let t = Instant::now();
-                for b in &batches[1..] {
-                    run.trainer.step(b, false)?;
-                }
-                let per = t.elapsed().as_secs_f64() / iterations as f64;
-                out.insert(
-                    name.into(),
-                    serde_json::json!({ "it_per_s": 1.0 / per, "ms_per_it": per * 1e3 }),
-                );
-            }
-            out.insert("batch".into(), n.into());
-            out.insert("resolution".into(), cfg.data.image_size.into());
-            let names = if common.devices.is_empty() {
-                common.device.clone()
-            } else {
-                common.devices.join(",")
-            };
-            out.insert("device".into(), names.into());
-            println!("{}", serde_json::Value::Object(out));
-            Ok(())
-        }
+        Command::Train { common, resume } => train(&common, resume.as_deref()),
+        Command::Bench { common, iterations } => bench(&common, iterations),
         Command::Export {
             common,
             checkpoint,
@@ -191,27 +132,102 @@ fn run(cmd: Command) -> Result<()> {
             weights_name,
             weights_licence,
         } => {
-            let device = parse_device(&common.device)?;
-            let cfg = config(&common)?;
-            let run = Run::open(cfg, Some(&checkpoint), &device)?;
-            let storage = if f16 { Storage::F16 } else { Storage::F32 };
-            let b = run.export(
-                storage,
-                Provenance {
-                    name: weights_name,
-                    licence: weights_licence,
-                    source: checkpoint.display().to_string(),
-                },
-            )?;
-            fs::write(&out, &b.to_bytes()?)?;
-            eprintln!(
-                "wrote {} (iteration {})",
-                out.display(),
-                run.trainer.iteration
-            );
-            Ok(())
+            let weights = Provenance {
+                name: weights_name,
+                licence: weights_licence,
+                source: checkpoint.display().to_string(),
+            };
+            export(&common, &checkpoint, &out, f16, weights)
         }
     }
+}
+
+/// `train`: open the run (resumed from `resume` when given) and train it, Ctrl-C saving a
+/// checkpoint.
+fn train(common: &Common, resume: Option<&Path>) -> Result<()> {
+    let devs = devices(common)?;
+    let cfg = config(common)?;
+    let mut run = Run::open_multi(cfg, resume, &devs)?;
+    eprintln!(
+        "training {:?} from iteration {} to {} on {} device(s): perceptual loss = {}; emotion loss = {}; logs in {}",
+        run.cfg.train.stage,
+        run.trainer.iteration,
+        run.cfg.train.iterations,
+        run.trainer.num_devices(),
+        run.trainer.perceptual_description(),
+        run.trainer.emotion_description(),
+        run.out.display()
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .map_err(|e| SmirkError::Invalid(format!("cannot install the Ctrl-C handler: {e}")))?;
+    run.train(stop)
+}
+
+/// `bench`: iterations per second of the reconstruction path alone and with the cycle path,
+/// after one warm-up iteration, as one JSON line.
+fn bench(common: &Common, iterations: u64) -> Result<()> {
+    let devs = devices(common)?;
+    let mut cfg = config(common)?;
+    let n = cfg.train.batch_size;
+    let mut out = serde_json::Map::new();
+    for (name, cycle) in [
+        ("reconstruction", 0.0),
+        (
+            "reconstruction+cycle",
+            cfg.train.loss_weights.cycle_loss.max(1.0),
+        ),
+    ] {
+        cfg.train.loss_weights.cycle_loss = cycle;
+        cfg.train.visualize_every = 0;
+        let mut run = Run::open_multi(cfg.clone(), None, &devs)?;
+        let batches: Vec<_> = (0..iterations + 1)
+            .map(|i| run.loader.batch(i, n))
+            .collect::<Result<_>>()?;
+        run.trainer.step(&batches[0], false)?; // warm-up
+        let t = Instant::now();
+        for b in &batches[1..] {
+            run.trainer.step(b, false)?;
+        }
+        let per = t.elapsed().as_secs_f64() / iterations as f64;
+        out.insert(
+            name.into(),
+            serde_json::json!({ "it_per_s": 1.0 / per, "ms_per_it": per * 1e3 }),
+        );
+    }
+    out.insert("batch".into(), n.into());
+    out.insert("resolution".into(), cfg.data.image_size.into());
+    let names = if common.devices.is_empty() {
+        common.device.clone()
+    } else {
+        common.devices.join(",")
+    };
+    out.insert("device".into(), names.into());
+    println!("{}", serde_json::Value::Object(out));
+    Ok(())
+}
+
+/// `export`: the networks of `checkpoint` with the run's face model, as a bundle at `out`.
+fn export(
+    common: &Common,
+    checkpoint: &Path,
+    out: &Path,
+    f16: bool,
+    weights: Provenance,
+) -> Result<()> {
+    let device = parse_device(&common.device)?;
+    let cfg = config(common)?;
+    let run = Run::open(cfg, Some(checkpoint), &device)?;
+    let storage = if f16 { Storage::F16 } else { Storage::F32 };
+    let b = run.export(storage, weights)?;
+    fs::write(out, &b.to_bytes()?)?;
+    eprintln!(
+        "wrote {} (iteration {})",
+        out.display(),
+        run.trainer.iteration
+    );
+    Ok(())
 }
 
 fn main() -> ExitCode {
