@@ -1,7 +1,7 @@
 //! One TOML file for a training run, mirroring the official `configs/config_train.yaml` and
 //! `config_pretrain.yaml` (every weight, ratio, radius, learning rate, batch and scale); the
-//! defaults are the paper's (SPEC §6). Unknown keys are errors, so a typo never silently falls
-//! back to a default.
+//! defaults are `config_train.yaml`'s, the paper's core stage. Unknown keys are errors, so a
+//! typo never silently falls back to a default.
 
 use serde::{Deserialize, Serialize};
 

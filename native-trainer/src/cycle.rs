@@ -1,5 +1,5 @@
-//! The augmented cycle path's new expressions (SPEC §6; `step2` of the official
-//! `smirk_trainer.py`): from detached predictions, four equal random groups get a random,
+//! The augmented cycle path's new expressions (the official `src/smirk_trainer.py`'s
+//! `step2`): from detached predictions, four equal random groups get a random,
 //! permuted, template-injected or zero expression, each plus noise; the jaw and eyelids are
 //! perturbed for everyone. Host-side arithmetic on plain rows, driven by a seeded RNG.
 

@@ -1,5 +1,6 @@
-//! smirk-trainer: SMIRK's training (SPEC §6) on the smirk core's own modules — data, the
-//! differentiable render, both paths, and export to the library's bundle.
+//! smirk-trainer: SMIRK's training (both paths of the official `src/smirk_trainer.py`) on the
+//! smirk core's own modules — data, the differentiable render, and export to the library's
+//! bundle.
 
 pub mod augment;
 pub mod config;

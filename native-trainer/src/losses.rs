@@ -1,6 +1,7 @@
-//! The losses of both paths (SPEC §6) as tensor functions, plus the weight-free perceptual
-//! substitute used when no VGG16 weights are supplied: 1 − MS-SSIM (Wang et al. 2003) with a
-//! Gaussian window, over as many scales as the image size allows.
+//! The losses of both paths (the official `src/smirk_trainer.py`'s `step1` and `step2`) as
+//! tensor functions, plus the weight-free perceptual substitute used when no VGG16 weights are
+//! supplied: 1 − MS-SSIM (Wang et al. 2003) with a Gaussian window, over as many scales as the
+//! image size allows.
 
 use burn::tensor::module::{avg_pool2d, conv2d};
 use burn::tensor::ops::{AvgPoolOptions, ConvOptions};

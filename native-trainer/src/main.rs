@@ -1,5 +1,6 @@
-//! `smirk-trainer`: train SMIRK's encoder and translator (SPEC §6), benchmark iterations, and
-//! export the weights as a bundle the library loads.
+//! `smirk-trainer`: train SMIRK's encoder and translator (both paths of the official
+//! `src/smirk_trainer.py`), benchmark iterations, and export the weights as a bundle the
+//! library loads.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

@@ -153,8 +153,9 @@ fn batches_are_a_pure_function_of_seed_and_iteration() {
     assert_ne!(x.images, other_seed.batch(5, 6).unwrap().images);
 }
 
-/// The crop of the box around `lm` at `scale`, recomputed from the formulas of SPEC §7 (not the
-/// core's transform): `(top-left corner, pixels of photo per crop pixel)`.
+/// The crop of the box around `lm` at `scale`, recomputed as the official
+/// `datasets/base_dataset.py`'s `crop_face` computes it (not with the core's transform):
+/// `(top-left corner, pixels of photo per crop pixel)`.
 fn reference_crop(lm: &[[f32; 2]], scale: f64, size: usize) -> ([f64; 2], f64) {
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
     for p in lm {
