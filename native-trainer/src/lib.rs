@@ -1,5 +1,6 @@
-//! smirk-trainer: SMIRK's training (SPEC §6) on the smirk core's own modules — data, the
-//! differentiable render, both paths, and export to the library's bundle.
+//! smirk-trainer: SMIRK's training (both paths of the official `src/smirk_trainer.py`) on the
+//! smirk core's own modules — data, the differentiable render, and export to the library's
+//! bundle.
 
 pub mod augment;
 pub mod config;
@@ -10,8 +11,3 @@ pub mod losses;
 pub mod run;
 pub mod train;
 pub mod vgg;
-
-/// The test suites' scratch folders (one per test process, stale ones swept).
-#[cfg(test)]
-#[path = "../../tests/common/scratch.rs"]
-mod scratch;

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -21,7 +20,8 @@ use smirk::model::flame::FlameConfig;
 use crate::config::{Config, DataSource};
 use crate::cycle::TemplateBank;
 use crate::data::{Dataset, Loader, LoaderConfig};
-use crate::train::{Trainer, Visuals};
+pub use crate::train::load_checkpoint;
+use crate::train::{Losses, Trainer, Visuals};
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
     move |source| SmirkError::Io {
@@ -75,6 +75,44 @@ fn trim_log(log: &Path, iteration: u64) -> Result<()> {
         std::fs::write(log, t).map_err(io_err(log))?;
     }
     Ok(())
+}
+
+/// The run's JSONL log (`losses.jsonl`), appended to, one value a line.
+struct Log {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl Log {
+    fn open(path: PathBuf) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        Ok(Log { file, path })
+    }
+
+    fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+        writeln!(self.file, "{value}").map_err(io_err(&self.path))
+    }
+}
+
+/// The progress bar's message: the main losses of an iteration.
+fn progress_message(losses: &Losses) -> String {
+    let show = |k: &str| {
+        losses
+            .get(k)
+            .map(|v| format!("{k} {v:.4} "))
+            .unwrap_or_default()
+    };
+    format!(
+        "{}{}{}{}",
+        show("landmark_loss_mp"),
+        show("reconstruction_loss"),
+        show("cycle_loss"),
+        show("total_first_path")
+    )
 }
 
 /// For each MediaPipe landmark of the loss, the one it becomes when the face is mirrored:
@@ -234,12 +272,7 @@ impl Run {
         self.start()?;
         let t = self.cfg.train.clone();
         let until = until.min(t.iterations);
-        let log_path = self.out.join("losses.jsonl");
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .map_err(io_err(&log_path))?;
+        let mut log = Log::open(self.out.join("losses.jsonl"))?;
         let pb = ProgressBar::new(t.iterations);
         pb.set_style(
             ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
@@ -263,21 +296,9 @@ impl Run {
             for (k, v) in &losses {
                 line.insert(k.clone(), (*v).into());
             }
-            writeln!(log, "{}", serde_json::Value::Object(line)).map_err(io_err(&log_path))?;
+            log.write(&serde_json::Value::Object(line))?;
             if t.log_losses_every > 0 && it.is_multiple_of(t.log_losses_every) {
-                let show = |k: &str| {
-                    losses
-                        .get(k)
-                        .map(|v| format!("{k} {v:.4} "))
-                        .unwrap_or_default()
-                };
-                pb.set_message(format!(
-                    "{}{}{}{}",
-                    show("landmark_loss_mp"),
-                    show("reconstruction_loss"),
-                    show("cycle_loss"),
-                    show("total_first_path")
-                ));
+                pb.set_message(progress_message(&losses));
             }
             if let Some(v) = vis {
                 let p = self.out.join("grids").join(format!("iter_{it:06}.png"));
@@ -286,23 +307,7 @@ impl Run {
             for w in self.loader.drain_warnings() {
                 pb.println(format!("warning: {w}"));
             }
-            let done = self.trainer.iteration;
-            if t.validate_every > 0
-                && done.is_multiple_of(t.validate_every)
-                && !self.validation.is_empty()
-            {
-                let v = self.validate()?;
-                writeln!(
-                    log,
-                    "{}",
-                    serde_json::json!({ "iteration": done, "validation": v })
-                )
-                .map_err(io_err(&log_path))?;
-                pb.println(format!("iteration {done}: validation {v}"));
-            }
-            if t.save_every > 0 && done.is_multiple_of(t.save_every) {
-                self.save_checkpoint()?;
-            }
+            self.validate_and_save_when_due(&mut log, &pb)?;
             pb.inc(1);
         }
         pb.finish_with_message(format!(
@@ -310,6 +315,25 @@ impl Run {
             (self.trainer.iteration - first) as f64 / started.elapsed().as_secs_f64().max(1e-9)
         ));
         self.save_checkpoint()?;
+        Ok(())
+    }
+
+    /// After an iteration: validation (logged) and a checkpoint, each when its
+    /// `train.*_every` says it is due.
+    fn validate_and_save_when_due(&self, log: &mut Log, pb: &ProgressBar) -> Result<()> {
+        let t = &self.cfg.train;
+        let done = self.trainer.iteration;
+        if t.validate_every > 0
+            && done.is_multiple_of(t.validate_every)
+            && !self.validation.is_empty()
+        {
+            let v = self.validate()?;
+            log.write(&serde_json::json!({ "iteration": done, "validation": v }))?;
+            pb.println(format!("iteration {done}: validation {v}"));
+        }
+        if t.save_every > 0 && done.is_multiple_of(t.save_every) {
+            self.save_checkpoint()?;
+        }
         Ok(())
     }
 
@@ -333,33 +357,15 @@ impl Run {
             .collect())
     }
 
-    /// `checkpoints/iter_NNNNNN/`: networks and optimiser state (burnpack, which keeps parameter
-    /// ids so Adam's moments reattach), the template bank and the iteration.
+    /// `checkpoints/iter_NNNNNN/` with the trainer's checkpoint (see [`Trainer::save_checkpoint`]),
+    /// and `checkpoints/latest` naming it.
     pub fn save_checkpoint(&self) -> Result<PathBuf> {
         let dir = self
             .out
             .join("checkpoints")
             .join(format!("iter_{:06}", self.trainer.iteration));
         std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
-        let tr = &self.trainer;
-        let pack = |name: &str| BurnpackStore::from_file(dir.join(name)).overwrite(true);
-        let err = |e: String| SmirkError::format("checkpoint", e);
-        if let Some(e) = &tr.encoder {
-            e.save_into(&mut pack("encoder.bpk"))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        if let Some(g) = &tr.translator {
-            g.save_into(&mut pack("translator.bpk"))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        tr.encoder_optim
-            .save(dir.join("encoder_optim.bpk"))
-            .map_err(|e| err(format!("{e:?}")))?;
-        tr.translator_optim
-            .save(dir.join("translator_optim.bpk"))
-            .map_err(|e| err(format!("{e:?}")))?;
-        let state = serde_json::json!({ "iteration": tr.iteration, "templates": tr.bank.vectors });
-        fs::write(&dir.join("state.json"), state.to_string().as_bytes())?;
+        self.trainer.save_checkpoint(&dir)?;
         fs::write(
             &self.out.join("checkpoints").join("latest"),
             dir.file_name().unwrap().to_string_lossy().as_bytes(),
@@ -388,79 +394,6 @@ impl Run {
         b.manifest.pose_shape_image_size = self.cfg.data.pose_shape_image_size;
         Ok(b)
     }
-}
-
-/// Restore networks, optimiser state, template bank and iteration from a checkpoint directory
-/// (or a run's output directory, whose `checkpoints/latest` names the newest).
-pub fn load_checkpoint(trainer: &mut Trainer, dir: &Path) -> Result<()> {
-    let latest = dir.join("checkpoints").join("latest");
-    let dir = if latest.is_file() {
-        dir.join("checkpoints")
-            .join(String::from_utf8_lossy(&fs::read(&latest)?).trim())
-    } else {
-        dir.to_path_buf()
-    };
-    let err = |e: String| SmirkError::format(format!("checkpoint {}", dir.display()), e);
-    let state: serde_json::Value = serde_json::from_slice(&fs::read(&dir.join("state.json"))?)
-        .map_err(|e| err(e.to_string()))?;
-    let load = |m: &mut dyn FnMut(&mut BurnpackStore) -> std::result::Result<(), String>,
-                name: &str| {
-        let p = dir.join(name);
-        if !p.is_file() {
-            return Err(SmirkError::missing(
-                format!("checkpoint {}", dir.display()),
-                vec![name.to_string()],
-            ));
-        }
-        m(&mut BurnpackStore::from_file(p)).map_err(err)
-    };
-    if let Some(e) = trainer.encoder.as_mut() {
-        load(
-            &mut |s| e.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
-            "encoder.bpk",
-        )?;
-    }
-    if let Some(g) = trainer.translator.as_mut() {
-        load(
-            &mut |s| g.load_from(s).map(|_| ()).map_err(|e| e.to_string()),
-            "translator.bpk",
-        )?;
-    }
-    let opt = |name: &str, o: burn::optim::ModuleOptimizer| {
-        o.load(dir.join(name))
-            .map_err(|e| err(format!("{name}: {e:?}")))
-    };
-    trainer.encoder_optim = opt(
-        "encoder_optim.bpk",
-        std::mem::replace(
-            &mut trainer.encoder_optim,
-            burn::optim::AdamConfig::new().init(),
-        ),
-    )?;
-    trainer.translator_optim = opt(
-        "translator_optim.bpk",
-        std::mem::replace(
-            &mut trainer.translator_optim,
-            burn::optim::AdamConfig::new().init(),
-        ),
-    )?;
-    trainer.iteration = state["iteration"]
-        .as_u64()
-        .ok_or_else(|| err("state.json has no iteration".into()))?;
-    if let Some(v) = state["templates"].as_array() {
-        trainer.bank.vectors = v
-            .iter()
-            .filter_map(|r| {
-                r.as_array().map(|r| {
-                    r.iter()
-                        .filter_map(|x| x.as_f64())
-                        .map(|x| x as f32)
-                        .collect()
-                })
-            })
-            .collect();
-    }
-    Ok(())
 }
 
 /// The official visualisation as one PNG: per sample a row of input, render, masked input,
