@@ -1,5 +1,7 @@
 //! The render handed to the translator on the GPU, without a trip through the host.
 
+use super::edit::Translated;
+use super::reconstruct::Placed;
 use super::*;
 
 impl Smirk {

@@ -1,4 +1,4 @@
-//! SMIRK's face render ([`super::raster`]) as a differentiable function of the mesh, for the
+//! SMIRK's face render (`super::raster`) as a differentiable function of the mesh, for the
 //! trainer.
 //!
 //! The translator's image loss has to reach the expression encoder through the render, so the

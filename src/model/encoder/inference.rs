@@ -79,6 +79,9 @@ impl InferenceEncoder {
     }
 
     /// As [`SmirkEncoder::forward`].
+    ///
+    /// # Shapes
+    /// `images`: `[N, 3, H, W]` RGB in [0, 1].
     pub fn forward(&self, images: Tensor<4>) -> Result<EncoderOutput> {
         check_input(&images)?;
         let small = pose_shape_input(&images, self.pose_shape_size);

@@ -340,6 +340,10 @@ impl Flame {
     }
 
     /// Run the layer.
+    ///
+    /// # Shapes
+    /// Each of `p`'s tensors `[N, k]` (shape and expression zero-padded to the layer's sizes)
+    /// → vertices `[N, V, 3]` and the landmark sets of [`FlameOutput`], model space, metres.
     pub fn forward(&self, p: &FlameParams) -> Result<FlameOutput> {
         let [n, _] = p.shape.dims();
         let (v, j) = (self.num_vertices, self.num_joints);

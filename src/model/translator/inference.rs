@@ -1,4 +1,4 @@
-//! The translator in inference form: BatchNorm folded ([`super::folded`]), run by burn's
+//! The translator in inference form: BatchNorm folded (`super::folded`), run by burn's
 //! modules or, on burn's CPU backend, by the CPU kernels ([`super::cpu`]). The trainer keeps
 //! the unfused [`Translator`].
 
@@ -84,6 +84,9 @@ impl InferenceTranslator {
     }
 
     /// As [`Translator::forward`].
+    ///
+    /// # Shapes
+    /// `[N, in, H, W]` (H, W multiples of 16) → `[N, out, H, W]` in (0, 1).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         check_input(&x, self.config)?;
         let g = match &self.form {
