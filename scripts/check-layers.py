@@ -21,7 +21,12 @@ STAGES = [
 RANK = {m: i for i, stage in enumerate(STAGES) for m in stage}
 # Within a stage: the plain types all use `error`, and `image` may use `render` (masks take the
 # mesh checks and normals); not the other way round.
-SAME_STAGE_ORDER = {("camera", "error"), ("device", "error"), ("params", "error"), ("image", "render")}
+SAME_STAGE_ORDER = {
+    ("camera", "error"),
+    ("device", "error"),
+    ("params", "error"),
+    ("image", "render"),
+}
 
 SRC = Path(__file__).resolve().parent.parent / "src"
 PATH = re.compile(r"\bcrate::([a-z_]+)(?:::([a-z_]+))?")
@@ -49,7 +54,12 @@ def edges():
             to_top, to_child = m.group(1), m.group(2) or ""
             if to_top not in RANK:
                 continue
-            out.add(((top, child), (to_top, to_child if to_top == top else ""), f))
+            # Only modules count as children (`crate::kernels::relu` is an item of kernels).
+            folder = SRC / to_top
+            is_module = (folder / f"{to_child}.rs").exists() or (folder / to_child).is_dir()
+            if to_top != top or not is_module:
+                to_child = ""
+            out.add(((top, child), (to_top, to_child), f))
     return out
 
 
