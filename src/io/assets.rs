@@ -67,43 +67,7 @@ const MEDIAPIPE_POINTS: u32 = 478;
 /// Loads and validates the assets for a model of `num_vertices` vertices. Triangle indices
 /// can only be checked against a mesh: see [`check_assets`].
 pub fn load_assets(files: &AssetFiles, num_vertices: usize) -> Result<SmirkAssets> {
-    let eyelid = |bytes: &[u8], what: &str| -> Result<Vec<f32>> {
-        let a = read_npy(bytes).map_err(in_key(what))?;
-        if a.shape != [num_vertices, 3] {
-            return Err(SmirkError::shape(
-                what,
-                format!("[{num_vertices}, 3]"),
-                format!("{:?}", a.shape),
-            ));
-        }
-        finite(a.to_f32().map_err(in_key(what))?, what)
-    };
-
-    let what = "mediapipe_landmark_embedding.npz";
-    let mp = read_npz(files.mediapipe_embedding)?;
-    require(
-        &mp,
-        &["lmk_face_idx", "lmk_b_coords", "landmark_indices"],
-        what,
-    )?;
-    // SMIRK's FLAME assets have 105 points; other FLAME-structured models may have more.
-    let count = match squeeze(&mp["landmark_indices"].shape, 1) {
-        &[n] if n > 0 => n,
-        other => {
-            return Err(SmirkError::shape(
-                format!("{what} landmark_indices"),
-                "[L] with L ≥ 1 (105 for SMIRK)",
-                format!("{other:?}"),
-            ));
-        }
-    };
-    let mediapipe = embedding(&mp, "lmk_face_idx", "lmk_b_coords", &[count], what)?;
-    let mediapipe_indices = indices(
-        &mp["landmark_indices"],
-        &[count],
-        MEDIAPIPE_POINTS,
-        &format!("{what} landmark_indices"),
-    )?;
+    let (mediapipe, mediapipe_indices) = mediapipe_embedding(files.mediapipe_embedding)?;
 
     let what = "landmark_embedding.npy";
     let lmk = object_dict(read_npy(files.landmark_embedding)?, what)?;
@@ -128,25 +92,6 @@ pub fn load_assets(files: &AssetFiles, num_vertices: usize) -> Result<SmirkAsset
         )
     };
 
-    let masks = |map: BTreeMap<String, NdArray>,
-                 limit: Option<usize>,
-                 what: &str|
-     -> Result<BTreeMap<String, Vec<u32>>> {
-        map.iter()
-            .map(|(k, a)| {
-                let what = format!("{what} {k}");
-                let v = a.to_u32().map_err(in_key(&what))?;
-                if let (Some(n), Some(bad)) =
-                    (limit, v.iter().find(|&&i| i as usize >= limit.unwrap_or(0)))
-                {
-                    return Err(SmirkError::Invalid(format!(
-                        "{what}: index {bad} out of range for {n} vertices"
-                    )));
-                }
-                Ok((k.clone(), v))
-            })
-            .collect()
-    };
     let vertex_masks = masks(
         arrays_in_dict(&loads(files.flame_masks)?)?,
         Some(num_vertices),
@@ -160,8 +105,8 @@ pub fn load_assets(files: &AssetFiles, num_vertices: usize) -> Result<SmirkAsset
     )?;
 
     Ok(SmirkAssets {
-        l_eyelid: eyelid(files.l_eyelid, "l_eyelid.npy")?,
-        r_eyelid: eyelid(files.r_eyelid, "r_eyelid.npy")?,
+        l_eyelid: eyelid(files.l_eyelid, "l_eyelid.npy", num_vertices)?,
+        r_eyelid: eyelid(files.r_eyelid, "r_eyelid.npy", num_vertices)?,
         mediapipe,
         mediapipe_indices,
         fan_static: emb("static", &[51])?,
@@ -170,6 +115,71 @@ pub fn load_assets(files: &AssetFiles, num_vertices: usize) -> Result<SmirkAsset
         vertex_masks,
         triangle_masks,
     })
+}
+
+/// An eyelid closure field: `[num_vertices, 3]` finite offsets.
+fn eyelid(bytes: &[u8], what: &str, num_vertices: usize) -> Result<Vec<f32>> {
+    let a = read_npy(bytes).map_err(in_key(what))?;
+    if a.shape != [num_vertices, 3] {
+        return Err(SmirkError::shape(
+            what,
+            format!("[{num_vertices}, 3]"),
+            format!("{:?}", a.shape),
+        ));
+    }
+    finite(a.to_f32().map_err(in_key(what))?, what)
+}
+
+/// The MediaPipe landmark embedding and which of MediaPipe's points its landmarks are.
+fn mediapipe_embedding(bytes: &[u8]) -> Result<(LandmarkEmbedding, Vec<u32>)> {
+    let what = "mediapipe_landmark_embedding.npz";
+    let mp = read_npz(bytes)?;
+    require(
+        &mp,
+        &["lmk_face_idx", "lmk_b_coords", "landmark_indices"],
+        what,
+    )?;
+    // SMIRK's FLAME assets have 105 points; other FLAME-structured models may have more.
+    let count = match squeeze(&mp["landmark_indices"].shape, 1) {
+        &[n] if n > 0 => n,
+        other => {
+            return Err(SmirkError::shape(
+                format!("{what} landmark_indices"),
+                "[L] with L ≥ 1 (105 for SMIRK)",
+                format!("{other:?}"),
+            ));
+        }
+    };
+    let mediapipe = embedding(&mp, "lmk_face_idx", "lmk_b_coords", &[count], what)?;
+    let mediapipe_indices = indices(
+        &mp["landmark_indices"],
+        &[count],
+        MEDIAPIPE_POINTS,
+        &format!("{what} landmark_indices"),
+    )?;
+    Ok((mediapipe, mediapipe_indices))
+}
+
+/// Named index masks, each index below `limit` when there is one (vertex masks).
+fn masks(
+    map: BTreeMap<String, NdArray>,
+    limit: Option<usize>,
+    what: &str,
+) -> Result<BTreeMap<String, Vec<u32>>> {
+    map.iter()
+        .map(|(k, a)| {
+            let what = format!("{what} {k}");
+            let v = a.to_u32().map_err(in_key(&what))?;
+            if let (Some(n), Some(bad)) =
+                (limit, v.iter().find(|&&i| i as usize >= limit.unwrap_or(0)))
+            {
+                return Err(SmirkError::Invalid(format!(
+                    "{what}: index {bad} out of range for {n} vertices"
+                )));
+            }
+            Ok((k.clone(), v))
+        })
+        .collect()
 }
 
 /// Checks the assets against a loaded model: sizes of the eyelid fields, vertex masks within

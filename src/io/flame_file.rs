@@ -53,6 +53,35 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
     if !missing.is_empty() {
         return Err(SmirkError::missing("FLAME model", missing));
     }
+    let floats = |k: &str| -> Result<Vec<f32>> {
+        let v = a[k].to_f32().map_err(in_key(k))?;
+        if v.iter().all(|x| x.is_finite()) {
+            Ok(v)
+        } else {
+            Err(SmirkError::Invalid(format!("FLAME {k}: non-finite values")))
+        }
+    };
+    let (v, j, k) = check_shapes(a)?;
+    let parents = parents(a, j)?;
+    let faces = faces(a, v)?;
+    let shape_total = shape_components(a, k)?;
+    Ok(FlameData {
+        num_vertices: v,
+        num_joints: j,
+        v_template: floats("v_template")?,
+        shapedirs: floats("shapedirs")?,
+        shape_total,
+        exp_total: k - shape_total,
+        posedirs: floats("posedirs")?,
+        j_regressor: floats("J_regressor")?,
+        weights: floats("weights")?,
+        parents,
+        faces,
+    })
+}
+
+/// Every array has the shape of a FLAME model: returns its vertex, joint and blendshape counts.
+fn check_shapes(a: &BTreeMap<String, NdArray>) -> Result<(usize, usize, usize)> {
     let shape_of = |k: &str| a[k].shape.clone();
     let check = |k: &str, ok: bool, expected: String| -> Result<()> {
         if ok {
@@ -63,14 +92,6 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
                 expected,
                 format!("{:?}", a[k].shape),
             ))
-        }
-    };
-    let floats = |k: &str| -> Result<Vec<f32>> {
-        let v = a[k].to_f32().map_err(in_key(k))?;
-        if v.iter().all(|x| x.is_finite()) {
-            Ok(v)
-        } else {
-            Err(SmirkError::Invalid(format!("FLAME {k}: non-finite values")))
         }
     };
 
@@ -118,7 +139,12 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
         fs.len() == 2 && fs[1] == 3 && fs[0] > 0,
         "[F, 3]".into(),
     )?;
+    Ok((v, j, k))
+}
 
+/// Each joint's parent from `kintree_table` (-1 for the root), checked to be a tree with joint
+/// 0 as the only root and every parent before its child.
+fn parents(a: &BTreeMap<String, NdArray>, j: usize) -> Result<Vec<i64>> {
     // Root parent is stored as uint32 max (4294967295) in FLAME; anything not a joint is "none".
     let table = a["kintree_table"]
         .to_i64()
@@ -139,16 +165,24 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
             "FLAME kintree_table: parents {parents:?} must have joint 0 as the only root and each parent before its child"
         )));
     }
+    Ok(parents)
+}
 
+/// The triangles of `f`, every index below `v`.
+fn faces(a: &BTreeMap<String, NdArray>, v: usize) -> Result<Vec<[u32; 3]>> {
     let flat = a["f"].to_u32().map_err(in_key("f"))?;
     if let Some(bad) = flat.iter().find(|&&i| i as usize >= v) {
         return Err(SmirkError::Invalid(format!(
             "FLAME f: vertex index {bad} out of range for {v} vertices"
         )));
     }
-    let faces = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    Ok(flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
 
-    let shape_total = match a.get("shape_components") {
+/// How many of the `k` blendshapes are identity (the rest are expression): the file's
+/// `shape_components` when it has one, else FLAME's 300.
+fn shape_components(a: &BTreeMap<String, NdArray>, k: usize) -> Result<usize> {
+    Ok(match a.get("shape_components") {
         None => k.min(FLAME_SHAPE_COMPONENTS),
         Some(n) => {
             let n = n.to_i64().map_err(in_key("shape_components"))?;
@@ -161,19 +195,6 @@ pub fn flame_from_arrays(a: &BTreeMap<String, NdArray>) -> Result<FlameData> {
                 }
             }
         }
-    };
-    Ok(FlameData {
-        num_vertices: v,
-        num_joints: j,
-        v_template: floats("v_template")?,
-        shapedirs: floats("shapedirs")?,
-        shape_total,
-        exp_total: k - shape_total,
-        posedirs: floats("posedirs")?,
-        j_regressor: floats("J_regressor")?,
-        weights: floats("weights")?,
-        parents,
-        faces,
     })
 }
 
