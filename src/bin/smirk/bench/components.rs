@@ -75,40 +75,13 @@ pub(super) fn encoder(
 
 /// The translator on random input, folded and consumed as the pipeline's loader does.
 pub(super) fn translator(
-    req: Request,
+    mut req: Request,
     load_networks: &dyn Fn(&std::path::Path, &Device) -> Result<smirk::model::weights::Networks>,
     extra: &mut serde_json::Map<String, Value>,
 ) -> Result<Samples> {
     let label = req.component.name();
     let device = &req.device;
-    let g = match req.weights {
-        Some(Weights::File(p)) => load_networks(&p, device)?.smirk_generator.ok_or_else(|| {
-            SmirkError::Invalid(format!("{}: has no translator weights", p.display()))
-        })?,
-        Some(Weights::Random(v)) => {
-            let [i, o, f, r] = <[usize; 4]>::try_from(v.as_slice()).map_err(|_| {
-                SmirkError::Invalid(format!(
-                    "--random for the translator takes in,out,F,R (e.g. 6,3,32,5), got {} numbers",
-                    v.len()
-                ))
-            })?;
-            if i == 0 || o == 0 || f == 0 {
-                return Err(SmirkError::Invalid(
-                    "--random: in, out and F must be positive".into(),
-                ));
-            }
-            Translator::new(
-                TranslatorConfig {
-                    in_channels: i,
-                    out_channels: o,
-                    init_features: f,
-                    res_blocks: r,
-                },
-                device,
-            )
-        }
-        None => return Err(need_weights(label)),
-    };
+    let g = translator_weights(req.weights.take(), label, load_networks, device)?;
     let c = g.config();
     extra.insert(
         "config".into(),
@@ -263,4 +236,41 @@ pub(super) fn pipeline(
             })
         }
     }
+}
+
+/// The translator to time: from `--checkpoint` (a checkpoint or a bundle) or `--random` sizes.
+fn translator_weights(
+    weights: Option<Weights>,
+    label: &str,
+    load_networks: &dyn Fn(&std::path::Path, &Device) -> Result<smirk::model::weights::Networks>,
+    device: &Device,
+) -> Result<Translator> {
+    Ok(match weights {
+        Some(Weights::File(p)) => load_networks(&p, device)?.smirk_generator.ok_or_else(|| {
+            SmirkError::Invalid(format!("{}: has no translator weights", p.display()))
+        })?,
+        Some(Weights::Random(v)) => {
+            let [i, o, f, r] = <[usize; 4]>::try_from(v.as_slice()).map_err(|_| {
+                SmirkError::Invalid(format!(
+                    "--random for the translator takes in,out,F,R (e.g. 6,3,32,5), got {} numbers",
+                    v.len()
+                ))
+            })?;
+            if i == 0 || o == 0 || f == 0 {
+                return Err(SmirkError::Invalid(
+                    "--random: in, out and F must be positive".into(),
+                ));
+            }
+            Translator::new(
+                TranslatorConfig {
+                    in_channels: i,
+                    out_channels: o,
+                    init_features: f,
+                    res_blocks: r,
+                },
+                device,
+            )
+        }
+        None => return Err(need_weights(label)),
+    })
 }
