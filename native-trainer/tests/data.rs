@@ -1,43 +1,22 @@
-//! The data pipeline on `../shared/data` (or `$SMIRK_SHARED/data`) and on small synthetic folders
-//! written to the temp directory: shapes and ranges, determinism, the crop against an independent
-//! recomputation, the mask following the landmarks through the affine augmentation, percentage
-//! mixing, the per-image layout with FAN, and bad folders.
+//! The data pipeline on `../shared/data` (or `$SMIRK_SHARED/data`): shapes and ranges,
+//! determinism, the crop against an independent recomputation, the mask following the landmarks
+//! through the affine augmentation, percentage mixing and expression balance. Synthetic folders
+//! are in `folders.rs`.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use rand_chacha::ChaCha8Rng;
 use rand_core::SeedableRng;
 use smirk::image::crop::CropTransform;
 use smirk::image::mask::hull_mask;
 use smirk::io::image::RgbImage;
-use smirk::io::{ArrayData, NdArray, read_npz, write_npy, write_npz};
+use smirk::io::read_npz;
 use smirk_trainer::augment::{AugmentConfig, ShiftScaleRotate, warp_mask};
 use smirk_trainer::data::{Batch, Dataset, DatasetConfig, Loader, LoaderConfig};
 
 mod common;
-use common::shared;
-
-/// SMIRK's 105 MediaPipe indices (`landmark_indices` of the embedding).
-fn mp_indices() -> Vec<u32> {
-    let bytes = std::fs::read(shared("assets/smirk/mediapipe_landmark_embedding.npz")).unwrap();
-    read_npz(&bytes).unwrap()["landmark_indices"]
-        .to_u32()
-        .unwrap()
-}
-
-fn london() -> DatasetConfig {
-    DatasetConfig::npz(shared("data/london"))
-}
-
-/// A loader config at `size` with the given augmentation.
-fn config(size: usize, augment: AugmentConfig) -> LoaderConfig {
-    LoaderConfig {
-        size,
-        augment,
-        ..LoaderConfig::new(mp_indices())
-    }
-}
+use common::{check_shapes, config, london, mp_indices, reference_crop, shared};
 
 /// `names` → 478 landmarks of a `landmarks.npz`, read directly.
 fn table(dir: &Path) -> BTreeMap<String, Vec<[f32; 2]>> {
@@ -55,25 +34,6 @@ fn table(dir: &Path) -> BTreeMap<String, Vec<[f32; 2]>> {
             (n, pts)
         })
         .collect()
-}
-
-fn check_shapes(b: &Batch, n: usize, size: usize) {
-    assert_eq!((b.len, b.size), (n, size));
-    assert_eq!(b.images.len(), n * 3 * size * size);
-    assert_eq!(b.landmarks_mp.len(), n * 105 * 2);
-    assert_eq!(b.landmarks_fan.len(), n * 68 * 2);
-    assert_eq!(b.hull_masks.len(), n * size * size);
-    assert_eq!(
-        (b.fan_valid.len(), b.names.len(), b.datasets.len()),
-        (n, n, n)
-    );
-    assert!(b.images.iter().all(|v| (0.0..=1.0).contains(v)));
-    assert!(b.hull_masks.iter().all(|&v| v == 0.0 || v == 1.0));
-    assert!(
-        b.landmarks_mp
-            .iter()
-            .all(|v| v.is_finite() && v.abs() < 2.0)
-    );
 }
 
 #[test]
@@ -151,23 +111,6 @@ fn batches_are_a_pure_function_of_seed_and_iteration() {
     )
     .unwrap();
     assert_ne!(x.images, other_seed.batch(5, 6).unwrap().images);
-}
-
-/// The crop of the box around `lm` at `scale`, recomputed as the official
-/// `datasets/base_dataset.py`'s `crop_face` computes it (not with the core's transform):
-/// `(top-left corner, pixels of photo per crop pixel)`.
-fn reference_crop(lm: &[[f32; 2]], scale: f64, size: usize) -> ([f64; 2], f64) {
-    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
-    for p in lm {
-        for c in 0..2 {
-            lo[c] = lo[c].min(p[c] as f64);
-            hi[c] = hi[c].max(p[c] as f64);
-        }
-    }
-    let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-    let side = (((hi[0] - lo[0]) + (hi[1] - lo[1])) / 2.0 * scale).trunc();
-    let corner = [centre[0] - side / 2.0, centre[1] - side / 2.0];
-    (corner, side / (size - 1) as f64)
 }
 
 #[test]
@@ -412,245 +355,6 @@ fn expression_balance_draws_rare_expressions_more_often() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("expression balance 1.5"), "{e}");
-}
-
-/// A fresh empty folder in this test process's scratch root.
-fn temp_dir(tag: &str) -> PathBuf {
-    common::tmp("data", tag)
-}
-
-/// A 64 x 64 test photo (a colour gradient) as PNG.
-fn png() -> Vec<u8> {
-    let (w, h) = (64, 64);
-    let data = (0..w * h * 3)
-        .map(|i| ((i / 3) % w) as f32 / w as f32 * [1.0, 0.5, 0.25][i % 3])
-        .collect();
-    RgbImage {
-        width: w,
-        height: h,
-        data,
-    }
-    .to_png()
-    .unwrap()
-}
-
-/// `n` points on a ring of radius `r` around (32, 30) with a little structure inside.
-fn ring(n: usize, r: f32) -> Vec<[f32; 2]> {
-    (0..n)
-        .map(|k| {
-            let a = k as f32 * 2.399;
-            let rr = r * (0.3 + 0.7 * ((k * 7919) % 100) as f32 / 99.0);
-            [32.0 + rr * a.cos(), 30.0 + rr * a.sin()]
-        })
-        .collect()
-}
-
-fn f32_array(shape: Vec<usize>, pts: &[[f32; 2]]) -> NdArray {
-    NdArray::new(
-        shape,
-        ArrayData::F32(pts.iter().flatten().copied().collect()),
-    )
-    .unwrap()
-}
-
-/// An npz-layout folder with these names (their images are good PNGs unless listed in `bad`).
-fn npz_folder(tag: &str, names: &[&str], bad: &[&str], nan: &[&str]) -> PathBuf {
-    let d = temp_dir(tag);
-    std::fs::create_dir_all(d.join("images")).unwrap();
-    let mut all = Vec::new();
-    for n in names {
-        let img: Vec<u8> = if bad.contains(n) {
-            b"not an image at all".to_vec()
-        } else {
-            png()
-        };
-        std::fs::write(d.join("images").join(n), img).unwrap();
-        let mut pts = ring(478, 20.0);
-        if nan.contains(n) {
-            pts[3][1] = f32::NAN;
-        }
-        all.extend(pts);
-    }
-    let names = NdArray::new(
-        vec![names.len()],
-        ArrayData::Str(names.iter().map(|s| s.to_string()).collect()),
-    )
-    .unwrap();
-    let lm = f32_array(vec![names.len(), 478, 2], &all);
-    let npz = write_npz(&[("names", &names), ("landmarks", &lm)]).unwrap();
-    std::fs::write(d.join("landmarks.npz"), npz).unwrap();
-    d
-}
-
-#[test]
-fn per_image_layout_with_fan() {
-    let d = temp_dir("per-image");
-    for sub in ["images/sub", "mp/sub", "fan/sub"] {
-        std::fs::create_dir_all(d.join(sub)).unwrap();
-    }
-    for n in ["a.png", "b.png", "sub/c.png", "no_landmarks.png"] {
-        std::fs::write(d.join("images").join(n), png()).unwrap();
-    }
-    std::fs::write(d.join("images/notes.txt"), "not an image").unwrap();
-    let mp = ring(478, 20.0);
-    let with_z: Vec<f32> = mp.iter().flat_map(|p| [p[0], p[1], 0.5]).collect();
-    let mp3 = NdArray::new(vec![478, 3], ArrayData::F32(with_z)).unwrap();
-    std::fs::write(d.join("mp/a.npy"), write_npy(&mp3).unwrap()).unwrap();
-    std::fs::write(
-        d.join("mp/b.npy"),
-        write_npy(&f32_array(vec![478, 2], &mp)).unwrap(),
-    )
-    .unwrap();
-    std::fs::write(d.join("mp/sub/c.npy"), write_npy(&mp3).unwrap()).unwrap();
-    let fan = ring(68, 18.0);
-    // The official `[faces][68][2]` (first face taken) and a plain 68 x 2; b has none.
-    let two_faces: Vec<[f32; 2]> = fan.iter().chain(ring(68, 5.0).iter()).copied().collect();
-    let fan_a = f32_array(vec![2, 68, 2], &two_faces);
-    std::fs::write(d.join("fan/a.npy"), write_npy(&fan_a).unwrap()).unwrap();
-    let fan_c = f32_array(vec![68, 2], &fan);
-    std::fs::write(d.join("fan/sub/c.npy"), write_npy(&fan_c).unwrap()).unwrap();
-
-    let cfg = DatasetConfig::per_image(d.join("images"), d.join("mp")).with_fan(d.join("fan"));
-    let ds = Dataset::open(&cfg).unwrap();
-    assert_eq!(
-        ds.item_names().collect::<Vec<_>>(),
-        ["a.png", "b.png", "sub/c.png"]
-    );
-    assert!(
-        ds.warnings()[0].contains("no_landmarks.png"),
-        "{:?}",
-        ds.warnings()
-    );
-    let size = 32;
-    let loader = Loader::new(vec![ds.clone()], config(size, AugmentConfig::none())).unwrap();
-    let b = loader.validation_batches(&[ds], 8).next().unwrap().unwrap();
-    check_shapes(&b, 3, size);
-    assert_eq!(b.fan_valid, [true, false, true]);
-    assert!(
-        b.landmarks_fan[68 * 2..2 * 68 * 2]
-            .iter()
-            .all(|&v| v == 0.0)
-    );
-    let (corner, step) = reference_crop(&mp, 1.6, size);
-    for k in [0, 2] {
-        for (j, p) in fan.iter().enumerate() {
-            for c in 0..2 {
-                let q = (p[c] as f64 - corner[c]) / step;
-                let want = (q / size as f64 * 2.0 - 1.0) as f32;
-                let got = b.landmarks_fan[(k * 68 + j) * 2 + c];
-                assert!((got - want).abs() < 1e-4);
-            }
-        }
-    }
-    // With augmentation the FAN points move with the MediaPipe ones.
-    let aug = Loader::new(
-        vec![Dataset::open(&cfg).unwrap()],
-        config(size, AugmentConfig::default()),
-    )
-    .unwrap();
-    let b = aug.batch(0, 4).unwrap();
-    check_shapes(&b, 4, size);
-    let _ = std::fs::remove_dir_all(&d);
-}
-
-#[test]
-fn bad_folders_are_errors_naming_them() {
-    let missing = std::env::temp_dir().join("smirk-trainer-no-such-folder");
-    let e = Dataset::open(&DatasetConfig::npz(&missing))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("smirk-trainer-no-such-folder") && e.contains("not a folder"),
-        "{e}"
-    );
-
-    let empty = temp_dir("empty");
-    let e = Dataset::open(&DatasetConfig::npz(&empty))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains(&*empty.to_string_lossy()) && e.contains("landmarks.npz"),
-        "{e}"
-    );
-
-    // landmarks.npz but no images.
-    let d = npz_folder("no-images", &["x.png"], &[], &[]);
-    std::fs::remove_file(d.join("images/x.png")).unwrap();
-    let e = Dataset::open(&DatasetConfig::npz(&d))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains(&*d.to_string_lossy()) && e.contains("no usable items"),
-        "{e}"
-    );
-    assert!(e.contains("image missing"), "{e}");
-
-    // A filter that keeps nothing.
-    let e = Dataset::open(&london().include(["nobody_"]))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("london") && e.contains("244 listed, 244 filtered out"),
-        "{e}"
-    );
-
-    // Non-finite landmarks are skipped at open.
-    let d = npz_folder("nan", &["a.png", "b.png"], &[], &["b.png"]);
-    let ds = Dataset::open(&DatasetConfig::npz(&d)).unwrap();
-    assert_eq!(ds.item_names().collect::<Vec<_>>(), ["a.png"]);
-    assert!(
-        ds.warnings()[0].contains("non-finite"),
-        "{:?}",
-        ds.warnings()
-    );
-
-    // An unreadable image is skipped (counted) and its slot draws again.
-    let d = npz_folder(
-        "corrupt",
-        &["good1.png", "bad.png", "good2.png"],
-        &["bad.png"],
-        &[],
-    );
-    let loader = Loader::new(
-        vec![Dataset::open(&DatasetConfig::npz(&d)).unwrap()],
-        config(32, AugmentConfig::default()),
-    )
-    .unwrap();
-    for it in 0..4 {
-        let b = loader.batch(it, 6).unwrap();
-        assert!(b.names.iter().all(|n| n != "bad.png"));
-    }
-    assert!(loader.skipped() > 0);
-    let w = loader.drain_warnings();
-    assert!(w[0].contains("bad.png"), "{w:?}");
-    assert!(loader.drain_warnings().is_empty());
-
-    // Nothing readable: the batch fails after a bounded number of draws.
-    let d = npz_folder("all-bad", &["x.png", "y.png"], &["x.png", "y.png"], &[]);
-    let loader = Loader::new(
-        vec![Dataset::open(&DatasetConfig::npz(&d)).unwrap()],
-        config(32, AugmentConfig::default()),
-    )
-    .unwrap();
-    let e = loader.batch(0, 2).unwrap_err().to_string();
-    assert!(
-        e.contains("no usable item in 16 draws") && e.contains(".png"),
-        "{e}"
-    );
-
-    // The per-image layout: a MediaPipe folder that is not there.
-    let e = Dataset::open(&DatasetConfig::per_image(&d, d.join("nope")))
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("nope"), "{e}");
-    // Indices beyond the landmarks.
-    let e = Loader::new(
-        vec![Dataset::open(&london()).unwrap()],
-        LoaderConfig::new(vec![0, 478]),
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("478"), "{e}");
 }
 
 /// Batch-loading speed (run with `--ignored --nocapture`).
