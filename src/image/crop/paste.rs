@@ -1,6 +1,5 @@
 //! A crop-sized render pasted back onto the photo through the forward similarity.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Pastes a crop back onto its photo: for every photo pixel the crop's `rgb · alpha` and `alpha`

@@ -1,7 +1,6 @@
 //! The crop cut out of a photo: skimage's `warp(order=1, mode='constant', cval=0)` through the
 //! inverse similarity, on float RGB or on RGBA / RGB bytes.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Crops an HWC image (`height x width x channels`, any range) to `size x size`, returning

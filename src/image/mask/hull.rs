@@ -1,7 +1,6 @@
 //! The face hole: the convex hull of the landmarks filled as OpenCV's `fillConvexPoly` does,
 //! dilated by max-pooling, with the rendered face cut out.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Hull mask of 2D points in crop pixels (`N x 2`): 1 outside their convex hull, 0 inside and on

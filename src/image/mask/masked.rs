@@ -1,7 +1,6 @@
 //! The masked photo: the photo with the hole, plus the sampled face pixels (with the training
 //! noise when asked).
 
-#[allow(unused_imports)]
 use super::*;
 
 /// The masked image: `image · mask`, then every element of `extra_points` that is > 0 (after the

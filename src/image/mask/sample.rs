@@ -1,7 +1,6 @@
 //! Points sampled on the mesh (triangles weighted by region, screen area and facing) and the
 //! cycle path's pixel transfer between two meshes.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Per-triangle region weight (length `num_faces`) from SMIRK's triangle masks, applying

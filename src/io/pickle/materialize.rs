@@ -1,6 +1,5 @@
 //! The VM's arena turned into a tree of [`Value`]s.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Converts the arena into a tree, moving values out on their last use and copying shared

@@ -20,8 +20,7 @@ mod vm;
 
 pub use numpy::{arrays_in_dict, is_array_like, to_ndarray};
 pub(crate) use numpy::{storage_id, to_ndarray_with};
-#[allow(unused_imports)]
-use {materialize::*, numpy::*, text::*, vm::*};
+use {materialize::*, text::*, vm::*};
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};

@@ -1,6 +1,5 @@
 //! NumPy arrays, SciPy sparse matrices and torch tensors rebuilt from their pickled form.
 
-#[allow(unused_imports)]
 use super::*;
 
 pub(crate) fn bad(msg: impl Into<String>) -> SmirkError {

@@ -1,6 +1,5 @@
 //! Python's text and number encodings as pickles carry them (latin1, `repr` escapes, longs).
 
-#[allow(unused_imports)]
 use super::*;
 
 pub(crate) fn latin1(b: &[u8]) -> String {

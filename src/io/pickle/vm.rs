@@ -1,6 +1,5 @@
 //! The pickle virtual machine: opcodes read off the bytes into an arena of nodes.
 
-#[allow(unused_imports)]
 use super::*;
 
 #[derive(Default)]

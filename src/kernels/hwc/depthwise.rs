@@ -1,7 +1,6 @@
 //! Depthwise 3x3 convolution on channels-last maps: one vector loop over each pixel's channels
 //! with the nine taps' weights in registers.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Depthwise 3x3 convolution, TensorFlow 'SAME' padding, stride 1 or 2, fused bias + ReLU, on

@@ -1,7 +1,6 @@
 //! Natively with AVX-512 or AVX2: an inverted-residual block's three convolutions fused over
 //! bands of rows, so the expanded map never leaves the cache.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// An inverted-residual block — expansion 1x1 (optional), depthwise 3x3, projection 1x1, the

@@ -21,11 +21,8 @@ pub use depthwise::DepthwiseHwc;
 pub use fused::fused_block;
 pub use pointwise::PointwiseHwc;
 pub use stem::StemConv;
-#[allow(unused_imports)]
-pub(crate) use {depthwise::*, pointwise::*, stem::*};
 #[cfg(target_arch = "x86_64")]
-#[allow(unused_imports)]
-pub(crate) use {fused::*, x86::*};
+pub(crate) use {fused::*, stem::*, x86::*};
 
 #[cfg(target_arch = "x86_64")]
 use super::Isa;

@@ -1,6 +1,5 @@
 //! Pointwise convolution on channels-last maps.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Pointwise convolution (+ bias, activation, skip) on channels-last maps: one matrix product

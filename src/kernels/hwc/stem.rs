@@ -1,6 +1,5 @@
 //! The encoder's first layer (3 → 16 channels, 3x3 stride 2) on channels-last maps.
 
-#[allow(unused_imports)]
 use super::*;
 
 crate::kernels::multiversion! {

@@ -1,6 +1,5 @@
 //! A bundle made from the files users have: FLAME, SMIRK's assets and (optionally) a checkpoint.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Default names and licences recorded in a manifest (`smirk convert`'s defaults too).

@@ -1,6 +1,5 @@
 //! Typed, length-checked reads of a bundle's tensors.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Typed, length-checked reads of named tensors.

@@ -1,6 +1,5 @@
 //! Reading a drawn render back from the GPU (a mapped buffer awaited as a future).
 
-#[allow(unused_imports)]
 use super::*;
 
 /// A submitted draw whose targets are still to be read back to the host.

@@ -1,6 +1,5 @@
 //! The AVX-512 and AVX2 bodies of the fused blocks' pointwise products.
 
-#[allow(unused_imports)]
 use super::super::*;
 
 /// `out[p, co] = relu?(b[co] + Σ_k x[p, k]·w[k, co]) + skip[p, co]` with AVX-512, reading

@@ -1,8 +1,5 @@
 //! The AVX-512 and AVX2 bodies of the stem's rows.
 
-#[allow(unused_imports)]
-use super::super::*;
-
 /// [`stem_row`] for 16 output channels with AVX-512: eight pixels at a time (eight
 /// independent sums; with four the stem took 0.17 ms a branch, with eight 0.14), each tap's
 /// weights loaded once for the eight; the row's last pixels four, then one, at a time.
