@@ -194,6 +194,17 @@ impl Row {
     }
 }
 
+/// Every MediaPipe point, in order: the detected landmarks' own indices.
+const ALL_POINTS: [u32; 478] = {
+    let mut all = [0; 478];
+    let mut i = 0;
+    while i < 478 {
+        all[i] = i as u32;
+        i += 1;
+    }
+    all
+};
+
 /// Reconstruct photo `name` (at `path`) from its landmarks and measure it.
 fn measure_photo(
     smirk: &Smirk,
@@ -210,8 +221,8 @@ fn measure_photo(
         bbox: None,
     };
     let rec = smirk.reconstruct(photo, &hint, MaskOptions::default())?;
-    let all: Vec<u32> = (0..478).collect();
-    let detected = |gap, norm| landmark_ratio(pts, &all, gap, norm).map_or(f64::NAN, |r| r as f64);
+    let detected =
+        |gap, norm| landmark_ratio(pts, &ALL_POINTS, gap, norm).map_or(f64::NAN, |r| r as f64);
     Ok(Row {
         nme: nme(&rec.landmarks_mp_image, pts, idx)?,
         mouth: mouth_opening(&rec, idx)?,
