@@ -46,6 +46,47 @@ pub fn read_blendshapes(bytes: &[u8], what: &str) -> Result<BTreeMap<String, [f3
         .collect())
 }
 
+/// `head_pose_deg` (names x 3: yaw, pitch, roll in degrees) of a blendshapes or
+/// `landmarks3d.npz` file, by name; `None` when the file has no such table. Rows of NaN (no
+/// face found) are left out.
+pub fn read_head_poses(bytes: &[u8], what: &str) -> Result<Option<BTreeMap<String, [f32; 3]>>> {
+    let a = crate::io::read_npz(bytes).map_err(|e| SmirkError::format(what, e.to_string()))?;
+    let (Some(names), Some(table)) = (a.get("names"), a.get("head_pose_deg")) else {
+        return Ok(None);
+    };
+    let names = names.to_strings()?;
+    if table.shape != [names.len(), 3] {
+        return Err(SmirkError::shape(
+            format!("{what} head_pose_deg"),
+            format!("[{}, 3] (names x yaw, pitch, roll)", names.len()),
+            format!("{:?}", table.shape),
+        ));
+    }
+    let v = table.to_f32()?;
+    Ok(Some(
+        names
+            .into_iter()
+            .enumerate()
+            .map(|(i, n)| (n, [v[3 * i], v[3 * i + 1], v[3 * i + 2]]))
+            .filter(|(_, p)| p.iter().all(|x| x.is_finite()))
+            .collect(),
+    ))
+}
+
+/// A global rotation (axis-angle, FLAME's model space) as head yaw, pitch and roll in degrees,
+/// decomposed as MediaPipe's facial transformation matrix is for `head_pose_deg` in the data
+/// folders (`R = Ry·Rx·Rz`). The signs agree: on UTKFace the model's yaw and MediaPipe's
+/// correlate at 0.97.
+pub fn head_pose_deg(pose: &[f32]) -> [f32; 3] {
+    let r = crate::model::flame::landmarks::rodrigues(std::array::from_fn(|i| {
+        pose.get(i).copied().unwrap_or(0.0) as f64
+    }));
+    let yaw = r[0][2].atan2(r[2][2]);
+    let pitch = (-r[1][2]).clamp(-1.0, 1.0).asin();
+    let roll = r[1][0].atan2(r[1][1]);
+    [yaw, pitch, roll].map(|a| a.to_degrees() as f32)
+}
+
 /// MediaPipe's outer eye corners (subject's right, left): the inter-ocular normaliser.
 pub const OUTER_EYE_CORNERS: [usize; 2] = [33, 263];
 /// MediaPipe's inner-lip midpoints (upper, lower): the mouth opening.
@@ -58,6 +99,54 @@ pub const JAW_POINTS: [usize; 2] = [2, 14];
 /// MediaPipe's eyelid midpoints (upper, lower) and eye corners of the subject's right eye
 /// (`FACEMESH_RIGHT_EYE`) and left eye (`FACEMESH_LEFT_EYE`): the eyes' closure.
 pub const EYES: [([usize; 2], [usize; 2]); 2] = [([159, 145], [33, 133]), ([386, 374], [362, 263])];
+
+/// MediaPipe's face oval, inner lips and eyelids, each in order around its loop
+/// (`FACEMESH_FACE_OVAL`, `FACEMESH_LIPS`' inner ring, `FACEMESH_RIGHT_EYE`, `FACEMESH_LEFT_EYE`).
+const LOOPS: [&[u32]; 4] = [
+    &[
+        10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
+        152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109,
+    ],
+    &[
+        78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 324, 318, 402, 317, 14, 87, 178, 88, 95,
+    ],
+    &[
+        33, 246, 161, 160, 159, 158, 157, 173, 133, 155, 154, 153, 145, 144, 163, 7,
+    ],
+    &[
+        263, 466, 388, 387, 386, 385, 384, 398, 362, 382, 381, 380, 374, 373, 390, 249,
+    ],
+];
+
+/// The points a test-time fit is measured on and never sees: every other point around the
+/// face oval, the inner lips and each eyelid (the second, fourth, ...: the eye corners stay in
+/// the fit). Interleaved, so the held-out points sample the same contours as the fitted ones.
+pub fn held_out_points() -> Vec<u32> {
+    LOOPS
+        .iter()
+        .flat_map(|l| l.iter().skip(1).step_by(2).copied())
+        .collect()
+}
+
+/// The NME over the points of `indices` that are in `subset` (`pred` as in [`nme`]); `None`
+/// when none of them is.
+pub fn nme_on(
+    pred: &[[f32; 2]],
+    detected_478: &[[f32; 2]],
+    indices: &[u32],
+    subset: &[u32],
+) -> Result<Option<f32>> {
+    let (p, i): (Vec<[f32; 2]>, Vec<u32>) = pred
+        .iter()
+        .zip(indices)
+        .filter(|(_, i)| subset.contains(i))
+        .map(|(p, &i)| (*p, i))
+        .unzip();
+    if p.is_empty() {
+        return Ok(None);
+    }
+    nme(&p, detected_478, &i).map(Some)
+}
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()

@@ -5,6 +5,7 @@
 
 pub mod bundle;
 pub mod encoder;
+pub mod fit;
 pub mod flame;
 pub mod fold;
 pub mod translator;

@@ -7,12 +7,14 @@
 //! projected MediaPipe points instead of MediaPipe's 478.
 
 mod edit;
+mod fit;
 #[cfg(feature = "wgpu")]
 mod on_gpu;
 mod reconstruct;
 mod timings;
 
 pub use edit::{Edit, EditBase};
+pub use fit::FitOptions;
 pub use reconstruct::{Posed, Reconstruction, Summary};
 pub use timings::Timings;
 
@@ -132,6 +134,10 @@ pub struct Smirk {
     mirror_on: std::sync::atomic::AtomicBool,
     /// The views each reconstruction reads and averages ([`Self::set_views`]).
     views: std::sync::RwLock<Vec<View>>,
+    /// Test-time landmark fitting ([`Self::set_fit`]).
+    fit: std::sync::RwLock<FitOptions>,
+    /// The MediaPipe index of each of the model's landmarks (what a fit's targets are).
+    mediapipe_indices: Vec<u32>,
 }
 
 /// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
@@ -255,6 +261,8 @@ impl Smirk {
             mirror: std::sync::OnceLock::new(),
             mirror_on: false.into(),
             views: std::sync::RwLock::new(vec![View::CENTRE]),
+            fit: Default::default(),
+            mediapipe_indices: assets.mediapipe_indices.clone(),
         })
     }
 

@@ -16,7 +16,7 @@ pub struct Posed {
 }
 
 /// A [`Posed`] before its render.
-pub(super) struct Placed {
+pub(crate) struct Placed {
     pub(super) vertices: Vec<f32>,
     pub(super) screen_vertices: Vec<f32>,
     pub(super) landmarks_mp_crop: Vec<[f32; 2]>,
@@ -53,6 +53,8 @@ pub struct Reconstruction {
     pub warnings: Vec<String>,
     /// Milliseconds per stage, in the order first run (see [`Timings`]).
     pub timings: Timings,
+    /// The test-time fit, when one ran ([`Smirk::set_fit`]); `params` are then its result.
+    pub fit: Option<crate::model::fit::Fit>,
 }
 
 impl Smirk {
@@ -275,6 +277,18 @@ impl Smirk {
                 }
             }
         }
+        let fit = self
+            .fit_reconstruction(
+                hull_image_points.as_deref(),
+                &tform,
+                &mut params,
+                &mut placed,
+                &mut warnings,
+            )
+            .await?;
+        if fit.is_some() {
+            timings.lap("fit", &mut clock);
+        }
         let hull_points = match &hull_image_points {
             Some(l) => tform.points_to_crop(l),
             None => placed.landmarks_mp_crop.clone(),
@@ -300,6 +314,7 @@ impl Smirk {
             synth,
             warnings,
             timings,
+            fit,
         })
     }
 
@@ -555,6 +570,7 @@ impl Smirk {
             synth: None,
             warnings: Vec::new(),
             timings: Timings::default(),
+            fit: None,
         })
     }
 }

@@ -3,6 +3,7 @@
 //! points, the 68 FAN points with the dynamic contour, and the 68 static 3D points. Written with
 //! burn tensor ops, so the same code runs on every device and differentiates for the trainer.
 
+pub mod landmarks;
 pub mod mirror;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -78,6 +79,8 @@ pub struct Flame {
     fan_full: Embedding,
     /// Host copy of the 79 x 17 contour table (per-sample selection happens on the host).
     fan_dynamic: LandmarkEmbedding,
+    /// The MediaPipe landmarks on the host, for test-time fitting.
+    host_mp: landmarks::HostLandmarks,
     device: Device,
 }
 
@@ -248,6 +251,8 @@ impl Flame {
         let p = 9 * (j - 1);
         let n = config.n_shape + config.n_exp;
         let (dirs, posedirs) = (kept_blendshapes(data, config), pose_blendshapes(data));
+        let host_mp =
+            landmarks::HostLandmarks::new(data, assets, config, &parents, &dirs, &posedirs)?;
         Ok(Flame {
             config,
             num_vertices: v,
@@ -288,6 +293,7 @@ impl Flame {
                 )?;
                 assets.fan_dynamic.clone()
             },
+            host_mp,
             device: device.clone(),
         })
     }
@@ -306,6 +312,11 @@ impl Flame {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The MediaPipe landmarks on the host (what test-time fitting evaluates).
+    pub fn host_landmarks(&self) -> &landmarks::HostLandmarks {
+        &self.host_mp
     }
 
     /// Zero-pad `[N, k]` to `[N, want]`, or refuse more than `want` columns.
