@@ -13,7 +13,7 @@ use smirk::io::image::RgbImage;
 use smirk::io::{self, fs};
 use smirk::model::bundle::Bundle;
 use smirk::model::weights::{Networks, checkpoint};
-use smirk::pipeline::Smirk;
+use smirk::pipeline::{FitOptions, Smirk};
 
 /// Cache-line-aligned large allocations: the CPU kernels' vector loads and stores stay
 /// within one line (see `smirk::kernels::alloc`).
@@ -56,13 +56,18 @@ struct ReadArgs {
     /// per view, two with --mirror; see docs/usage.md).
     #[arg(long, default_value_t = 1)]
     views: usize,
+    /// Test-time landmark fitting: this many Levenberg-Marquardt steps on MediaPipe's
+    /// landmarks after the encoder (0: off; needs landmarks; see docs/usage.md).
+    #[arg(long, default_value_t = 0)]
+    fit: usize,
 }
 
 impl ReadArgs {
     /// Sets the pipeline to read faces this way.
     fn apply(&self, smirk: &Smirk) -> Result<()> {
         smirk.set_mirror_average(self.mirror)?;
-        smirk.set_views(&View::preset(self.views)?)
+        smirk.set_views(&View::preset(self.views)?)?;
+        smirk.set_fit(FitOptions::steps(self.fit))
     }
 }
 

@@ -140,7 +140,7 @@ pub(super) fn translator(
     })
 }
 
-/// The FLAME layer, or the CPU render of its mesh, for sample parameters.
+/// The FLAME layer, the CPU render of its mesh, or a landmark fit, for sample parameters.
 pub(super) fn flame_or_render(req: Request) -> Result<Samples> {
     let label = req.component.name();
     let device = &req.device;
@@ -157,6 +157,9 @@ pub(super) fn flame_or_render(req: Request) -> Result<Samples> {
     };
     let flame = smirk::model::flame::Flame::new(&b.flame, &b.assets, config, device)?;
     let params = sample_params(config);
+    if req.component == Component::Fit {
+        return fit(&flame, &params, req.plan);
+    }
     if req.component == Component::Flame {
         measure(label, req.plan, || {
             let out = flame.forward(&params.to_flame(device)?)?;
@@ -178,6 +181,43 @@ pub(super) fn flame_or_render(req: Request) -> Result<Samples> {
             Ok(vec![])
         })
     }
+}
+
+/// [`super::FIT_STEPS`] steps from `params` turned and with another expression to the
+/// landmarks of `params` in a 224 crop.
+fn fit(
+    flame: &smirk::model::flame::Flame,
+    params: &FaceParams,
+    plan: super::Plan,
+) -> Result<Samples> {
+    let m = flame.host_landmarks();
+    let rest = m.rest(&params.shape, &params.expression)?;
+    let v = |x: &[f32]| [x[0] as f64, x[1] as f64, x[2] as f64];
+    let skin = m.skinning(&rest, v(&params.pose), v(&params.jaw));
+    let lids = [params.eyelid[0] as f64, params.eyelid[1] as f64];
+    let targets: Vec<Option<[f32; 2]>> = m
+        .landmarks(&rest, &skin, lids)
+        .iter()
+        .map(|q| {
+            let s = camera::project_point(q.map(|x| x as f32), params.cam3());
+            Some([0, 1].map(|d| camera::ndc_to_pixel(s[d], CROP_SIZE)))
+        })
+        .collect();
+    let mut start = params.clone();
+    start.pose[1] -= 0.2;
+    start.expression.iter_mut().for_each(|e| *e *= 0.5);
+    let priors = smirk::model::fit::Priors::default();
+    measure("fit", plan, || {
+        smirk::model::fit::fit_landmarks(
+            m,
+            &start,
+            &targets,
+            CROP_SIZE,
+            super::FIT_STEPS,
+            &priors,
+        )?;
+        Ok(vec![])
+    })
 }
 
 /// `reconstruct` (or `edit`) of a photo read as bytes, as the CLI and the npm package do.

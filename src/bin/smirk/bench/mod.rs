@@ -51,8 +51,14 @@ pub enum Component {
     Translator,
     Flame,
     Render,
+    /// Test-time landmark fitting: [`FIT_STEPS`] steps from sample parameters to the
+    /// landmarks of others (the host landmark model; no device work).
+    Fit,
     Pipeline,
 }
+
+/// Steps of the `fit` benchmark (the demo's default).
+pub const FIT_STEPS: usize = 5;
 
 impl Component {
     fn name(self) -> &'static str {
@@ -61,6 +67,7 @@ impl Component {
             Component::Translator => "translator",
             Component::Flame => "flame",
             Component::Render => "render",
+            Component::Fit => "fit",
             Component::Pipeline => "pipeline",
         }
     }
@@ -197,7 +204,7 @@ pub fn run(
     let samples = match req.component {
         Component::Encoder => components::encoder(req, &load_networks, &mut extra)?,
         Component::Translator => components::translator(req, &load_networks, &mut extra)?,
-        Component::Flame | Component::Render => components::flame_or_render(req)?,
+        Component::Flame | Component::Render | Component::Fit => components::flame_or_render(req)?,
         Component::Pipeline => components::pipeline(req, &mut extra)?,
     };
     Ok(report(&device_name, label, plan, &samples, extra))

@@ -9,19 +9,25 @@ use clap::Args;
 use smirk::device::parse_device;
 use smirk::error::{Result, SmirkError};
 use smirk::eval::{
-    EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, eye_closure, jaw_opening,
-    landmark_ratio, masked_l1, mouth_opening, nme, read_blendshapes, spearman, spearman_interval,
+    EYES, INNER_LIP_MIDPOINTS, JAW_POINTS, OUTER_EYE_CORNERS, eye_closure, head_pose_deg,
+    held_out_points, jaw_opening, landmark_ratio, masked_l1, mouth_opening, nme, nme_on,
+    read_blendshapes, read_head_poses,
 };
 use smirk::io::image::{self as image_io, Pixels};
 use smirk::io::{self, fs};
 use smirk::model::bundle::Bundle;
-use smirk::pipeline::{FaceHint, MaskOptions, Smirk};
+use smirk::pipeline::{FaceHint, FitOptions, MaskOptions, Smirk};
 
 use crate::{DeviceArg, ReadArgs, bundle_or_default, load_bundle};
 
+mod report;
+
+use report::{Totals, print_summary, summary};
+
 /// Measure a bundle on a folder of photos with MediaPipe landmarks (`landmarks.npz` +
-/// `images/`): landmark NME, mouth/eyelid rank correlation with MediaPipe's blendshape
-/// scores, unedited re-render L1 inside the face.
+/// `images/`): landmark NME (all points, and the points a `--fit` never sees), split by head
+/// yaw and expression strength, the predicted head pose's error, mouth/eyelid rank correlation
+/// with MediaPipe's blendshape scores, unedited re-render L1 inside the face.
 #[derive(Args)]
 pub struct EvaluateArgs {
     /// The bundle (default: the open model in assets/).
@@ -55,6 +61,11 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
     let device = parse_device(&args.device.device)?;
     let (b, smirk) = load_bundle(&bundle_or_default(args.bundle.clone())?, &device)?;
     args.read.apply(&smirk)?;
+    // A fit here never sees the points its held-out NME is measured on.
+    smirk.set_fit(FitOptions {
+        held_out: held_out_points(),
+        ..smirk.fit_options()
+    })?;
     evaluate_folder(&b, &smirk, &args)
 }
 
@@ -96,6 +107,9 @@ fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32
     Ok((names, t.shape.clone(), t.to_f32()?))
 }
 
+/// Head poses (yaw, pitch, roll in degrees) by photo name.
+type Poses = BTreeMap<String, [f32; 3]>;
+
 /// The photos of a folder to evaluate: their names, MediaPipe landmarks (`p` points of `d`
 /// coordinates each), blendshape scores, and which of them `--include` / `--exclude` /
 /// `--limit` keep.
@@ -105,6 +119,8 @@ struct Folder {
     p: usize,
     d: usize,
     blend: Option<BTreeMap<String, [f32; 3]>>,
+    /// MediaPipe's head pose (yaw, pitch, roll in degrees) per name, and where it came from.
+    poses: Option<(Poses, String)>,
     keep: Vec<usize>,
 }
 
@@ -125,6 +141,7 @@ impl Folder {
             )?),
             None => None,
         };
+        let poses = Self::read_poses(args)?;
         let keep: Vec<usize> = (0..names.len())
             .filter(|&i| {
                 (args.include.is_empty() || args.include.iter().any(|p| name_matches(p, &names[i])))
@@ -144,8 +161,29 @@ impl Folder {
             p: shape[1],
             d: shape[2],
             blend,
+            poses,
             keep,
         })
+    }
+
+    /// `head_pose_deg` from the blendshapes file when it has one, else from the folder's
+    /// `landmarks3d.npz`; `None` when neither has it (the pose is then estimated per photo).
+    fn read_poses(args: &EvaluateArgs) -> Result<Option<(Poses, String)>> {
+        let candidates = args
+            .blendshapes
+            .iter()
+            .cloned()
+            .chain([args.data.join("landmarks3d.npz")]);
+        for path in candidates {
+            if !path.exists() {
+                continue;
+            }
+            let what = path.display().to_string();
+            if let Some(p) = read_head_poses(&fs::read(&path)?, &what)? {
+                return Ok(Some((p, what)));
+            }
+        }
+        Ok(None)
     }
 
     /// Photo `i`'s landmarks in pixels.
@@ -173,6 +211,14 @@ struct Row {
     /// The same measures on the detected landmarks: how far landmark geometry alone can go
     /// (lip gap, right and left eye closure, jaw opening).
     detected: [f64; 4],
+    /// NME on [`held_out_points`] (NaN when the model has none of them).
+    nme_held_out: f32,
+    /// The reconstruction's head pose (yaw, pitch, roll in degrees, MediaPipe's convention).
+    pose: [f32; 3],
+    /// The reference pose: MediaPipe's, or where there is none a fit to the landmarks.
+    reference_pose: [f32; 3],
+    /// The fit's mean landmark error before and after (crop pixels) and its time (ms).
+    fit: Option<[f32; 3]>,
 }
 
 impl Row {
@@ -212,6 +258,7 @@ fn measure_photo(
     path: &Path,
     name: &str,
     pts: &[[f32; 2]],
+    reference_pose: Option<[f32; 3]>,
 ) -> Result<Row> {
     let (bytes, width, height) = image_io::decode_rgba8(&fs::read(path)?)
         .map_err(|e| SmirkError::format(name, e.to_string()))?;
@@ -223,7 +270,29 @@ fn measure_photo(
     let rec = smirk.reconstruct(photo, &hint, MaskOptions::default())?;
     let detected =
         |gap, norm| landmark_ratio(pts, &ALL_POINTS, gap, norm).map_or(f64::NAN, |r| r as f64);
+    let reference_pose = match reference_pose {
+        Some(p) => p,
+        // No MediaPipe pose: the best the landmarks say, a long fit on all of them.
+        None => {
+            let f = smirk.fit_params(&rec.params, pts, &rec.crop, &FitOptions::steps(20))?;
+            head_pose_deg(&f.params.pose)
+        }
+    };
+    let fit_ms = rec
+        .timings
+        .stages
+        .iter()
+        .find(|(s, _)| *s == "fit")
+        .map_or(0.0, |(_, ms)| *ms as f32);
     Ok(Row {
+        nme_held_out: nme_on(&rec.landmarks_mp_image, pts, idx, &held_out_points())?
+            .unwrap_or(f32::NAN),
+        pose: head_pose_deg(&rec.params.pose),
+        reference_pose,
+        fit: rec
+            .fit
+            .as_ref()
+            .map(|f| [f.error_before_px, f.error_after_px, fit_ms]),
         nme: nme(&rec.landmarks_mp_image, pts, idx)?,
         mouth: mouth_opening(&rec, idx)?,
         jaw: jaw_opening(&rec, idx).unwrap_or(f32::NAN),
@@ -243,13 +312,13 @@ fn measure_photo(
     })
 }
 
-const CSV_HEADER: &str = "name,nme,mouth_opening,jaw_opening,jaw_param,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight\n";
+const CSV_HEADER: &str = "name,nme,mouth_opening,jaw_opening,jaw_param,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight,nme_held_out,yaw,pitch,roll,reference_yaw,reference_pitch,reference_roll,fit_before_px,fit_after_px,fit_ms\n";
 
 /// Photo `name`'s CSV line.
 fn csv_line(name: &str, r: &Row, scores: Option<&[f32; 3]>) -> String {
     let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
     format!(
-        "{name},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{}\n",
+        "{name},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{},{:.5},{:.2},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{}\n",
         r.nme,
         r.mouth,
         r.jaw,
@@ -262,17 +331,17 @@ fn csv_line(name: &str, r: &Row, scores: Option<&[f32; 3]>) -> String {
         f(scores.map(|s| s[0])),
         f(scores.map(|s| s[1])),
         f(scores.map(|s| s[2])),
+        r.nme_held_out,
+        r.pose[0],
+        r.pose[1],
+        r.pose[2],
+        r.reference_pose[0],
+        r.reference_pose[1],
+        r.reference_pose[2],
+        f(r.fit.map(|x| x[0])),
+        f(r.fit.map(|x| x[1])),
+        f(r.fit.map(|x| x[2])),
     )
-}
-
-/// What the photos add up to: NMEs, re-render L1s, and the measure columns paired with the
-/// blendshape scores of the photos that have them.
-#[derive(Default)]
-struct Totals {
-    nmes: Vec<f64>,
-    l1s: Vec<f64>,
-    ours: Vec<[f64; 11]>,
-    theirs: Vec<[f64; 3]>,
 }
 
 fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()> {
@@ -285,7 +354,11 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
     for (k, &i) in folder.keep.iter().enumerate() {
         let name = &folder.names[i];
         let path = args.data.join("images").join(name);
-        let row = measure_photo(smirk, idx, &path, name, &folder.points(i))?;
+        let reference = folder
+            .poses
+            .as_ref()
+            .and_then(|(p, _)| p.get(name).copied());
+        let row = measure_photo(smirk, idx, &path, name, &folder.points(i), reference)?;
         totals.nmes.push(row.nme as f64);
         if let Some(l) = row.l1 {
             totals.l1s.push(l as f64);
@@ -296,6 +369,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
             totals.theirs.push(s.map(|x| x as f64));
         }
         csv.push_str(&csv_line(name, &row, scores));
+        totals.add_split(&row, scores);
         if (k + 1) % 25 == 0 || k + 1 == n {
             eprintln!(
                 "  {}/{n} photos, {:.0} ms each",
@@ -307,113 +381,9 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
     if let Some(path) = &args.csv {
         fs::write(path, csv.as_bytes())?;
     }
-    let report = summary(args, smirk, n, idx.len(), &totals);
+    let source = folder.poses.as_ref().map(|(_, s)| s.as_str());
+    let report = summary(args, smirk, n, idx.len(), &totals, source);
     print_summary(&report, n, args, totals.ours.len());
     println!("{report}");
     Ok(())
-}
-
-/// The JSON summary: means, the NME's median, and Spearman correlations (with 95% bootstrap
-/// intervals for the headline ones) of the measures against the blendshape scores.
-fn summary(
-    args: &EvaluateArgs,
-    smirk: &Smirk,
-    photos: usize,
-    landmarks: usize,
-    t: &Totals,
-) -> serde_json::Value {
-    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-    let pairs = |a: usize, b: usize| -> (Vec<f64>, Vec<f64>) {
-        t.ours
-            .iter()
-            .zip(&t.theirs)
-            .map(|(o, t)| (o[a], t[b]))
-            .filter(|(o, t)| o.is_finite() && t.is_finite())
-            .unzip()
-    };
-    let rho = |a: usize, b: usize| {
-        let (x, y) = pairs(a, b);
-        spearman(&x, &y)
-    };
-    // 95% bootstrap intervals of the headline correlations (1,000 draws, fixed seed).
-    let ci = |a: usize, b: usize| {
-        let (x, y) = pairs(a, b);
-        spearman_interval(&x, &y, 1000, 0)
-    };
-    let mut sorted = t.nmes.clone();
-    sorted.sort_by(f64::total_cmp);
-    serde_json::json!({
-        "data": args.data.display().to_string(),
-        "photos": photos,
-        "landmarks": landmarks,
-        "mirror_average": smirk.mirror_average(),
-        "views": smirk.views().len(),
-        "nme_mean": mean(&t.nmes),
-        "nme_median": sorted[sorted.len() / 2],
-        "mouth_vs_jawOpen_spearman": rho(0, 0),
-        "jaw_opening_vs_jawOpen_spearman": rho(8, 0),
-        "jaw_param_vs_jawOpen_spearman": rho(10, 0),
-        "eyelid_left_vs_eyeBlinkLeft_spearman": rho(1, 1),
-        "eyelid_right_vs_eyeBlinkRight_spearman": rho(2, 2),
-        "eyelid_left_vs_eyeBlinkRight_spearman": rho(1, 2),
-        "eyelid_right_vs_eyeBlinkLeft_spearman": rho(2, 1),
-        "eye_closure_right_vs_eyeBlinkRight_spearman": rho(3, 2),
-        "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(4, 1),
-        "eye_closure_right_vs_eyeBlinkLeft_spearman": rho(3, 1),
-        "eye_closure_left_vs_eyeBlinkRight_spearman": rho(4, 2),
-        "mouth_vs_jawOpen_spearman_ci95": ci(0, 0),
-        "jaw_opening_vs_jawOpen_spearman_ci95": ci(8, 0),
-        "jaw_param_vs_jawOpen_spearman_ci95": ci(10, 0),
-        "eyelid_left_vs_eyeBlinkLeft_spearman_ci95": ci(1, 1),
-        "eyelid_right_vs_eyeBlinkRight_spearman_ci95": ci(2, 2),
-        "eye_closure_left_vs_eyeBlinkLeft_spearman_ci95": ci(4, 1),
-        "eye_closure_right_vs_eyeBlinkRight_spearman_ci95": ci(3, 2),
-        "detected_landmarks": {
-            "mouth_vs_jawOpen_spearman": rho(5, 0),
-            "jaw_opening_vs_jawOpen_spearman": rho(9, 0),
-            "eye_closure_right_vs_eyeBlinkRight_spearman": rho(6, 2),
-            "eye_closure_left_vs_eyeBlinkLeft_spearman": rho(7, 1),
-        },
-        "blendshape_photos": t.ours.len(),
-        "rerender_l1_face": mean(&t.l1s),
-    })
-}
-
-/// The summary for a person, on stderr.
-fn print_summary(report: &serde_json::Value, photos: usize, args: &EvaluateArgs, scored: usize) {
-    let show = |v: &serde_json::Value| match v.as_f64() {
-        Some(x) => format!("{x:.3}"),
-        None => "n/a".into(),
-    };
-    // a correlation with its interval: "0.633 [0.50, 0.74]"
-    let show_ci = |k: &str| match report[format!("{k}_ci95")].as_array() {
-        Some(iv) if iv.len() == 2 => format!(
-            "{} [{:.2}, {:.2}]",
-            show(&report[k]),
-            iv[0].as_f64().unwrap_or(f64::NAN),
-            iv[1].as_f64().unwrap_or(f64::NAN)
-        ),
-        _ => show(&report[k]),
-    };
-    let detected = &report["detected_landmarks"];
-    eprintln!(
-        "\n{} photos of {}:\n  NME (landmarks / inter-ocular): mean {} median {}\n  mouth opening (lip gap) vs jawOpen (Spearman [95% bootstrap interval]): {}\n  jaw opening (nose base to lower lip) vs jawOpen: {}\n  jaw parameter (opening) vs jawOpen: {}\n  eyelids vs eyeBlinkLeft/Right (Spearman): {} / {} ({} photos with scores)\n  mesh eye closure (left / right eye) vs eyeBlinkLeft/Right (Spearman): {} / {}\n  the same on the detected landmarks (the ceiling of landmark geometry): mouth {}, jaw {}, eyes {} / {}\n  unedited re-render L1 inside the face: {}",
-        photos,
-        args.data.display(),
-        show(&report["nme_mean"]),
-        show(&report["nme_median"]),
-        show_ci("mouth_vs_jawOpen_spearman"),
-        show_ci("jaw_opening_vs_jawOpen_spearman"),
-        show_ci("jaw_param_vs_jawOpen_spearman"),
-        show_ci("eyelid_left_vs_eyeBlinkLeft_spearman"),
-        show_ci("eyelid_right_vs_eyeBlinkRight_spearman"),
-        scored,
-        show_ci("eye_closure_left_vs_eyeBlinkLeft_spearman"),
-        show_ci("eye_closure_right_vs_eyeBlinkRight_spearman"),
-        show(&detected["mouth_vs_jawOpen_spearman"]),
-        show(&detected["jaw_opening_vs_jawOpen_spearman"]),
-        show(&detected["eye_closure_left_vs_eyeBlinkLeft_spearman"]),
-        show(&detected["eye_closure_right_vs_eyeBlinkRight_spearman"]),
-        show(&report["rerender_l1_face"]),
-    );
 }
