@@ -116,7 +116,18 @@ fn reconstruct_and_edit_a_photo() {
         "--out",
         s(&edited),
     ]);
-    assert!(smirk::io::image::RgbImage::decode(&std::fs::read(&edited).unwrap()).is_ok());
+    // The edited photo at the photo's size, the corner untouched; the crop beside it.
+    let whole = smirk::io::image::RgbImage::decode(&std::fs::read(&edited).unwrap()).unwrap();
+    let original = smirk::io::image::RgbImage::decode(&std::fs::read(&image).unwrap()).unwrap();
+    assert_eq!(
+        (whole.width, whole.height),
+        (original.width, original.height)
+    );
+    assert_eq!(whole.data[..3], original.data[..3]);
+    assert_ne!(whole.data, original.data);
+    let synth =
+        smirk::io::image::RgbImage::decode(&std::fs::read(tmp("edit-synth.png")).unwrap()).unwrap();
+    assert_eq!(synth.width, 224);
     let e = fails(&[
         "edit",
         "--bundle",

@@ -251,6 +251,64 @@ fn edit_changes_the_render() {
 }
 
 #[test]
+fn an_edited_photo_changes_the_face_and_nothing_else() {
+    let img = photo();
+    let hint = FaceHint {
+        landmarks: None,
+        bbox: Some([0.0, 0.0, 256.0, 256.0]),
+    };
+    let rec = smirk()
+        .reconstruct(&img, &hint, MaskOptions::default())
+        .unwrap();
+    let mut p = rec.params.clone();
+    p.apply_edits("jaw=0.4,expression.0=3").unwrap();
+    let e = smirk().edit(&rec, &p, MaskOptions::default()).unwrap();
+    let out = smirk()
+        .edit_photo_rgba8(&img, &rec.crop, rec.edit_base(), &rec.params, &e)
+        .unwrap();
+    assert_eq!(out.len(), 256 * 256 * 4);
+    // Where the mask reaches, in photo pixels: its box in the crop mapped back, plus a pixel
+    // for the bilinear taps.
+    let alpha = smirk::image::compose::edit_alpha(
+        &rec.hull_points,
+        &rec.posed.render,
+        &e.posed.render,
+        CROP_SIZE,
+    )
+    .unwrap();
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for (k, _) in alpha.iter().enumerate().filter(|(_, a)| **a > 0.0) {
+        for (dx, dy) in [(-1.0, -1.0), (1.0, 1.0)] {
+            let q = rec
+                .crop
+                .to_image([(k % CROP_SIZE) as f64 + dx, (k / CROP_SIZE) as f64 + dy]);
+            for d in 0..2 {
+                lo[d] = lo[d].min(q[d] - 1.0);
+                hi[d] = hi[d].max(q[d] + 1.0);
+            }
+        }
+    }
+    let before = img.to_rgba8();
+    let mut changed = 0;
+    for y in 0..256 {
+        for x in 0..256 {
+            let k = y * 256 + x;
+            let same = (0..3).all(|c| out[4 * k + c] == before[4 * k + c]);
+            if !same {
+                changed += 1;
+                let (fx, fy) = (x as f64, y as f64);
+                assert!(
+                    fx >= lo[0] && fx <= hi[0] && fy >= lo[1] && fy <= hi[1],
+                    "pixel ({x}, {y}) changed outside the mask's reach {lo:?}..{hi:?}"
+                );
+            }
+        }
+    }
+    assert!(changed > 500, "only {changed} pixels changed");
+    assert!(out.chunks_exact(4).all(|px| px[3] == 255));
+}
+
+#[test]
 fn bad_hints_are_clear_errors() {
     let img = photo();
     let opts = MaskOptions::default();

@@ -51,6 +51,38 @@ impl Smirk {
         self.edit_base_async(recon.edit_base(), params, mask).await
     }
 
+    /// The edit as the whole photo (opaque RGBA bytes, the photo's size): [`Edit::synth`], its
+    /// colours matched to the crop's, pasted back through `crop` (the reconstruction's) under
+    /// a feathered mask of what the edit changed in the face
+    /// ([`crate::image::compose::edit_alpha`]; `params` are the unedited parameters, whose
+    /// render it is compared with). Every photo pixel the mask does not reach keeps its bytes.
+    pub fn edit_photo_rgba8<'a>(
+        &self,
+        photo: impl Into<Photo<'a>>,
+        crop: &CropTransform,
+        base: EditBase<'_>,
+        params: &FaceParams,
+        edit: &Edit,
+    ) -> Result<Vec<u8>> {
+        run(self.edit_photo_rgba8_async(photo.into(), crop, base, params, edit))
+    }
+
+    /// [`Self::edit_photo_rgba8`], awaiting readbacks.
+    pub async fn edit_photo_rgba8_async(
+        &self,
+        photo: Photo<'_>,
+        crop: &CropTransform,
+        base: EditBase<'_>,
+        params: &FaceParams,
+        edit: &Edit,
+    ) -> Result<Vec<u8>> {
+        use crate::image::compose;
+        let before = self.pose_async(params).await?.render;
+        let alpha = compose::edit_alpha(base.hull_points, &before, &edit.posed.render, self.size)?;
+        let synth = compose::match_colours(&edit.synth, base.crop_image, &alpha, self.size)?;
+        crop::paste_to_rgba8(photo, &synth, &alpha, self.size, crop)
+    }
+
     /// [`Self::edit`] from what an edit needs of its reconstruction ([`Self::edit_base_async`]).
     pub fn edit_base(
         &self,

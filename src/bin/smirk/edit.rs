@@ -28,6 +28,8 @@ pub struct EditArgs {
     /// `jaw`, which means the opening jaw.0).
     #[arg(long)]
     pub set: String,
+    /// `FILE.png`: the edited photo there, at the photo's size, and the re-rendered crop beside
+    /// it as `FILE-synth.png`; a folder: `edit.png` and `synth.png` in it.
     #[arg(long)]
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
@@ -64,11 +66,40 @@ pub fn run(args: EditArgs) -> Result<()> {
             ..MaskOptions::default()
         },
     )?;
-    write_chw(&out, &e.synth)?;
+    let edit_ms = t.elapsed().as_secs_f64() * 1e3;
+    let photo_rgba =
+        smirk.edit_photo_rgba8(photo, &rec.crop, rec.edit_base(), &summary.params, &e)?;
+    let (photo_path, synth_path) = out_paths(&out)?;
+    fs::write(
+        &photo_path,
+        &image_io::rgba8_to_rgb_png(&photo_rgba, width, height)?,
+    )?;
+    write_chw(&synth_path, &e.synth)?;
     eprintln!(
-        "edited in {:.0} ms; wrote {}",
-        t.elapsed().as_secs_f64() * 1e3,
-        out.display()
+        "edited in {edit_ms:.0} ms (the photo composed in {:.0} ms more); wrote {} and {}",
+        t.elapsed().as_secs_f64() * 1e3 - edit_ms,
+        photo_path.display(),
+        synth_path.display()
     );
     Ok(())
+}
+
+/// Where `--out` puts the edited photo and the re-rendered crop: `FILE.png` and
+/// `FILE-synth.png`, or `DIR/edit.png` and `DIR/synth.png` (the folder made if need be).
+fn out_paths(out: &std::path::Path) -> Result<(PathBuf, PathBuf)> {
+    let is_png = out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if is_png {
+        let stem = out.file_stem().unwrap_or_default().to_string_lossy();
+        return Ok((
+            out.to_path_buf(),
+            out.with_file_name(format!("{stem}-synth.png")),
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|source| SmirkError::Io {
+        path: out.display().to_string(),
+        source,
+    })?;
+    Ok((out.join("edit.png"), out.join("synth.png")))
 }
