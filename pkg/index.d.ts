@@ -95,6 +95,19 @@ export interface Reconstruction {
    * a translator), and total.
    */
   timings: Record<string, number>;
+  /** The test-time fit (`smirk.fit` steps on the given landmarks), or null when none ran. A
+   * fit that ended with a larger landmark error is dropped (`kept: false`, the network's
+   * parameters stand, and a warning says so). */
+  fit: FitReport | null;
+}
+
+export interface FitReport {
+  /** Linearisations made (at most `smirk.fit`). */
+  steps: number;
+  /** Mean distance of the fitted landmarks to MediaPipe's, in crop pixels, before and after. */
+  errorBeforePx: number;
+  errorAfterPx: number;
+  kept: boolean;
 }
 
 /**
@@ -106,6 +119,14 @@ export interface Reconstruction {
 export type Changes = Partial<Record<keyof FlameParams, Float32Array | number[] | number>> & Record<string, number | number[] | Float32Array>;
 
 export interface EditResult {
+  /** The whole photo with the new expression: the re-render pasted back at the photo's size
+   * where the edit changed the face, under a feathered mask, colours matched; every other
+   * pixel is the photo's own. Absent with `{ photo: false }`. */
+  photo?: Picture;
+  /** The edited mesh: model-space vertices (V x 3 flattened) and its landmarks in the photo
+   * (as `Reconstruction.landmarks`), for an overlay and a 3D view that follow the edit. */
+  vertices: Float32Array;
+  landmarks: Float32Array;
   render: Picture;
   masked: Picture;
   synth: Picture;
@@ -171,9 +192,14 @@ export declare class Smirk extends EventTarget {
    * many crops — the crop itself, zoomed by ±7% and/or moved by 2% of its side — and average
    * the reads: one encoder call per view (two with mirror averaging), a lower landmark error. */
   views: number;
+  /** Test-time landmark fitting (0, off, by default; the demo uses 5): reconstructions given
+   * MediaPipe's landmarks take this many Levenberg-Marquardt steps on them after the encoder. */
+  fit: number;
   readonly manifest: BundleManifest;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
-  edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number }): Promise<EditResult>;
+  /** `options.photo` (true by default) also composes the edit into the whole photo
+   * (`result.photo`); the reconstruction keeps a reference to the photo's pixels for that. */
+  edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number; photo?: boolean }): Promise<EditResult>;
   /** Runs the model once on a blank picture (a reconstruction, and an edit where the bundle has
    * a translator), results dropped, so that the first real call does not pay for compiling the
    * wasm code (or the WebGPU shaders); resolves to the milliseconds it took. */

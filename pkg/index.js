@@ -134,6 +134,20 @@ function picture(rgba, width, height) {
 }
 
 /** Pixels `{data: RGBA or RGB bytes, width, height}` of any supported image input. */
+/** Crop pixels (N x 2 flattened) to photo pixels through the inverse of a photo → crop
+ * similarity (3x3 row-major). */
+function cropToPhoto(points, m) {
+  const det = m[0] * m[4] - m[1] * m[3];
+  const out = new Float32Array(points.length);
+  for (let i = 0; i + 1 < points.length; i += 2) {
+    const x = points[i] - m[2];
+    const y = points[i + 1] - m[5];
+    out[i] = (m[4] * x - m[1] * y) / det;
+    out[i + 1] = (-m[3] * x + m[0] * y) / det;
+  }
+  return out;
+}
+
 async function pixelsOf(image) {
   if (image == null) throw new Error("image: none given");
   // Encoded file bytes (PNG, JPEG, WebP, BMP): decoded by the core.
@@ -321,6 +335,18 @@ export class Smirk extends EventTarget {
     guard(() => this.#live().setViews(n));
   }
 
+  /** Test-time landmark fitting: reconstructions given MediaPipe's landmarks take this many
+   * Levenberg-Marquardt steps on them after the encoder (a few milliseconds; a much lower
+   * landmark error on unfamiliar photos). 0 (off) by default; the demo uses 5. */
+  get fit() {
+    return this.#live().fit;
+  }
+
+  set fit(steps) {
+    if (!Number.isInteger(steps) || steps < 0) throw new Error(`fit: expected a whole number of steps (0 turns it off), got ${JSON.stringify(steps)}`);
+    guard(() => this.#live().setFit(steps));
+  }
+
   static async load(bundle, options = {}) {
     const { backend = "auto", onProgress, onFallback } = options;
     if (backend !== "auto" && backend !== CPU && backend !== WEBGPU) {
@@ -432,9 +458,11 @@ export class Smirk extends EventTarget {
     const old = this.#core;
     const mirror = this.#core.mirrorAverage;
     const views = this.#core.views;
+    const fit = this.#core.fit;
     this.#core = guard(() => new this.#module.SmirkCore(this.#bytes));
     if (mirror) guard(() => this.#core.setMirrorAverage(true));
     if (views !== 1) guard(() => this.#core.setViews(views));
+    if (fit !== 0) guard(() => this.#core.setFit(fit));
     this.#bytes = null;
     try {
       old.free();
@@ -459,7 +487,7 @@ export class Smirk extends EventTarget {
     const r = await this.#run((core) => core.reconstructAsync(px.data, px.width, px.height, landmarks, box, seed));
     return guard(() => {
       try {
-        return this.#reconstruction(r);
+        return this.#reconstruction(r, px);
       } finally {
         r.free();
       }
@@ -467,7 +495,7 @@ export class Smirk extends EventTarget {
   }
 
   /** The JavaScript reconstruction from the core's `r`: its results, and what an edit needs (coreOf). */
-  #reconstruction(r) {
+  #reconstruction(r, photo) {
     const masked = r.masked;
     const synth = r.synth;
     const rec = {
@@ -484,8 +512,9 @@ export class Smirk extends EventTarget {
       ...(synth ? { synth: picture(synth, this.imageSize, this.imageSize) } : {}),
       warnings: r.warnings,
       timings: JSON.parse(r.timings),
+      fit: JSON.parse(r.fit),
     };
-    coreOf.set(rec, { crop: r.cropImage, hull: r.hullPoints, screen: r.screenVertices, module: this.#module });
+    coreOf.set(rec, { crop: r.cropImage, hull: r.hullPoints, screen: r.screenVertices, module: this.#module, photo });
     return rec;
   }
 
@@ -501,10 +530,19 @@ export class Smirk extends EventTarget {
     const seed = seedOf(options);
     const params = toJson(reconstruction.params);
     const json = toJson(changes);
-    const e = await this.#run((core) => core.editAsync(state.crop, state.hull, state.screen, params, json, seed));
+    const { photo: wantPhoto = true } = options;
+    if (typeof wantPhoto !== "boolean") throw new Error(`edit: photo: expected true or false, got ${JSON.stringify(wantPhoto)}`);
+    const p = wantPhoto && state.photo ? state.photo : null;
+    const e = await this.#run((core) =>
+      core.editAsync(state.crop, state.hull, state.screen, params, json, seed, p?.data, p?.width ?? 0, p?.height ?? 0, p ? reconstruction.cropTransform : undefined),
+    );
     return guard(() => {
       try {
+        const edited = p ? e.takePhoto() : undefined;
         return {
+          ...(edited ? { photo: picture(edited, p.width, p.height) } : {}),
+          vertices: e.vertices,
+          landmarks: cropToPhoto(e.landmarksCrop, reconstruction.cropTransform),
           render: picture(e.render, this.imageSize, this.imageSize),
           masked: picture(e.masked, this.imageSize, this.imageSize),
           synth: picture(e.synth, this.imageSize, this.imageSize),

@@ -11,6 +11,7 @@ const DEFAULT_BUNDLE = "models/default.bundle";
 const MAX_SIDE = 2048; // photos are scaled down to this, which keeps the crop and overlay quick
 const N_EXPRESSION_SLIDERS = 10;
 const EDIT_DEBOUNCE_MS = 60;
+const FIT_STEPS = 5; // test-time fitting on MediaPipe's landmarks: ~3 ms natively, a few times that in wasm
 
 const app = {
   Smirk: null,
@@ -102,12 +103,16 @@ function drawPhoto() {
   canvas.width = photo.width;
   canvas.height = photo.height;
   const ctx = canvas.getContext("2d");
-  if (rec && $("show-overlay").checked) ctx.putImageData(toImageData(rec.overlay), 0, 0);
+  // After an edit: the edited photo, with the edited mesh's render and landmarks on it.
+  const edit = rec && app.lastEdit;
+  if (edit?.photo) ctx.putImageData(toImageData(edit.photo), 0, 0);
+  else if (rec && !edit && $("show-overlay").checked) ctx.putImageData(toImageData(rec.overlay), 0, 0);
   else ctx.drawImage(photo, 0, 0);
+  if (edit && $("show-overlay").checked) drawRenderOnPhoto(ctx, edit.render, rec.cropTransform);
   const r = Math.max(1.5, photo.width / 350);
   if ($("show-landmarks").checked) {
     if (app.mpLandmarks && (!rec || app.faceInput?.landmarks)) dots(ctx, app.mpLandmarks, r * 0.7, "#19c3ff");
-    if (rec) dots(ctx, rec.landmarks, r, "#ff3d7f");
+    if (rec) dots(ctx, (edit || rec).landmarks, r, "#ff3d7f");
   }
   const box = app.dragBox || (app.faceInput && app.faceInput.box);
   if (box) {
@@ -118,6 +123,23 @@ function drawPhoto() {
     ctx.strokeRect(box[0], box[1], box[2], box[3]);
     ctx.restore();
   }
+}
+
+/** A crop-sized render drawn onto the photo where it covers the face (its black background
+ * left out), through the inverse of the photo → crop similarity `m` (3x3 row-major). */
+function drawRenderOnPhoto(ctx, render, m) {
+  const data = new Uint8ClampedArray(render.data);
+  for (let k = 0; k < data.length; k += 4) if (!data[k] && !data[k + 1] && !data[k + 2]) data[k + 3] = 0;
+  const c = document.createElement("canvas");
+  c.width = render.width;
+  c.height = render.height;
+  c.getContext("2d").putImageData(new ImageData(data, render.width, render.height), 0, 0);
+  const det = m[0] * m[4] - m[1] * m[3];
+  const [a, b, cc, d] = [m[4] / det, -m[3] / det, -m[1] / det, m[0] / det];
+  ctx.save();
+  ctx.setTransform(a, b, cc, d, -(a * m[2] + cc * m[5]), -(b * m[2] + d * m[5]));
+  ctx.drawImage(c, 0, 0);
+  ctx.restore();
 }
 
 function dots(ctx, pts, r, color) {
@@ -321,6 +343,8 @@ async function reconstruct(input, extraTimings = {}) {
   faceStatus(`Reconstructing ${how}…`);
   await app.warming; // one call on the model at a time
   document.body.dataset.face = input.landmarks ? "landmarks" : input.box ? "box" : "whole";
+  // Fit the face model to the landmarks whenever MediaPipe found the face (a box has none).
+  app.smirk.fit = input.landmarks && $("fit").checked ? FIT_STEPS : 0;
   const t0 = performance.now();
   try {
     await nextPaint();
@@ -342,7 +366,10 @@ async function reconstruct(input, extraTimings = {}) {
     const warn = $("warnings");
     warn.replaceChildren(...(rec.warnings || []).map((w) => Object.assign(document.createElement("li"), { textContent: w })));
     for (const id of ["dl-obj", "dl-png", "dl-overlay", "reset", "neutral"]) $(id).disabled = false;
-    faceStatus(`Reconstructed ${how} in ${wall.toFixed(0)} ms.` + (input.landmarks ? "" : " Drag a new box to try another crop."));
+    const fitted = rec.fit?.kept
+      ? ` Fitted to the landmarks: ${rec.fit.errorBeforePx.toFixed(1)} → ${rec.fit.errorAfterPx.toFixed(1)} px off on average (${(rec.timings.fit ?? 0).toFixed(0)} ms).`
+      : "";
+    faceStatus(`Reconstructed ${how} in ${wall.toFixed(0)} ms.` + fitted + (input.landmarks ? "" : " Drag a new box to try another crop."));
     setState("reconstructed");
   } catch (e) {
     showError(e, "reconstructing");
@@ -418,6 +445,9 @@ $("mirror-average").onchange = async () => {
   if (!app.smirk) return;
   app.smirk.mirrorAverage = $("mirror-average").checked;
   if (app.photo && app.faceInput) await reconstruct(app.faceInput);
+};
+$("fit").onchange = async () => {
+  if (app.photo && app.faceInput?.landmarks) await reconstruct(app.faceInput);
 };
 $("views").onchange = async () => {
   if (!app.smirk) return;
@@ -519,6 +549,8 @@ async function runEdit() {
       if (gen !== app.editGen || rec !== app.rec) continue; // reset or a new photo meanwhile
       app.lastEdit = result;
       showPictures(result);
+      drawPhoto();
+      viewer.setMesh(result.vertices, rec.faces);
       app.timings.edit = { ...result.timings, "edit (wall)": performance.now() - t0 };
       showTimings();
     } while (app.editPending);
@@ -540,6 +572,8 @@ $("reset").onclick = () => {
   setSliders((s) => s.value);
   app.lastEdit = null;
   showPictures(app.rec);
+  drawPhoto();
+  viewer.setMesh(app.rec.vertices, app.rec.faces);
 };
 
 $("neutral").onclick = () => {
@@ -572,7 +606,8 @@ $("dl-obj").onclick = () => {
   }
 };
 $("dl-png").onclick = () => {
-  const pic = (app.lastEdit || app.rec).synth;
+  if (app.lastEdit?.photo) return downloadPicture(app.lastEdit.photo, `${app.photoName}-smirk-edit.png`);
+  const pic = app.rec.synth;
   if (!pic) return showError("this bundle has no neural renderer, so there is no re-render", "saving the PNG");
   downloadPicture(pic, `${app.photoName}-smirk-rerender.png`);
 };

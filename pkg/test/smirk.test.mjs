@@ -112,9 +112,28 @@ test("edit applies the changes and re-renders", async () => {
   for (const k of ["render", "masked", "synth"]) assert.equal(e[k].data.length, 224 * 224 * 4, k);
   assert.notDeepEqual(e.render.data, rec.render.data);
   assert.ok(e.timings.translator > 0);
-  // No changes: the reconstruction's own render.
+  // The whole photo with the edit: the photo's size, its corner untouched, the face changed.
+  assert.deepEqual([e.photo.width, e.photo.height], [rec.overlay.width, rec.overlay.height]);
+  const original = rec.overlay.data; // the overlay keeps the photo outside the render
+  assert.deepEqual(Array.from(e.photo.data.slice(0, 4)), Array.from(original.slice(0, 4)));
+  assert.notDeepEqual(e.photo.data, original);
+  const noPhoto = await smirk.edit(rec, { jaw: 0.3 }, { photo: false });
+  assert.equal(noPhoto.photo, undefined);
+  await assert.rejects(() => smirk.edit(rec, { jaw: 0.3 }, { photo: "yes" }), /photo: expected true or false/);
+  // The edited mesh and its landmarks in the photo; with no changes, the reconstruction's.
+  assert.equal(e.vertices.length, rec.vertices.length);
+  assert.notDeepEqual(e.vertices, rec.vertices);
+  // No changes: the reconstruction's own render, mesh and landmarks, and the photo as it was.
   const same = await smirk.edit(rec, {});
   assert.deepEqual(same.render.data, rec.render.data);
+  assert.deepEqual(same.vertices, rec.vertices);
+  for (let i = 0; i < rec.landmarks.length; i++) assert.ok(Math.abs(same.landmarks[i] - rec.landmarks[i]) < 1e-3, `landmark ${i}`);
+  // (an unchanged face changes no pixel: the photo back, bit for bit)
+  const { decodeImage } = await import("../wasm/smirk.js");
+  const d = decodeImage(photoBytes());
+  const pixels = d.takeData();
+  d.free();
+  assert.deepEqual(Array.from(same.photo.data), Array.from(pixels));
 });
 
 test("render draws the shaded mesh of parameters", async () => {
@@ -277,6 +296,30 @@ test("without a bundle, load gives the open default shipped in the package, at i
     assert.equal(s.views, 5);
     s.views = 1;
     assert.deepEqual((await s.reconstruct(photoBytes())).params, r.params);
+    // Test-time fitting: off by default; with landmarks it runs and lowers their error; with a
+    // box it is skipped with a warning; a bad step count is an Error and the setting stays.
+    assert.equal(s.fit, 0);
+    assert.equal(r.fit, null);
+    const l = new Float32Array(478 * 2);
+    for (let i = 0; i < 478; i++) {
+      const a = (2 * Math.PI * i) / 478;
+      l[2 * i] = 128 + 50 * Math.cos(a);
+      l[2 * i + 1] = 130 + 65 * Math.sin(a);
+    }
+    s.fit = 5;
+    assert.equal(s.fit, 5);
+    const f = await s.reconstruct(photoBytes(), { landmarks: l });
+    assert.ok(f.fit.steps >= 1 && f.fit.steps <= 5, JSON.stringify(f.fit));
+    assert.ok(f.fit.errorAfterPx <= f.fit.errorBeforePx, JSON.stringify(f.fit));
+    assert.equal(typeof f.fit.kept, "boolean");
+    assert.ok(f.timings.fit >= 0);
+    const boxed = await s.reconstruct(photoBytes(), { box: [20, 20, 200, 200] });
+    assert.equal(boxed.fit, null);
+    assert.ok(boxed.warnings.some((w) => /fit skipped/.test(w)), boxed.warnings.join("; "));
+    assert.throws(() => (s.fit = -1), /fit: expected a whole number of steps/);
+    assert.throws(() => (s.fit = 1000), /at most 200/);
+    assert.equal(s.fit, 5);
+    s.fit = 0;
   } finally {
     s.free();
   }

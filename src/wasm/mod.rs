@@ -199,9 +199,31 @@ fn reconstruction_core(
     })
 }
 
+/// A crop transform from JavaScript's 3x3 row-major numbers.
+fn crop_of(t: &[f64]) -> Result<crate::image::crop::CropTransform, JsError> {
+    if t.len() != 9 || t.iter().any(|v| !v.is_finite()) {
+        return Err(JsError::new(&format!(
+            "crop transform: expected 9 finite numbers (3x3 row-major), got {}",
+            t.len()
+        )));
+    }
+    Ok(crate::image::crop::CropTransform {
+        matrix: std::array::from_fn(|i| std::array::from_fn(|j| t[3 * i + j])),
+    })
+}
+
 fn edit_core(params: &FaceParams, edit: &pipeline::Edit) -> Result<EditCore, JsError> {
     Ok(EditCore {
+        photo: None,
         params: json(params)?,
+        vertices: edit.posed.vertices.clone(),
+        landmarks_crop: edit
+            .posed
+            .landmarks_mp_crop
+            .iter()
+            .flatten()
+            .copied()
+            .collect(),
         render: rgba224(&edit.posed.render.image)?,
         masked: rgba224(&edit.masked)?,
         synth: rgba224(&edit.synth)?,
@@ -302,6 +324,20 @@ impl SmirkCore {
     #[wasm_bindgen(getter)]
     pub fn views(&self) -> usize {
         self.smirk().views().len()
+    }
+
+    /// Test-time landmark fitting: reconstructions given MediaPipe's landmarks take `steps`
+    /// Levenberg-Marquardt steps on them after the encoder (0, the default, turns it off).
+    #[wasm_bindgen(js_name = setFit)]
+    pub fn set_fit(&self, steps: usize) -> Result<(), JsError> {
+        self.smirk()
+            .set_fit(crate::pipeline::FitOptions::steps(steps))
+            .map_err(js)
+    }
+
+    #[wasm_bindgen(getter)]
+    pub fn fit(&self) -> usize {
+        self.smirk().fit_options().steps
     }
 
     /// The bundle's manifest, JSON.
@@ -421,7 +457,10 @@ impl SmirkCore {
         edit_core(&params, &edit)
     }
 
-    /// `edit` on any backend: a Promise of an `EditCore`.
+    /// `edit` on any backend: a Promise of an `EditCore`. With the reconstruction's photo
+    /// (RGBA `width x height`) and its `crop_transform` (3x3 row-major), the edit comes back as
+    /// that photo too (`takePhoto`), the re-render pasted in where the edit changed the face.
+    #[allow(clippy::too_many_arguments)] // the flat form JavaScript calls
     #[wasm_bindgen(js_name = editAsync)]
     pub fn edit_async(
         &self,
@@ -431,9 +470,26 @@ impl SmirkCore {
         params_json: &str,
         changes_json: Option<String>,
         seed: u32,
+        photo: Option<Vec<u8>>,
+        width: usize,
+        height: usize,
+        crop_transform: Option<Vec<f64>>,
     ) -> Result<js_sys::Promise, JsError> {
+        let unedited = params_from_json(params_json, None)?;
         let params = params_from_json(params_json, changes_json)?;
         let hull = points2(hull_points)?;
+        let target = match (photo, crop_transform) {
+            (Some(px), Some(t)) => {
+                Pixels::new(&px, width, height).map_err(js)?;
+                Some((px, crop_of(&t)?))
+            }
+            (None, None) => None,
+            _ => {
+                return Err(JsError::new(
+                    "edit: the photo and its crop transform go together",
+                ));
+            }
+        };
         let engine = self.engine.clone();
         Ok(future_to_promise(async move {
             let base = EditBase {
@@ -446,7 +502,17 @@ impl SmirkCore {
                 .edit_base_async(base, &params, mask_options(seed))
                 .await
                 .map_err(|e| engine.fail(e))?;
-            Ok(edit_core(&params, &edit)?.into())
+            let mut core = edit_core(&params, &edit)?;
+            if let Some((px, tform)) = target {
+                let image = Pixels::new(&px, width, height).map_err(js)?;
+                let rgba = engine
+                    .smirk
+                    .edit_photo_rgba8_async(image.into(), &tform, base, &unedited, &edit)
+                    .await
+                    .map_err(|e| engine.fail(e))?;
+                core.photo = Some(rgba);
+            }
+            Ok(core.into())
         }))
     }
 

@@ -116,12 +116,33 @@ impl ReconstructionCore {
     pub fn timings(&self) -> Result<String, JsError> {
         timings_json(&self.rec.timings)
     }
+
+    /// The test-time fit as JSON (`steps`, `errorBeforePx`, `errorAfterPx`, `kept`), or
+    /// `null` when none ran.
+    #[wasm_bindgen(getter)]
+    pub fn fit(&self) -> String {
+        match &self.rec.fit {
+            Some(f) => serde_json::json!({
+                "steps": f.steps,
+                "errorBeforePx": f.error_before_px,
+                "errorAfterPx": f.error_after_px,
+                "kept": f.kept,
+            })
+            .to_string(),
+            None => "null".into(),
+        }
+    }
 }
 
 /// The results of an edit.
 #[wasm_bindgen]
 pub struct EditCore {
+    /// The edited photo (RGBA, the photo's size), when the photo was given.
+    pub(super) photo: Option<Vec<u8>>,
     pub(super) params: String,
+    /// The edited mesh: model-space vertices (V x 3) and its landmarks in crop pixels (L x 2).
+    pub(super) vertices: Vec<f32>,
+    pub(super) landmarks_crop: Vec<f32>,
     pub(super) render: Vec<u8>,
     pub(super) masked: Vec<u8>,
     pub(super) synth: Vec<u8>,
@@ -154,5 +175,20 @@ impl EditCore {
     #[wasm_bindgen(getter)]
     pub fn timings(&self) -> String {
         self.timings.clone()
+    }
+    /// The edited mesh's model-space vertices, V x 3 flattened.
+    #[wasm_bindgen(getter)]
+    pub fn vertices(&self) -> Vec<f32> {
+        self.vertices.clone()
+    }
+    /// The edited mesh's MediaPipe landmarks in crop pixels, L x 2 flattened.
+    #[wasm_bindgen(getter, js_name = landmarksCrop)]
+    pub fn landmarks_crop(&self) -> Vec<f32> {
+        self.landmarks_crop.clone()
+    }
+    /// The edited photo (RGBA, the photo's size), moved out (a second call gives `undefined`).
+    #[wasm_bindgen(js_name = takePhoto)]
+    pub fn take_photo(&mut self) -> Option<Vec<u8>> {
+        self.photo.take()
     }
 }

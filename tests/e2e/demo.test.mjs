@@ -163,6 +163,11 @@ for (const mode of MODES) {
       const face = await page.evaluate(() => document.body.dataset.face);
       t.diagnostic(`face from: ${face}`);
       assert.ok(["landmarks", "box"].includes(face));
+      if (face === "landmarks") {
+        const fit = await page.evaluate(() => window.smirkDemo.rec.fit);
+        t.diagnostic(`fit: ${JSON.stringify(fit)}`);
+        assert.ok(fit && fit.steps >= 1, "the demo fits the face model to MediaPipe's landmarks");
+      }
       for (const id of ["render", "masked", "synth"]) {
         const s = await canvasSummary(page, id);
         assert.equal(s.width, imageSize, `${id} is ${imageSize} wide (the bundle's image size)`);
