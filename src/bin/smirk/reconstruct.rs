@@ -68,6 +68,12 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     for w in &rec.warnings {
         eprintln!("warning: {w}");
     }
+    if let Some(f) = rec.fit.as_ref().filter(|f| f.kept) {
+        eprintln!(
+            "fitted to the landmarks in {} steps: {:.2} -> {:.2} crop px off on average",
+            f.steps, f.error_before_px, f.error_after_px
+        );
+    }
     std::fs::create_dir_all(&out).map_err(|source| SmirkError::Io {
         path: out.display().to_string(),
         source,
