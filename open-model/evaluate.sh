@@ -5,6 +5,8 @@
 #     trained on: the headline),
 #   - london/smiling_front_* (102 people the networks never saw smiling),
 #   - the held-out tenth of utkface (names ending 9.jpg.chip.jpg),
+#   - a synthetic large-pose set: london/smiling_front_* turned by ±20, ±40 and ±60 degrees of
+#     yaw (`smirk profile`, exact landmarks and head poses; its grid in large-pose-grid.png),
 # each as the model runs by default, with mirror averaging (`--mirror`), as the demo reads
 # (`--mirror --views 5 --fit 5`) and its networks alone (`--mirror --views 5`), and with the
 # landmark fit alone (`--fit 5`; every evaluation's held-out NME is on points no fit sees),
@@ -30,11 +32,17 @@ bash open-model/blendshapes.sh
 [ -f "$WORK/build/build_info.json" ] && "$VENV/bin/python" -c "import numpy, PIL" 2>/dev/null ||
   bash scripts/build-open-model.sh
 
-# each set as the model reads by default, with mirror averaging (`--mirror`: the mirrored crop
-# read too), and as the demo reads (`--mirror --views 5`: five crops, each with its mirror)
+rm -rf "$WORK/large-pose"
+"$smirk" profile --data "$SHARED/data/london" --include smiling_front_ --yaw=-60,-40,-20,20,40,60 \
+  --out "$WORK/large-pose" --grid open-model/results/large-pose-grid.png
+
+# each set in every reading of the header: one crop, mirror averaging (`--mirror`: the mirrored crop
+# read too), five views each with its mirror, the landmark fit, and all three (the demo)
 measure() { # SUFFIX FLAGS...
   local suffix=$1
   shift
+  "$smirk" evaluate --bundle "$BUNDLE" --data "$WORK/large-pose" \
+    --csv "open-model/results/large-pose$suffix.csv" "$@"
   "$smirk" evaluate --bundle "$BUNDLE" --data "$SHARED/data/wild" \
     --blendshapes "$SHARED/data/wild/blendshapes.npz" --csv "open-model/results/wild$suffix.csv" "$@"
   "$smirk" evaluate --bundle "$BUNDLE" --data "$SHARED/data/london" --include smiling_front_ \

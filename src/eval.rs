@@ -103,10 +103,7 @@ pub const EYES: [([usize; 2], [usize; 2]); 2] = [([159, 145], [33, 133]), ([386,
 /// MediaPipe's face oval, inner lips and eyelids, each in order around its loop
 /// (`FACEMESH_FACE_OVAL`, `FACEMESH_LIPS`' inner ring, `FACEMESH_RIGHT_EYE`, `FACEMESH_LEFT_EYE`).
 const LOOPS: [&[u32]; 4] = [
-    &[
-        10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
-        152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109,
-    ],
+    &crate::image::profile::FACE_OVAL,
     &[
         78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 324, 318, 402, 317, 14, 87, 178, 88, 95,
     ],

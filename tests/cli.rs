@@ -555,3 +555,54 @@ fn evaluate_reports_each_measure_and_its_ceiling() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("the presets are [1, 3, 5, 7, 9]"), "{err}");
 }
+
+#[test]
+fn profile_turns_a_folder_with_exact_landmarks_and_poses() {
+    let data = shared("data/utkface");
+    let out = scratch::dir("profile");
+    ok(&[
+        "profile",
+        "--data",
+        s(&data),
+        "--limit",
+        "1",
+        "--yaw=-30,0,30",
+        "--out",
+        s(&out),
+    ]);
+    let src = read_npz(&fs::read(&data.join("landmarks3d.npz")).unwrap()).unwrap();
+    let got = read_npz(&fs::read(&out.join("landmarks3d.npz")).unwrap()).unwrap();
+    let names = got["names"].to_strings().unwrap();
+    assert_eq!(names.len(), 3);
+    let (a, b) = (
+        src["landmarks"].to_f32().unwrap(),
+        got["landmarks"].to_f32().unwrap(),
+    );
+    // The unturned copy keeps the landmarks; turned ones move, and the yaw follows the turn.
+    for j in 0..478 * 3 {
+        assert!((b[478 * 3 + j] - a[j]).abs() < 1e-3, "value {j}");
+    }
+    assert!((0..478 * 3).any(|j| (b[j] - a[j]).abs() > 5.0));
+    let (p0, p) = (
+        src["head_pose_deg"].to_f32().unwrap(),
+        got["head_pose_deg"].to_f32().unwrap(),
+    );
+    assert!((p[0] - (p0[0] + 30.0)).abs() < 1e-4 && (p[6] - (p0[0] - 30.0)).abs() < 1e-4);
+    let flat = read_npz(&fs::read(&out.join("landmarks.npz")).unwrap()).unwrap();
+    assert_eq!(flat["landmarks"].shape, [3, 478, 2]);
+    for n in &names {
+        let img =
+            smirk::io::image::RgbImage::decode(&fs::read(&out.join("images").join(n)).unwrap())
+                .unwrap();
+        assert_eq!((img.width, img.height), (200, 200));
+    }
+    // A folder without 3D landmarks is an error naming the file.
+    let e = fails(&[
+        "profile",
+        "--data",
+        s(&shared("data/wild")),
+        "--out",
+        s(&out),
+    ]);
+    assert!(e.contains("landmarks3d.npz"), "{e}");
+}

@@ -25,6 +25,7 @@ mod convert;
 mod edit;
 mod eval;
 mod evaluate;
+mod profile;
 mod reconstruct;
 
 #[derive(Parser)]
@@ -88,6 +89,9 @@ enum Command {
     Eval(eval::Eval),
     /// Time one component (batch 1, 224x224); ends with one JSON line on stdout.
     Bench(bench::BenchArgs),
+    /// Turn the faces of a folder (`landmarks3d.npz` + `images/`) to large head poses: a
+    /// synthetic set with exact landmarks and head poses, for `smirk evaluate`.
+    Profile(profile::ProfileArgs),
 }
 
 fn parse_box(s: &str) -> std::result::Result<[f32; 4], String> {
@@ -118,6 +122,7 @@ fn run(cmd: Command) -> Result<()> {
         Command::Edit(args) => edit::run(args),
         Command::Eval(e) => eval::run(e),
         Command::Bench(a) => bench::command(a),
+        Command::Profile(a) => profile::run(a),
     }
 }
 
