@@ -42,6 +42,13 @@ pub struct DataConfig {
     /// Probability of mirroring a training crop left to right (0, the paper, by default):
     /// landmarks swap sides by the face model's symmetry, blendshape scores their eyes.
     pub flip: f64,
+    /// Face profiling, as 300W-LP is made (not in the paper; 0, off, by default): the
+    /// probability of turning a training photo whose dataset has `depth` (3D landmarks) by a
+    /// yaw up to ±`profile_yaw` and a pitch up to ±`profile_pitch` degrees before it is
+    /// cropped (`smirk::image::profile`). Needs the open face model (MediaPipe's mesh).
+    pub profile: f64,
+    pub profile_yaw: f32,
+    pub profile_pitch: f32,
 }
 
 impl Default for DataConfig {
@@ -57,6 +64,9 @@ impl Default for DataConfig {
             augment: true,
             expression_balance: 0.0,
             flip: 0.0,
+            profile: 0.0,
+            profile_yaw: 75.0,
+            profile_pitch: 30.0,
         }
     }
 }
@@ -340,6 +350,17 @@ impl Config {
             "data.train_scale_min must be positive and at most train_scale_max",
         )?;
         check(d.test_scale > 0.0, "data.test_scale must be positive")?;
+        check(
+            (0.0..=1.0).contains(&d.profile)
+                && [d.profile_yaw, d.profile_pitch]
+                    .iter()
+                    .all(|t| (0.0..=90.0).contains(t)),
+            "data.profile must be in [0, 1] and data.profile_yaw / profile_pitch in [0, 90]",
+        )?;
+        check(
+            d.profile == 0.0 || d.train.iter().any(|s| s.depth.is_some()),
+            "data.profile > 0 needs depth (a landmarks3d.npz) on a training dataset",
+        )?;
         check(
             d.train
                 .iter()

@@ -192,6 +192,18 @@ impl Run {
         lc.seed = cfg.train.seed;
         lc.expression_balance = d.expression_balance;
         lc.flip = d.flip;
+        (lc.profile, lc.profile_yaw, lc.profile_pitch) =
+            (d.profile, d.profile_yaw, d.profile_pitch);
+        if d.profile > 0.0 {
+            if bundle.flame.num_vertices != smirk::image::profile::MESH_POINTS {
+                return Err(SmirkError::Invalid(format!(
+                    "data.profile needs a face model on MediaPipe's mesh (the open model's {} points); this one has {} vertices",
+                    smirk::image::profile::MESH_POINTS,
+                    bundle.flame.num_vertices
+                )));
+            }
+            lc.profile_faces = bundle.flame.faces.clone();
+        }
         if d.flip > 0.0 {
             lc.flip_partners = landmark_partners(&bundle)?;
             let p = &lc.flip_partners;

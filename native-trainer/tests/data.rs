@@ -78,6 +78,48 @@ fn utkface_and_london_batches() {
 }
 
 #[test]
+fn profiling_turns_training_faces_with_their_landmarks() {
+    let bundle = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../assets/smirk-open.bundle"
+    ))
+    .unwrap();
+    let faces = smirk::model::bundle::Bundle::from_vec(bundle)
+        .unwrap()
+        .flame
+        .faces;
+    let data = london()
+        .include(["neutral_front_"])
+        .with_depth(shared("data/london/landmarks3d.npz"));
+    let make = |profile: f64, faces: Vec<[u32; 3]>| {
+        Loader::new(
+            vec![Dataset::open(&data).unwrap()],
+            LoaderConfig {
+                profile,
+                profile_faces: faces,
+                seed: 3,
+                ..config(64, AugmentConfig::none())
+            },
+        )
+    };
+    let (turned, plain) = (
+        make(1.0, faces.clone()).unwrap(),
+        make(0.0, vec![]).unwrap(),
+    );
+    let (a, b) = (turned.batch(0, 4).unwrap(), plain.batch(0, 4).unwrap());
+    check_shapes(&a, 4, 64);
+    assert_eq!(a.names, b.names, "profiling draws after the items");
+    assert_ne!(a.images, b.images);
+    assert_ne!(a.landmarks_mp, b.landmarks_mp);
+    assert_eq!(a, turned.batch(0, 4).unwrap(), "seeded");
+    // The crop follows the turned landmarks: they stay inside it (normalised coordinates).
+    assert!(a.landmarks_mp.iter().all(|&v| (-1.0..1.0).contains(&v)));
+    // Bad settings are errors.
+    assert!(make(1.0, vec![]).is_err());
+    assert!(make(1.5, faces).is_err());
+}
+
+#[test]
 fn batches_are_a_pure_function_of_seed_and_iteration() {
     let make = |threads| {
         let lon = Dataset::open(&london()).unwrap();

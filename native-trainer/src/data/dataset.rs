@@ -45,6 +45,11 @@ pub struct DatasetConfig {
     /// without a row have no teacher target.
     #[serde(default)]
     pub blendshapes: Option<PathBuf>,
+    /// MediaPipe's landmarks with their depth (`landmarks3d.npz`: names, N x 478 x 3, rows
+    /// matched by name): what face profiling (`data.profile`) turns; items without a row are
+    /// never turned.
+    #[serde(default)]
+    pub depth: Option<PathBuf>,
 }
 
 fn one() -> f64 {
@@ -62,6 +67,7 @@ impl DatasetConfig {
             exclude: vec![],
             percentage: 1.0,
             blendshapes: None,
+            depth: None,
         }
     }
 
@@ -100,6 +106,12 @@ impl DatasetConfig {
     /// With the items' blendshape scores from `file`.
     pub fn with_blendshapes(mut self, file: impl Into<PathBuf>) -> Self {
         self.blendshapes = Some(file.into());
+        self
+    }
+
+    /// With the items' 3D MediaPipe landmarks from `file` (a `landmarks3d.npz`).
+    pub fn with_depth(mut self, file: impl Into<PathBuf>) -> Self {
+        self.depth = Some(file.into());
         self
     }
 }
@@ -149,6 +161,9 @@ pub(super) struct Item {
     /// [`smirk::eval::BLENDSHAPE_COLUMNS`] scores, when the dataset's blendshape table has
     /// this name.
     pub scores: Option<[f32; 3]>,
+    /// MediaPipe's 478 points with their depth (photo pixels), when the dataset's `depth`
+    /// table has this name: what face profiling turns.
+    pub depth: Option<Vec<[f32; 3]>>,
 }
 
 /// An opened dataset: its usable items in a fixed (sorted or file) order.
@@ -187,7 +202,17 @@ impl Dataset {
             Some(file) => listing.score(file, &path)?,
             None => None,
         };
-        let warnings = listing.warnings(&path, unscored);
+        let mut warnings = listing.warnings(&path, unscored);
+        if let Some(file) = &cfg.depth {
+            let missing = listing.add_depth(file, &path)?;
+            if let Some((count, first)) = missing {
+                warnings.push(format!(
+                    "dataset {}: {count} item(s) have no 3D landmarks, so are never profiled \
+                     (first: {first})",
+                    path.display()
+                ));
+            }
+        }
         if listing.items.is_empty() {
             return Err(here(format!(
                 "no usable items ({} listed, {} filtered out by include/exclude{})",
@@ -358,6 +383,7 @@ impl Listing {
                 mediapipe: Points::Loaded(points),
                 fan,
                 scores: None,
+                depth: None,
             });
         }
         Ok(l)
@@ -396,6 +422,7 @@ impl Listing {
                     .map(|dir| Points::File(npy_path(dir, &name))),
                 name,
                 scores: None,
+                depth: None,
             });
         }
         Ok(l)
@@ -413,6 +440,24 @@ impl Listing {
         for it in &mut self.items {
             it.scores = table.get(&it.name).copied();
             if it.scores.is_none() {
+                count += 1;
+                first.get_or_insert_with(|| it.name.clone());
+            }
+        }
+        Ok(first.map(|f| (count, f)))
+    }
+
+    /// Attaches each item's 3D landmarks from `file` (names, N x 478 x 3); the count and first
+    /// name of the items it has none for.
+    fn add_depth(&mut self, file: &Path, path: &Path) -> Result<Option<(usize, String)>> {
+        let table: BTreeMap<String, Vec<[f32; 3]>> = super::files::read_table3(file)
+            .map_err(|e| in_dataset(path, format!("depth: {e}")))?
+            .into_iter()
+            .collect();
+        let (mut count, mut first) = (0usize, None);
+        for it in &mut self.items {
+            it.depth = table.get(&it.name).cloned();
+            if it.depth.is_none() {
                 count += 1;
                 first.get_or_insert_with(|| it.name.clone());
             }

@@ -49,6 +49,38 @@ pub(super) fn read_table(
         .collect())
 }
 
+/// `names` and `landmarks` (N x 478 x 3: MediaPipe's points with their depth) of a
+/// `landmarks3d.npz`, row by row; rows with a non-finite value are left out.
+pub(super) fn read_table3(file: &Path) -> Result<Vec<(String, Vec<[f32; 3]>)>> {
+    let arrays = read_npz(&fs::read(file)?).map_err(|e| in_file(file, e))?;
+    let get = |k: &str| {
+        arrays
+            .get(k)
+            .ok_or_else(|| SmirkError::missing(file.display().to_string(), vec![k.into()]))
+    };
+    let names = get("names")?.to_strings().map_err(|e| in_file(file, e))?;
+    let lm = get("landmarks")?;
+    if lm.shape != [names.len(), 478, 3] {
+        return Err(SmirkError::shape(
+            format!("{} landmarks", file.display()),
+            format!("[{}, 478, 3]", names.len()),
+            format!("{:?}", lm.shape),
+        ));
+    }
+    let v = lm.to_f32().map_err(|e| in_file(file, e))?;
+    Ok(names
+        .into_iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let pts: Vec<[f32; 3]> = (0..478)
+                .map(|k| std::array::from_fn(|c| v[(i * 478 + k) * 3 + c]))
+                .collect();
+            (name, pts)
+        })
+        .filter(|(_, p)| p.iter().flatten().all(|x| x.is_finite()))
+        .collect())
+}
+
 pub(super) fn in_file(file: &Path, e: SmirkError) -> SmirkError {
     SmirkError::Invalid(format!("{}: {e}", file.display()))
 }

@@ -43,6 +43,15 @@ pub struct LoaderConfig {
     /// For each of [`Self::mediapipe_indices`], the one it becomes when mirrored (needed when
     /// `flip > 0`; `smirk-trainer` takes it from the face model's template).
     pub flip_partners: Vec<usize>,
+    /// Face profiling ([`smirk::image::profile`]): the probability of turning a training photo
+    /// whose item has 3D landmarks by a yaw `~ U(−profile_yaw, profile_yaw)` and a pitch
+    /// `~ U(−profile_pitch, profile_pitch)` degrees before it is cropped (0, off, by default).
+    pub profile: f64,
+    pub profile_yaw: f32,
+    pub profile_pitch: f32,
+    /// MediaPipe's tessellation of its 468 mesh points (needed when `profile > 0`;
+    /// `smirk-trainer` takes the open model's mesh).
+    pub profile_faces: Vec<[u32; 3]>,
 }
 
 impl LoaderConfig {
@@ -58,6 +67,10 @@ impl LoaderConfig {
             threads: 2,
             mediapipe_indices,
             expression_balance: 0.0,
+            profile: 0.0,
+            profile_yaw: 75.0,
+            profile_pitch: 30.0,
+            profile_faces: vec![],
             flip: 0.0,
             flip_partners: vec![],
         }
@@ -93,6 +106,24 @@ impl LoaderConfig {
         }
         if !(self.flip.is_finite() && (0.0..=1.0).contains(&self.flip)) {
             return bad(format!("flip probability {} must be in [0, 1]", self.flip));
+        }
+        if !(self.profile.is_finite() && (0.0..=1.0).contains(&self.profile)) {
+            return bad(format!(
+                "profile probability {} must be in [0, 1]",
+                self.profile
+            ));
+        }
+        let turns = [self.profile_yaw, self.profile_pitch];
+        if turns
+            .iter()
+            .any(|t| !(t.is_finite() && (0.0..=90.0).contains(t)))
+        {
+            return bad(format!(
+                "profile turns {turns:?} must be in [0, 90] degrees"
+            ));
+        }
+        if self.profile > 0.0 && self.profile_faces.is_empty() {
+            return bad("profile > 0 needs MediaPipe's tessellation (profile_faces)".into());
         }
         let n = self.mediapipe_indices.len();
         if self.flip > 0.0

@@ -84,18 +84,27 @@ impl Loader {
         let ctx = |e: SmirkError| {
             SmirkError::Invalid(format!("{} ({}): {e}", item.image.display(), ds.name))
         };
-        let (all, fan) = self.item_points(item, &ctx)?;
+        let (mut all, mut fan) = self.item_points(item, &ctx)?;
         // As bytes, cropped where sampled (not the whole photo to floats and back to bytes).
         let (bytes, width, height) =
             image_io::decode_rgba8(&fs::read(&item.image)?).map_err(ctx)?;
         let photo = Pixels::new(&bytes, width, height).map_err(ctx)?;
+        let profiled = self.maybe_profile(item, photo, train, rng).map_err(ctx)?;
+        if let Some(p) = &profiled {
+            all = p.landmarks.iter().map(|q| [q[0], q[1]]).collect();
+            fan = None; // FAN's points have no depth to turn
+        }
         let scale = if train {
             self.cfg.scale_min + (self.cfg.scale_max - self.cfg.scale_min) * uniform(rng)
         } else {
             self.cfg.test_scale
         };
         let tform = CropTransform::from_landmarks(&all, scale, size).map_err(ctx)?;
-        let image = crop_photo(photo, &tform, size).map_err(ctx)?;
+        let image = match &profiled {
+            Some(p) => crop_photo(&p.image, &tform, size),
+            None => crop_photo(photo, &tform, size),
+        }
+        .map_err(ctx)?;
         let cropped = tform.points_to_crop(&all);
         let mask = hull_mask(&cropped, size).map_err(ctx)?;
         let mp: Vec<[f32; 2]> = self
@@ -129,6 +138,29 @@ impl Loader {
             name: item.name.clone(),
             dataset: d,
         })
+    }
+
+    /// Training only, with probability `profile` for an item with 3D landmarks: the photo
+    /// with its face turned ([`smirk::image::profile`]) by a random yaw and pitch. Drawn only
+    /// when profiling is on, so that runs without it keep their random streams.
+    fn maybe_profile(
+        &self,
+        item: &Item,
+        photo: Pixels,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Option<smirk::image::profile::Profiled>> {
+        let c = &self.cfg;
+        let Some(depth) = item.depth.as_ref().filter(|_| train && c.profile > 0.0) else {
+            return Ok(None);
+        };
+        if uniform(rng) >= c.profile {
+            return Ok(None);
+        }
+        let yaw = (2.0 * uniform(rng) - 1.0) as f32 * c.profile_yaw;
+        let pitch = (2.0 * uniform(rng) - 1.0) as f32 * c.profile_pitch;
+        let image = photo.to_rgb_image();
+        smirk::image::profile::profile(&image, depth, &c.profile_faces, yaw, pitch).map(Some)
     }
 
     /// An item's MediaPipe landmarks (all of them, photo pixels), checked against the indices
