@@ -110,6 +110,11 @@ pub struct LossWeights {
     pub teacher_jaw_param: f64,
     /// Radians of jaw opening per unit of `jawOpen` for `teacher_jaw_param` (1).
     pub teacher_jaw_gain: f64,
+    /// Not in the official config: the head-pose teacher (`losses::pose_teacher_loss`), the
+    /// pose encoder's forward direction held to MediaPipe's head pose (`head_pose_deg` of a
+    /// training dataset's `depth` file, turned with `data.profile`); the pose encoder trains
+    /// in the pretrain stage. 0 (off) by default.
+    pub pose_teacher: f64,
 }
 
 impl LossWeights {
@@ -145,6 +150,7 @@ impl Default for LossWeights {
             teacher_rank: 0.0,
             teacher_jaw_param: 0.0,
             teacher_jaw_gain: 1.0,
+            pose_teacher: 0.0,
         }
     }
 }
@@ -392,6 +398,7 @@ impl Config {
             w.teacher_rank,
             w.teacher_jaw_param,
             w.teacher_jaw_gain,
+            w.pose_teacher,
         ];
         check(
             weights.iter().all(|x| x.is_finite() && *x >= 0.0),
@@ -407,6 +414,11 @@ impl Config {
             w.teacher == 0.0 || w.teacher_columns().iter().any(|&c| c > 0.0),
             "train.loss_weights.teacher > 0 but teacher_mouth_scale, teacher_eye_scale and \
              teacher_jaw_scale are all 0",
+        )?;
+        check(
+            w.pose_teacher == 0.0 || self.data.train.iter().any(|s| s.depth.is_some()),
+            "train.loss_weights.pose_teacher > 0 needs head poses: set depth (a landmarks3d.npz \
+             with head_pose_deg) on a training dataset, or set pose_teacher = 0",
         )?;
         for (name, weight) in [
             ("teacher", w.teacher),

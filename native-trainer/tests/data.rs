@@ -112,6 +112,9 @@ fn profiling_turns_training_faces_with_their_landmarks() {
     assert_ne!(a.images, b.images);
     assert_ne!(a.landmarks_mp, b.landmarks_mp);
     assert_eq!(a, turned.batch(0, 4).unwrap(), "seeded");
+    // The head-pose teacher's targets come from the same file and turn with the face.
+    assert!(a.pose_valid.iter().chain(&b.pose_valid).all(|&v| v));
+    assert_ne!(a.pose_forward, b.pose_forward);
     // The crop follows the turned landmarks: they stay inside it (normalised coordinates).
     assert!(a.landmarks_mp.iter().all(|&v| (-1.0..1.0).contains(&v)));
     // Bad settings are errors.

@@ -61,6 +61,8 @@ fn doubled(b: &smirk_trainer::data::Batch) -> smirk_trainer::data::Batch {
         teacher_valid: [b.teacher_valid.clone(), b.teacher_valid.clone()].concat(),
         teacher_ranks: twice(&b.teacher_ranks),
         teacher_scores: twice(&b.teacher_scores),
+        pose_forward: twice(&b.pose_forward),
+        pose_valid: [b.pose_valid.clone(), b.pose_valid.clone()].concat(),
     }
 }
 

@@ -31,7 +31,7 @@ type P3 = [f64; 3];
 /// The rotation turning a head by `yaw` (about the photo's vertical axis) then `pitch` (about
 /// its horizontal axis), in degrees, in the frame of MediaPipe's landmarks (x right, y down,
 /// z away from the camera).
-fn rotation(yaw: f64, pitch: f64) -> [[f64; 3]; 3] {
+pub fn rotation(yaw: f64, pitch: f64) -> [[f64; 3]; 3] {
     let (sy, cy) = yaw.to_radians().sin_cos();
     let (sp, cp) = pitch.to_radians().sin_cos();
     let ry = [[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]];

@@ -181,6 +181,7 @@ for (const mode of MODES) {
 
       // 3. move the jaw slider: a new re-render comes back
       const before = await canvasSummary(page, "synth");
+      const photoBefore = await canvasSummary(page, "photo");
       const version = Number(await page.locator("#synth").getAttribute("data-version"));
       const slider = page.locator("#slider-jaw-0");
       const sb = await slider.boundingBox();
@@ -191,6 +192,13 @@ for (const mode of MODES) {
       await waitState(page, ["reconstructed"]);
       const after = await canvasSummary(page, "synth");
       assert.notEqual(after.hash, before.hash, "the re-render changed with the jaw");
+      // The photo shows the edit: the edited photo, with the edited mesh's render on it.
+      const edited = await page.evaluate(() => {
+        const e = window.smirkDemo.lastEdit;
+        return e && { photo: !!e.photo, vertices: e.vertices.length, same: e.vertices === window.smirkDemo.rec.vertices };
+      });
+      assert.ok(edited && edited.photo && edited.vertices > 0 && !edited.same, JSON.stringify(edited));
+      assert.notEqual((await canvasSummary(page, "photo")).hash, photoBefore.hash, "the photo follows the edit");
       t.diagnostic(`timings (${backend}): ${await page.evaluate(() => JSON.stringify(window.smirkDemo.timings))}`);
 
       // 4. turn the 3D view, download the OBJ

@@ -34,6 +34,10 @@ pub struct Batch {
     /// `len x 3`: the scores themselves (`jawOpen`, `eyeBlinkLeft`, `eyeBlinkRight`, swapped
     /// with the crop's mirroring); zeros where `teacher_valid` is false.
     pub teacher_scores: Vec<f32>,
+    /// `len x 3`: the head-pose teacher's forward directions ([`super::forward_target`]);
+    /// zeros where `pose_valid` is false.
+    pub pose_forward: Vec<f32>,
+    pub pose_valid: Vec<bool>,
 }
 
 impl Loader {
@@ -57,6 +61,8 @@ impl Loader {
             teacher_valid: Vec::with_capacity(n),
             teacher_ranks: Vec::with_capacity(n * 3),
             teacher_scores: Vec::with_capacity(n * 3),
+            pose_forward: Vec::with_capacity(n * 3),
+            pose_valid: Vec::with_capacity(n),
         };
         for s in samples {
             b.images.extend_from_slice(&s.image);
@@ -72,6 +78,8 @@ impl Loader {
             b.teacher_ranks.extend(ranks);
             b.teacher_scores.extend(scores);
             b.teacher_valid.push(s.teacher.is_some());
+            b.pose_forward.extend(s.pose_forward.unwrap_or_default());
+            b.pose_valid.push(s.pose_forward.is_some());
             b.names.push(s.name);
             b.datasets.push(s.dataset);
         }

@@ -164,6 +164,9 @@ pub(super) struct Item {
     /// MediaPipe's 478 points with their depth (photo pixels), when the dataset's `depth`
     /// table has this name: what face profiling turns.
     pub depth: Option<Vec<[f32; 3]>>,
+    /// MediaPipe's head pose (yaw, pitch, roll in degrees; `head_pose_deg` of the `depth`
+    /// file): the head-pose teacher's target.
+    pub head_pose: Option<[f32; 3]>,
 }
 
 /// An opened dataset: its usable items in a fixed (sorted or file) order.
@@ -384,6 +387,7 @@ impl Listing {
                 fan,
                 scores: None,
                 depth: None,
+                head_pose: None,
             });
         }
         Ok(l)
@@ -423,6 +427,7 @@ impl Listing {
                 name,
                 scores: None,
                 depth: None,
+                head_pose: None,
             });
         }
         Ok(l)
@@ -454,8 +459,15 @@ impl Listing {
             .map_err(|e| in_dataset(path, format!("depth: {e}")))?
             .into_iter()
             .collect();
+        let poses = smirk::eval::read_head_poses(
+            &fs::read(file).map_err(|e| in_file(file, e))?,
+            &file.display().to_string(),
+        )
+        .map_err(|e| in_dataset(path, format!("depth: {e}")))?
+        .unwrap_or_default();
         let (mut count, mut first) = (0usize, None);
         for it in &mut self.items {
+            it.head_pose = poses.get(&it.name).copied();
             it.depth = table.get(&it.name).cloned();
             if it.depth.is_none() {
                 count += 1;

@@ -24,6 +24,7 @@ mod batch;
 mod dataset;
 mod files;
 mod loader;
+mod pose;
 mod sample;
 mod teacher;
 
@@ -31,6 +32,7 @@ pub use balance::{BALANCE_BINS, expression_measure, expression_weights};
 pub use batch::Batch;
 pub use dataset::{Dataset, DatasetConfig, name_matches};
 pub use loader::{Loader, LoaderConfig};
+pub use pose::{forward_target, head_rotation};
 pub use sample::mirror_crop;
 pub use teacher::{TEACHER_SCORE, TeacherMap, teacher_measure};
 

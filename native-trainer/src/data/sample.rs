@@ -32,6 +32,8 @@ pub(super) struct Sample {
     pub mask: Vec<f32>,
     /// Targets, ranks and the scores themselves (`jawOpen`, `eyeBlinkLeft`, `eyeBlinkRight`).
     pub teacher: Option<([f32; 4], [f32; 3], [f32; 3])>,
+    /// The head-pose teacher's target ([`super::forward_target`]), when the item has a pose.
+    pub pose_forward: Option<[f32; 3]>,
     pub name: String,
     pub dataset: usize,
 }
@@ -89,7 +91,9 @@ impl Loader {
         let (bytes, width, height) =
             image_io::decode_rgba8(&fs::read(&item.image)?).map_err(ctx)?;
         let photo = Pixels::new(&bytes, width, height).map_err(ctx)?;
-        let profiled = self.maybe_profile(item, photo, train, rng).map_err(ctx)?;
+        let turned = self.maybe_profile(item, photo, train, rng).map_err(ctx)?;
+        let turn = turned.as_ref().map(|t| t.1);
+        let profiled = turned.map(|t| t.0);
         if let Some(p) = &profiled {
             all = p.landmarks.iter().map(|q| [q[0], q[1]]).collect();
             fan = None; // FAN's points have no depth to turn
@@ -129,7 +133,11 @@ impl Loader {
         let teacher = scores
             .zip(self.teacher.as_ref())
             .map(|(s, t)| (t.target(s), t.ranks(s), s));
+        let pose_forward = item
+            .head_pose
+            .map(|p| super::forward_target(p, turn, flipped));
         Ok(Sample {
+            pose_forward,
             image: crop.image,
             mp: crop.mp,
             fan: crop.fan,
@@ -141,7 +149,7 @@ impl Loader {
     }
 
     /// Training only, with probability `profile` for an item with 3D landmarks: the photo
-    /// with its face turned ([`smirk::image::profile`]) by a random yaw and pitch. Drawn only
+    /// with its face turned ([`smirk::image::profile`]) by a random yaw and pitch (returned). Drawn only
     /// when profiling is on, so that runs without it keep their random streams.
     fn maybe_profile(
         &self,
@@ -149,7 +157,7 @@ impl Loader {
         photo: Pixels,
         train: bool,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Option<smirk::image::profile::Profiled>> {
+    ) -> Result<Option<(smirk::image::profile::Profiled, (f32, f32))>> {
         let c = &self.cfg;
         let Some(depth) = item.depth.as_ref().filter(|_| train && c.profile > 0.0) else {
             return Ok(None);
@@ -160,7 +168,8 @@ impl Loader {
         let yaw = (2.0 * uniform(rng) - 1.0) as f32 * c.profile_yaw;
         let pitch = (2.0 * uniform(rng) - 1.0) as f32 * c.profile_pitch;
         let image = photo.to_rgb_image();
-        smirk::image::profile::profile(&image, depth, &c.profile_faces, yaw, pitch).map(Some)
+        let p = smirk::image::profile::profile(&image, depth, &c.profile_faces, yaw, pitch)?;
+        Ok(Some((p, (yaw, pitch))))
     }
 
     /// An item's MediaPipe landmarks (all of them, photo pixels), checked against the indices

@@ -184,7 +184,8 @@ impl Trainer {
     }
 
     /// The optional landmark terms of shard `i`, in the order they join the total: eye
-    /// closure, lip gap, the blendshape teacher, its rank term and the jaw-score term, each
+    /// closure, lip gap, the blendshape teacher, its rank term, the jaw-score term and the
+    /// head-pose teacher, each
     /// as (name, weight, unweighted loss); the ones weighted 0 or without rows are left out.
     fn extra_landmark_terms(
         &self,
@@ -244,11 +245,20 @@ impl Trainer {
             .flatten()
             .map(|l| ("jaw_score_loss", w.teacher_jaw_param, l));
         let teacher = teacher.map(|l| ("teacher_loss", w.teacher, l));
+        let pose = (w.pose_teacher > 0.0)
+            .then(|| {
+                let rows: Vec<usize> = (0..m).filter(|&j| b.pose_valid[r.start + j]).collect();
+                let targets = &b.pose_forward[3 * r.start..3 * r.end];
+                losses::pose_teacher_loss(out.pose_params.clone(), targets, &rows)
+            })
+            .flatten()
+            .map(|l| ("pose_teacher_loss", w.pose_teacher, l));
         gaps.into_iter()
             .flatten()
             .chain(teacher)
             .chain(rank)
             .chain(jaw_score)
+            .chain(pose)
             .collect()
     }
 

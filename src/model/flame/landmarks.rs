@@ -71,7 +71,8 @@ pub fn rodrigues(r: [f64; 3]) -> [[f64; 3]; 3] {
     })
 }
 
-pub(crate) fn matmul(a: [[f64; 3]; 3], b: [[f64; 3]; 3]) -> [[f64; 3]; 3] {
+/// The product of two 3x3 matrices.
+pub fn matmul(a: [[f64; 3]; 3], b: [[f64; 3]; 3]) -> [[f64; 3]; 3] {
     std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
 }
 

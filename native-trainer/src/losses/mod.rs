@@ -7,6 +7,9 @@ use burn::tensor::module::{avg_pool2d, conv2d};
 use burn::tensor::ops::{AvgPoolOptions, ConvOptions};
 use burn::tensor::{Int, Tensor, TensorData};
 
+mod pose;
+pub use pose::pose_teacher_loss;
+
 /// Mean squared error over all elements.
 pub fn mse<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<1> {
     (a - b).powi_scalar(2).mean()
