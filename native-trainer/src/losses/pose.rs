@@ -35,7 +35,7 @@ mod tests {
     use burn::tensor::Device;
 
     fn scalar(t: Tensor<1>) -> f32 {
-        t.into_data().convert::<f32>().to_vec::<f32>().unwrap()[0]
+        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]
     }
 
     #[test]
@@ -67,7 +67,7 @@ mod tests {
             .unwrap()
             .backward();
         let g = x.grad(&grads).expect("a gradient").into_data();
-        let g = g.convert::<f32>().to_vec::<f32>().unwrap();
+        let g = g.convert::<f32>().try_into_vec::<f32>().unwrap();
         let at = |k: usize, h: f32| {
             let mut w = v.clone();
             w[k] += h;
