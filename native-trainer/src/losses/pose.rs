@@ -35,7 +35,10 @@ mod tests {
     use burn::tensor::Device;
 
     fn scalar(t: Tensor<1>) -> f32 {
-        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()[0]
     }
 
     #[test]
