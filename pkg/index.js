@@ -12,12 +12,8 @@
 // the GPU (a lost device, a failed readback) is rebuilt on the CPU from the bundle bytes it
 // keeps for that, in the same wasm module so its reconstructions stay editable.
 
-import init, {
-  SmirkCore,
-  assetFileNames,
-  convert as coreConvert,
-  decodeImage,
-} from "./wasm/smirk.js";
+import init, { SmirkCore, assetFileNames, convert as coreConvert } from "./wasm/smirk.js";
+import { asError, bytesOf, cropToPhoto, guard, picture, pixelsOf } from "./images.js";
 
 const CPU = "cpu";
 const WEBGPU = "webgpu";
@@ -95,99 +91,6 @@ function startWebGpu() {
     });
   }
   return gpuReady;
-}
-
-/** Anything thrown (a wasm `JsError` is already an `Error`) as an `Error`. */
-function asError(e, context) {
-  if (e instanceof Error) return e;
-  return new Error(context ? `${context}: ${String(e)}` : String(e));
-}
-
-/** Run `f`, rethrowing whatever it throws as an `Error`. */
-function guard(f) {
-  try {
-    return f();
-  } catch (e) {
-    throw asError(e);
-  }
-}
-
-/** Bytes of an ArrayBuffer, typed array or DataView, as a Uint8Array (no copy). */
-function bytesOf(x, what) {
-  if (x instanceof Uint8Array) return x;
-  if (x instanceof ArrayBuffer) return new Uint8Array(x);
-  if (ArrayBuffer.isView(x)) return new Uint8Array(x.buffer, x.byteOffset, x.byteLength);
-  throw new Error(`${what}: expected an ArrayBuffer or Uint8Array, got ${describe(x)}`);
-}
-
-function describe(x) {
-  if (x === null) return "null";
-  if (typeof x !== "object") return typeof x;
-  return x.constructor?.name ?? "object";
-}
-
-/** An RGBA picture as ImageData where the environment has it, else `{data, width, height}`. */
-function picture(rgba, width, height) {
-  const data = new Uint8ClampedArray(rgba.buffer, rgba.byteOffset, rgba.length);
-  if (typeof globalThis.ImageData === "function") return new globalThis.ImageData(data, width, height);
-  return { data, width, height };
-}
-
-/** Pixels `{data: RGBA or RGB bytes, width, height}` of any supported image input. */
-/** Crop pixels (N x 2 flattened) to photo pixels through the inverse of a photo → crop
- * similarity (3x3 row-major). */
-function cropToPhoto(points, m) {
-  const det = m[0] * m[4] - m[1] * m[3];
-  const out = new Float32Array(points.length);
-  for (let i = 0; i + 1 < points.length; i += 2) {
-    const x = points[i] - m[2];
-    const y = points[i + 1] - m[5];
-    out[i] = (m[4] * x - m[1] * y) / det;
-    out[i + 1] = (-m[3] * x + m[0] * y) / det;
-  }
-  return out;
-}
-
-async function pixelsOf(image) {
-  if (image == null) throw new Error("image: none given");
-  // Encoded file bytes (PNG, JPEG, WebP, BMP): decoded by the core.
-  if (image instanceof ArrayBuffer || (ArrayBuffer.isView(image) && !("width" in image))) {
-    return guard(() => {
-      const d = decodeImage(bytesOf(image, "image"));
-      try {
-        return { data: d.takeData(), width: d.width, height: d.height };
-      } finally {
-        d.free(); // at once: the collector cannot see the wasm memory it holds (see coreOf)
-      }
-    });
-  }
-  if (typeof Blob !== "undefined" && image instanceof Blob) {
-    return pixelsOf(new Uint8Array(await image.arrayBuffer()));
-  }
-  // ImageData and plain {data, width, height}.
-  if ("data" in image && "width" in image && "height" in image) {
-    return { data: bytesOf(image.data, "image.data"), width: image.width, height: image.height };
-  }
-  // Anything a 2D canvas can draw: ImageBitmap, <img>, <canvas>, OffscreenCanvas, <video>.
-  const width = image.naturalWidth || image.videoWidth || image.width;
-  const height = image.naturalHeight || image.videoHeight || image.height;
-  if (!(width > 0 && height > 0)) {
-    throw new Error(`image: ${describe(image)} has no size (not loaded yet?)`);
-  }
-  let canvas;
-  if (typeof OffscreenCanvas === "function") {
-    canvas = new OffscreenCanvas(width, height);
-  } else if (typeof document !== "undefined") {
-    canvas = document.createElement("canvas");
-    canvas.width = width;
-    canvas.height = height;
-  } else {
-    throw new Error(`image: cannot read a ${describe(image)} without a canvas; pass {data, width, height} or encoded bytes`);
-  }
-  const ctx = canvas.getContext("2d", { willReadFrequently: true });
-  ctx.drawImage(image, 0, 0, width, height);
-  const d = ctx.getImageData(0, 0, width, height);
-  return { data: bytesOf(d.data, "image"), width, height };
 }
 
 const PARAM_FIELDS = ["shape", "expression", "pose", "jaw", "eyelid", "cam"];

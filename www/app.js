@@ -4,6 +4,8 @@
 
 import { MeshViewer } from "./viewer.js";
 import { detectFace } from "./facemesh.js";
+import { dots, download, downloadPicture, drawPicture, drawRenderOnPhoto, toImageData } from "./pictures.js";
+import { setUpOwnWeights } from "./own-weights.js";
 
 const $ = (id) => document.getElementById(id);
 const query = new URLSearchParams(location.search);
@@ -75,27 +77,6 @@ function faceStatus(text) { $("face-status").textContent = text; }
 
 // ---------------------------------------------------------------- pictures
 
-function toImageData(pic) {
-  if (typeof ImageData !== "undefined" && pic instanceof ImageData) return pic;
-  return new ImageData(new Uint8ClampedArray(pic.data.buffer, pic.data.byteOffset, pic.data.length), pic.width, pic.height);
-}
-
-function drawPicture(canvas, pic) {
-  if (!pic) {
-    canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height);
-    return;
-  }
-  canvas.width = pic.width;
-  canvas.height = pic.height;
-  canvas.getContext("2d").putImageData(toImageData(pic), 0, 0);
-}
-
-function pictureCanvas(pic) {
-  const c = document.createElement("canvas");
-  drawPicture(c, pic);
-  return c;
-}
-
 function drawPhoto() {
   const canvas = $("photo");
   const { photo, rec } = app;
@@ -123,33 +104,6 @@ function drawPhoto() {
     ctx.strokeRect(box[0], box[1], box[2], box[3]);
     ctx.restore();
   }
-}
-
-/** A crop-sized render drawn onto the photo where it covers the face (its black background
- * left out), through the inverse of the photo → crop similarity `m` (3x3 row-major). */
-function drawRenderOnPhoto(ctx, render, m) {
-  const data = new Uint8ClampedArray(render.data);
-  for (let k = 0; k < data.length; k += 4) if (!data[k] && !data[k + 1] && !data[k + 2]) data[k + 3] = 0;
-  const c = document.createElement("canvas");
-  c.width = render.width;
-  c.height = render.height;
-  c.getContext("2d").putImageData(new ImageData(data, render.width, render.height), 0, 0);
-  const det = m[0] * m[4] - m[1] * m[3];
-  const [a, b, cc, d] = [m[4] / det, -m[3] / det, -m[1] / det, m[0] / det];
-  ctx.save();
-  ctx.setTransform(a, b, cc, d, -(a * m[2] + cc * m[5]), -(b * m[2] + d * m[5]));
-  ctx.drawImage(c, 0, 0);
-  ctx.restore();
-}
-
-function dots(ctx, pts, r, color) {
-  ctx.fillStyle = color;
-  ctx.beginPath();
-  for (let i = 0; i + 1 < pts.length; i += 2) {
-    ctx.moveTo(pts[i] + r, pts[i + 1]);
-    ctx.arc(pts[i], pts[i + 1], r, 0, 2 * Math.PI);
-  }
-  ctx.fill();
 }
 
 function showPictures(p) {
@@ -585,19 +539,6 @@ $("neutral").onclick = () => {
 
 // ---------------------------------------------------------------- downloads
 
-function download(blob, name) {
-  const url = URL.createObjectURL(blob);
-  const a = Object.assign(document.createElement("a"), { href: url, download: name });
-  document.body.append(a);
-  a.click();
-  a.remove();
-  setTimeout(() => URL.revokeObjectURL(url), 10000);
-}
-
-function downloadPicture(pic, name) {
-  pictureCanvas(pic).toBlob((blob) => download(blob, name), "image/png");
-}
-
 $("dl-obj").onclick = () => {
   try {
     download(new Blob([app.smirk.exportObj(app.rec)], { type: "text/plain" }), `${app.photoName}-smirk.obj`);
@@ -651,79 +592,7 @@ $("backend-apply").onclick = () => {
 
 // ---------------------------------------------------------------- your own weights
 
-{
-  const files = {}; // role or asset name → File
-  const form = $("own-form");
-  const status = (t) => { $("own-status").textContent = t; };
-  const roleOf = (name) => {
-    if (form.querySelector(`input[data-asset="${CSS.escape(name)}"]`)) return name;
-    if (/\.pt$/i.test(name)) return "checkpoint";
-    if (/\.(pkl|npz)$/i.test(name)) return "flame";
-    return null;
-  };
-  const describe = () => {
-    const missing = [...form.querySelectorAll("input[data-role], input[data-asset]")]
-      .filter((i) => !files[i.dataset.role || i.dataset.asset])
-      .map((i) => i.dataset.asset || (i.dataset.role === "flame" ? "generic_model.pkl" : "SMIRK_em1.pt"));
-    status(missing.length ? `Still needed: ${missing.join(", ")}.` : "All eight files chosen.");
-  };
-  for (const input of form.querySelectorAll("input[data-role], input[data-asset]")) {
-    input.addEventListener("change", () => {
-      files[input.dataset.role || input.dataset.asset] = input.files[0];
-      describe();
-    });
-  }
-  $("own-many").addEventListener("change", (e) => {
-    const unknown = [];
-    for (const f of e.target.files) {
-      const role = roleOf(f.name);
-      if (role) files[role] = f;
-      else unknown.push(f.name);
-    }
-    describe();
-    if (unknown.length) status(`${$("own-status").textContent} Not used: ${unknown.join(", ")}.`);
-  });
-  form.addEventListener("submit", async (e) => {
-    e.preventDefault();
-    const assetNames = [...form.querySelectorAll("input[data-asset]")].map((i) => i.dataset.asset);
-    const missing = ["flame", ...assetNames].filter((k) => !files[k]);
-    if (missing.length) {
-      showError(`choose ${missing.map((k) => (k === "flame" ? "generic_model.pkl" : k)).join(", ")}`, "converting your weights");
-      return;
-    }
-    const bytes = async (f) => new Uint8Array(await f.arrayBuffer());
-    try {
-      $("own-convert").disabled = true;
-      status("Reading the files…");
-      const assets = {};
-      for (const name of assetNames) assets[name] = await bytes(files[name]);
-      const input = { flame: await bytes(files.flame), assets, f16: $("own-f16").checked };
-      if (files.checkpoint) input.checkpoint = await bytes(files.checkpoint);
-      status("Converting (FLAME 2020 and SMIRK_em1.pt take a little while)…");
-      const t0 = performance.now();
-      const bundle = await app.Smirk.convert(input);
-      app.ownBundle = bundle;
-      $("own-save").disabled = false;
-      status(`Converted in ${((performance.now() - t0) / 1000).toFixed(1)} s: a ${(bundle.length / 1e6).toFixed(1)} MB bundle. Loading it…`);
-      await loadModel(bundle);
-      status(`Your bundle is loaded (${(bundle.length / 1e6).toFixed(1)} MB). Save it to skip the conversion next time.`);
-    } catch (err) {
-      status("The conversion failed.");
-      showError(err, "converting your weights");
-    } finally {
-      $("own-convert").disabled = false;
-    }
-  });
-  $("own-save").onclick = () => download(new Blob([app.ownBundle], { type: "application/octet-stream" }), "smirk.bundle");
-  $("bundle-input").addEventListener("change", async (e) => {
-    const f = e.target.files[0];
-    e.target.value = "";
-    if (!f) return;
-    status(`Loading ${f.name}…`);
-    await loadModel(new Uint8Array(await f.arrayBuffer()));
-    status(app.smirk && app.source instanceof Uint8Array ? `${f.name} is loaded.` : `${f.name} could not be loaded.`);
-  });
-}
+setUpOwnWeights({ app, $, showError, loadModel, download });
 
 // ---------------------------------------------------------------- start
 
