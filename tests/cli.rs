@@ -81,6 +81,18 @@ fn reconstruct_and_edit_a_photo() {
         "--out",
         s(&out),
     ]);
+    // A box that starts outside the photo (a detector's box for a face at the edge).
+    ok(&[
+        "reconstruct",
+        "--bundle",
+        s(bundle()),
+        "--image",
+        s(&image),
+        "--box",
+        "-20,-10,200,220",
+        "--out",
+        s(&tmp("rec-edge")),
+    ]);
     for f in [
         "params.json",
         "mesh.obj",

@@ -136,7 +136,7 @@ fn run(cmd: Command) -> Result<()> {
             let weights = Provenance {
                 name: weights_name,
                 licence: weights_licence,
-                source: checkpoint.display().to_string(),
+                source: String::new(), // the recipe and run, filled in by `export`
             };
             export(&common, &checkpoint, &out, f16, weights)
         }
@@ -221,6 +221,10 @@ fn export(
     let cfg = config(common)?;
     let run = Run::open(cfg, Some(checkpoint), &device)?;
     let storage = if f16 { Storage::F16 } else { Storage::F32 };
+    let weights = Provenance {
+        source: source_of(&common.config, &run.out, run.trainer.iteration),
+        ..weights
+    };
     let b = run.export(storage, weights)?;
     fs::write(out, &b.to_bytes()?)?;
     eprintln!(
@@ -231,6 +235,20 @@ fn export(
     Ok(())
 }
 
+/// A manifest's `weights.source`: the recipe and the run by name, never a local path (a
+/// bundle travels; the builder's folders mean nothing elsewhere).
+fn source_of(config: &Path, run_dir: &Path, iteration: u64) -> String {
+    let name = |p: &Path| {
+        p.file_name()
+            .map_or_else(|| "?".into(), |n| n.to_string_lossy().into_owned())
+    };
+    format!(
+        "smirk-trainer: config {}, run {}, iteration {iteration}",
+        name(config),
+        name(run_dir)
+    )
+}
+
 fn main() -> ExitCode {
     match run(Cli::parse().command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -238,5 +256,23 @@ fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_manifest_names_the_recipe_and_run_not_a_path() {
+        let s = source_of(
+            Path::new("/home/someone/smirk-rs/open-model/configs/core.toml"),
+            Path::new("/home/someone/.cache/smirk-rs/open-model/runs/open-core"),
+            800,
+        );
+        assert_eq!(
+            s,
+            "smirk-trainer: config core.toml, run open-core, iteration 800"
+        );
     }
 }

@@ -26,8 +26,9 @@ pub struct ReconstructArgs {
     /// MediaPipe's 478 landmarks in photo pixels (.npy, 478x2 or 478x3).
     #[arg(long)]
     pub landmarks: Option<PathBuf>,
-    /// Face box `x,y,w,h` in photo pixels, when there are no landmarks.
-    #[arg(long = "box", value_parser = parse_box)]
+    /// Face box `x,y,w,h` in photo pixels, when there are no landmarks (it may start outside
+    /// the photo: `--box -20,-10,200,220`).
+    #[arg(long = "box", value_parser = parse_box, allow_hyphen_values = true)]
     pub bbox: Option<[f32; 4]>,
     #[arg(long)]
     pub out: PathBuf,
