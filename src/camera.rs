@@ -43,6 +43,13 @@ pub fn project_point(p: [f32; 3], cam: [f32; 3]) -> [f32; 3] {
     std::array::from_fn(|d| SCREEN_SIGNS[d] * (s * (p[d] + t[d])))
 }
 
+/// [`project_point`]'s screen `(X, −Y)` in f64, for the host landmark fit (the depth left out).
+#[inline]
+pub fn project_point_xy_f64(p: [f64; 3], cam: [f64; 3]) -> [f64; 2] {
+    let t = [cam[1], cam[2]];
+    std::array::from_fn(|d| SCREEN_SIGNS[d] as f64 * (cam[0] * (p[d] + t[d])))
+}
+
 /// Tensor version of [`project_vertices`]: model-space vertices `[N, V, 3]` and cameras
 /// `[N, 3]` (`s, tx, ty` per row) to screen space `[N, V, 3]`, differentiable in both.
 ///

@@ -162,19 +162,12 @@ impl Problem<'_> {
         Ok(Eval { rest, skin, points })
     }
 
-    /// Screen coordinates of model-space point `p` under camera `cam` ([`camera`]'s
-    /// convention, in f64).
-    fn project(p: [f64; 3], cam: &[f64]) -> [f64; 2] {
-        let t = [cam[1], cam[2]];
-        std::array::from_fn(|d| SCREEN_SIGNS[d] as f64 * cam[0] * (p[d] + t[d]))
-    }
-
     /// Landmark residuals (x, y per fitted point).
     fn residuals(&self, x: &[f64], e: &Eval) -> Vec<f64> {
         let cam = &x[CAM..CAM + 3];
         let mut r = Vec::with_capacity(self.targets.len() * 2);
         for &(l, t) in &self.targets {
-            let q = Self::project(e.points[l], cam);
+            let q = camera::project_point_xy_f64(e.points[l], v3(cam));
             r.extend([q[0] - t[0], q[1] - t[1]]);
         }
         r
