@@ -5,6 +5,41 @@ use burn::tensor::{Device, Tensor};
 
 use crate::error::{Result, SmirkError};
 
+/// How many threads the CPU backend computes on natively: `0` every core (the default, or
+/// `RAYON_NUM_THREADS` when it is set), else `n`. Call it once, before the first model runs
+/// (the pool is made then and cannot change after). Builds without the `threads` feature, and
+/// wasm, compute on the calling thread: there only `0` and `1` are accepted.
+pub fn set_threads(n: usize) -> Result<()> {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .map_err(|e| {
+                SmirkError::Invalid(format!(
+                    "cannot set {n} threads: {e} (set them before the first model runs)"
+                ))
+            })
+    }
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    match n {
+        0 | 1 => Ok(()),
+        _ => Err(SmirkError::Invalid(format!(
+            "cannot use {n} threads: this build computes on one (native builds have the \
+             `threads` feature by default)"
+        ))),
+    }
+}
+
+/// The threads the CPU backend computes on: rayon's pool natively with the `threads` feature,
+/// else 1.
+pub fn threads() -> usize {
+    #[cfg(all(feature = "threads", not(target_arch = "wasm32")))]
+    return rayon::current_num_threads();
+    #[cfg(not(all(feature = "threads", not(target_arch = "wasm32"))))]
+    1
+}
+
 /// Parse `cpu` or `wgpu`.
 pub fn parse_device(name: &str) -> Result<Device> {
     match name {

@@ -155,3 +155,28 @@ fn bad_arguments_are_errors_not_panics() {
         assert!(err.contains(says), "{args:?}: {err}");
     }
 }
+
+/// Every core by default; `--threads N` (before or after the subcommand) and
+/// `RAYON_NUM_THREADS` set the pool the JSON line reports.
+#[test]
+fn threads_default_to_every_core_and_follow_the_flag() {
+    let threads = |pre: &[&str], env: Option<&str>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_smirk"));
+        c.args(pre).arg("bench");
+        c.args(["--component", "translator", "--random", "6,3,2,1"]);
+        c.args(["--iters", "1", "--warmup", "0"]);
+        c.env_remove("RAYON_NUM_THREADS");
+        if let Some(n) = env {
+            c.env("RAYON_NUM_THREADS", n);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["threads"].as_u64().unwrap()
+    };
+    let cores = std::thread::available_parallelism().unwrap().get() as u64;
+    assert_eq!(threads(&[], None), cores);
+    assert_eq!(threads(&["--threads", "3"], None), 3);
+    assert_eq!(threads(&[], Some("2")), 2);
+    assert_eq!(threads(&["--threads", "1"], Some("2")), 1);
+}

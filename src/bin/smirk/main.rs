@@ -35,6 +35,9 @@ mod reconstruct;
     about = "SMIRK 3D face reconstruction and neural re-rendering"
 )]
 struct Cli {
+    /// Threads the CPU backend computes on (0: every core, or RAYON_NUM_THREADS when set).
+    #[arg(long, global = true, default_value_t = 0)]
+    threads: usize,
     #[command(subcommand)]
     command: Command,
 }
@@ -105,7 +108,7 @@ fn parse_box(s: &str) -> std::result::Result<[f32; 4], String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli.command) {
+    match smirk::device::set_threads(cli.threads).and_then(|()| run(cli.command)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

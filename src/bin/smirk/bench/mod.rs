@@ -30,15 +30,6 @@ use smirk::render;
 
 use crate::{DeviceArg, networks, read_landmarks};
 
-/// Threads burn's CPU backend (flex) computes on: with the `threads` feature (burn's `rayon`),
-/// the size of rayon's global pool; without it every op runs on the calling thread.
-pub fn cpu_threads() -> usize {
-    #[cfg(feature = "threads")]
-    return rayon::current_num_threads();
-    #[cfg(not(feature = "threads"))]
-    1
-}
-
 /// The `batchnorm` field of the JSON line.
 fn batchnorm(unfused: bool) -> &'static str {
     if unfused { "separate" } else { "folded" }
@@ -257,7 +248,7 @@ pub fn report(
     m.insert("batch".into(), json!(1));
     m.insert("resolution".into(), json!(CROP_SIZE));
     let (backend, threads) = match device_name {
-        "cpu" => ("cpu (burn flex)".to_string(), json!(cpu_threads())),
+        "cpu" => ("cpu (burn flex)".to_string(), json!(smirk::device::threads())),
         other => (other.to_string(), Value::Null),
     };
     m.insert("backend".into(), json!(backend));
