@@ -37,7 +37,7 @@ T="$CARGO_TARGET_DIR/release/smirk-trainer"
 [ -f "$WORK/open-face-model.bundle" ] || bash scripts/build-open-model.sh
 SETS=()
 for s in "$@"; do SETS+=(--set "$s"); done
-LICENCE="trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0), with MediaPipe's blendshape scores (Apache-2.0) as a teacher: non-commercial research use"
+LICENCE="non-commercial research use only: trained on UTKFace (non-commercial research use only) and the London set (CC-BY 4.0), with MediaPipe's blendshape scores (Apache-2.0) as a teacher"
 mkdir -p assets open-model/results
 # stage RUN CONFIG FROM OUT NAME [--set ...]: a fresh run $WORK/runs/open-RUN of
 # open-model/configs/CONFIG.toml from the bundle FROM with the stage's settings (then the command
@@ -51,12 +51,14 @@ stage() {
     --set "output_dir=\"$run\"" "$@" "${SETS[@]}")
   local export=(--checkpoint "$run" --out "$out")
   export+=("${F16[@]}" --weights-name "$name")
-  [ "$out" = assets/smirk-open.bundle ] && export+=(--weights-licence "$LICENCE")
+  [ "$out" = assets/smirk-open.bundle ] && export+=(--weights-licence "$LICENCE" --notes "$NOTES")
   rm -rf "$run"  # a fresh run (the trainer refuses a used output_dir)
   "$T" train "${args[@]}"
   "$T" export "${args[@]}" "${export[@]}"
 }
-WEIGHTS_NAME="smirk-rs open default v11: trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher, then 500 with its jawOpen on the jaw opening, then 500 with the scores' order on the jaw and eyelid parameters and each photo's jaw pulled towards its jawOpen"
+WEIGHTS_NAME="smirk-rs open default v11"
+# How it was made, for the manifest's notes (the name stays short: the demo shows it).
+NOTES="Trained by smirk-trainer (open-model/train.sh) on UTKFace (90%) + London Face Research Lab neutral/Canada photos, 96 px then 128 px for the expression encoder (pose and shape at 96), translator F=8 R=2; v4 fine-tuned 1,500 + 1,000 core iterations with expression-balanced draws (the last 1,000 with the encoder at lr 3e-4), then 750 at 128 px, then 750 + 750 + 500 with the blendshape teacher, then 500 with its jawOpen on the jaw opening, then 500 with the scores' order on the jaw and eyelid parameters and each photo's jaw pulled towards its jawOpen"
 
 echo "== stage 1: pretraining the encoders" >&2
 stage pretrain pretrain "$WORK/open-face-model.bundle" "$WORK/open-pretrained.bundle" "smirk-rs open default, stage 1 (encoders pretrained on landmarks)"

@@ -109,6 +109,10 @@ enum Command {
             default_value = "trained by smirk-trainer; see the training data's licences"
         )]
         weights_licence: String,
+        /// How the weights were made (recipe, stages), for the manifest's `notes`; the name
+        /// stays short, as a page shows it.
+        #[arg(long, default_value = "")]
+        notes: String,
     },
 }
 
@@ -132,13 +136,14 @@ fn run(cmd: Command) -> Result<()> {
             f16,
             weights_name,
             weights_licence,
+            notes,
         } => {
             let weights = Provenance {
                 name: weights_name,
                 licence: weights_licence,
                 source: String::new(), // the recipe and run, filled in by `export`
             };
-            export(&common, &checkpoint, &out, f16, weights)
+            export(&common, &checkpoint, &out, f16, weights, notes)
         }
     }
 }
@@ -216,6 +221,7 @@ fn export(
     out: &Path,
     f16: bool,
     weights: Provenance,
+    notes: String,
 ) -> Result<()> {
     let device = parse_device(&common.device)?;
     let cfg = config(common)?;
@@ -225,7 +231,10 @@ fn export(
         source: source_of(&common.config, &run.out, run.trainer.iteration),
         ..weights
     };
-    let b = run.export(storage, weights)?;
+    let mut b = run.export(storage, weights)?;
+    if !notes.is_empty() {
+        b.manifest.notes = notes;
+    }
     fs::write(out, &b.to_bytes()?)?;
     eprintln!(
         "wrote {} (iteration {})",
