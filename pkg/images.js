@@ -40,7 +40,6 @@ export function picture(rgba, width, height) {
   return { data, width, height };
 }
 
-/** Pixels `{data: RGBA or RGB bytes, width, height}` of any supported image input. */
 /** Crop pixels (N x 2 flattened) to photo pixels through the inverse of a photo → crop
  * similarity (3x3 row-major). */
 export function cropToPhoto(points, m) {
@@ -51,6 +50,41 @@ export function cropToPhoto(points, m) {
     const y = points[i + 1] - m[5];
     out[i] = (m[4] * x - m[1] * y) / det;
     out[i + 1] = (-m[3] * x + m[0] * y) / det;
+  }
+  return out;
+}
+
+/**
+ * MediaPipe's landmarks in any of their usual forms, as a flat Float32Array of photo pixels for
+ * the core (which checks the count): flat pixel numbers (478 x 2 or x 3); nested
+ * `[[x, y(, z)], …]` in pixels; `{x, y, z}` objects normalised to the image (what
+ * `@mediapipe/tasks-vision` and `@mediapipe/face_mesh` return); or a FaceLandmarker result
+ * (`{ faceLandmarks }`, its first face).
+ */
+export function landmarksOf(lm, width, height) {
+  if (lm == null) return undefined;
+  if (!Array.isArray(lm) && !ArrayBuffer.isView(lm) && Array.isArray(lm.faceLandmarks)) {
+    if (lm.faceLandmarks.length === 0) throw new Error("landmarks: the FaceLandmarker result has no face (faceLandmarks is empty)");
+    return landmarksOf(lm.faceLandmarks[0], width, height);
+  }
+  if (ArrayBuffer.isView(lm)) return Float32Array.from(lm);
+  if (!Array.isArray(lm)) throw new Error(`landmarks: expected an array, a typed array or a FaceLandmarker result, got ${describe(lm)}`);
+  const first = lm[0];
+  if (typeof first === "number" || lm.length === 0) return Float32Array.from(lm);
+  const out = new Float32Array(lm.length * 2);
+  const normalised = first != null && typeof first === "object" && !Array.isArray(first);
+  for (let i = 0; i < lm.length; i++) {
+    const p = lm[i];
+    const [x, y] = normalised ? [p?.x, p?.y] : Array.isArray(p) && (p.length === 2 || p.length === 3) ? p : [];
+    if (!Number.isFinite(x) || !Number.isFinite(y)) {
+      const form = normalised ? "{x, y, z} objects normalised to the image" : "[x, y] or [x, y, z] pixel pairs";
+      throw new Error(`landmarks[${i}]: expected ${form} like landmarks[0], got ${JSON.stringify(p)}`);
+    }
+    if (normalised && (Math.abs(x) > 2 || Math.abs(y) > 2)) {
+      throw new Error(`landmarks[${i}]: {x, y} objects are MediaPipe's normalised coordinates (0 to 1 across the image), got x=${x}, y=${y}; pass pixels as [[x, y], …] or a flat array`);
+    }
+    out[2 * i] = normalised ? x * width : x;
+    out[2 * i + 1] = normalised ? y * height : y;
   }
   return out;
 }

@@ -33,9 +33,20 @@ export type ImageInput =
   | ArrayBuffer
   | Blob;
 
+/** A landmark as `@mediapipe/tasks-vision` returns it: x, y in [0, 1] across the image. */
+export interface NormalizedLandmark {
+  x: number;
+  y: number;
+  z?: number;
+}
+
 export interface ReconstructOptions {
-  /** MediaPipe's 478 landmarks in photo pixels, 478x2 or 478x3 flattened. */
-  landmarks?: Float32Array | number[];
+  /**
+   * MediaPipe's 478 landmarks: photo pixels as 478x2 or 478x3 flattened or as `[[x, y(, z)], …]`;
+   * or the `{x, y, z}` objects normalised to the image that MediaPipe's JS APIs return
+   * (`result.faceLandmarks[0]`), or the FaceLandmarker result itself (its first face).
+   */
+  landmarks?: Float32Array | ArrayLike<number> | number[][] | NormalizedLandmark[] | { faceLandmarks: NormalizedLandmark[][] };
   /** Face box [x, y, width, height] in photo pixels, used when there are no landmarks. */
   box?: [number, number, number, number];
   /** Seed of the masking step's random mesh points, an integer in [0, 2^32) (default 0). */
@@ -134,6 +145,23 @@ export interface EditResult {
   timings: Record<string, number>;
 }
 
+/** The loaded model as a visitor should see it (from the manifest). */
+export interface ModelInfo {
+  /** The networks' name (the face model's when the bundle has no networks). */
+  name: string;
+  /** Their licence: the open default's is non-commercial research use only. */
+  licence: string;
+  /** Where they came from (a training recipe and run, or a release). */
+  source: string;
+  /** True when any part's licence (face model, assets, weights) says non-commercial. */
+  nonCommercial: boolean;
+  faceModel: { name: string; licence: string };
+  /** How the bundle was made (may be empty). */
+  notes: string;
+  /** Loaded by `Smirk.load()` without a bundle: the open default shipped in the package. */
+  isDefault: boolean;
+}
+
 export interface BundleManifest {
   format: string;
   version: number;
@@ -142,6 +170,8 @@ export interface BundleManifest {
   assets: { name: string; licence: string; source: string };
   weights: { name: string; licence: string; source: string } | null;
   parameter_counts: Record<string, number>;
+  image_size?: number;
+  notes?: string;
   [key: string]: unknown;
 }
 
@@ -196,6 +226,9 @@ export declare class Smirk extends EventTarget {
    * MediaPipe's landmarks take this many Levenberg-Marquardt steps on them after the encoder. */
   fit: number;
   readonly manifest: BundleManifest;
+  /** Name, licence and provenance of the loaded model. The default one is for non-commercial
+   * research use only; load another with `Smirk.load(urlOrBytes)` (see the package README). */
+  readonly model: ModelInfo;
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   /** `options.photo` (true by default) also composes the edit into the whole photo
    * (`result.photo`); the reconstruction keeps a reference to the photo's pixels for that. */

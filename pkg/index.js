@@ -13,7 +13,7 @@
 // keeps for that, in the same wasm module so its reconstructions stay editable.
 
 import init, { SmirkCore, assetFileNames, convert as coreConvert } from "./wasm/smirk.js";
-import { asError, bytesOf, cropToPhoto, guard, picture, pixelsOf } from "./images.js";
+import { asError, bytesOf, cropToPhoto, guard, landmarksOf, picture, pixelsOf } from "./images.js";
 
 const CPU = "cpu";
 const WEBGPU = "webgpu";
@@ -167,6 +167,22 @@ async function download(url, onProgress) {
  */
 const coreOf = new WeakMap();
 
+/** What a visitor needs to know about the loaded model, from its manifest: the networks' name,
+ * licence and provenance (the face model's where the bundle has no networks). */
+function modelInfo(manifest, isDefault) {
+  const w = manifest.weights ?? manifest.model;
+  const licences = [manifest.model, manifest.assets, manifest.weights].filter(Boolean).map((p) => p.licence);
+  return {
+    name: w.name,
+    licence: w.licence,
+    source: w.source ?? "",
+    nonCommercial: licences.some((l) => /non-commercial/i.test(l ?? "")),
+    faceModel: { name: manifest.model.name, licence: manifest.model.licence },
+    notes: manifest.notes ?? "",
+    isDefault,
+  };
+}
+
 const made = Symbol("Smirk.load");
 
 export class Smirk extends EventTarget {
@@ -182,7 +198,7 @@ export class Smirk extends EventTarget {
   #landmarkIndices;
 
   /** Use `Smirk.load`. */
-  constructor(token, core, { module, gpu = null, backend, bytes = null, fallbackReason = null, onFallback } = {}) {
+  constructor(token, core, { module, gpu = null, backend, bytes = null, fallbackReason = null, onFallback, isDefault = false } = {}) {
     if (token !== made) throw new Error("use Smirk.load(bundle) to make a Smirk");
     super();
     this.#core = core;
@@ -194,6 +210,7 @@ export class Smirk extends EventTarget {
     this.#fallbackReason = fallbackReason;
     this.#onFallback = onFallback;
     this.manifest = JSON.parse(core.manifest);
+    this.model = modelInfo(this.manifest, isDefault);
     /** Side of the square crop, renders and re-renders (224 for SMIRK; the bundle says). */
     this.imageSize = this.manifest.image_size ?? 224;
     this.#faces = core.faces;
@@ -275,7 +292,8 @@ export class Smirk extends EventTarget {
     }
     let bytes;
     // No bundle: the project's open default, shipped in the package (models/).
-    if (bundle === undefined || bundle === null) bundle = DEFAULT_BUNDLE;
+    const isDefault = bundle === undefined || bundle === null;
+    if (isDefault) bundle = DEFAULT_BUNDLE;
     if (typeof bundle === "string" || bundle instanceof URL) {
       bytes = await download(await urlOf(bundle), onProgress);
     } else {
@@ -286,7 +304,7 @@ export class Smirk extends EventTarget {
     if (gpu) {
       try {
         const core = gpu.module.SmirkCore.newWebGpu(bytes);
-        smirk = new Smirk(made, core, { module: gpu.module, gpu, backend: WEBGPU, bytes, onFallback });
+        smirk = new Smirk(made, core, { module: gpu.module, gpu, backend: WEBGPU, bytes, onFallback, isDefault });
       } catch (e) {
         if (backend === WEBGPU) throw asError(e);
         why = `building the model on WebGPU failed: ${asError(e).message}`;
@@ -294,7 +312,7 @@ export class Smirk extends EventTarget {
     }
     if (!smirk) {
       const core = guard(() => new SmirkCore(bytes));
-      smirk = new Smirk(made, core, { module: null, backend: CPU, fallbackReason: why, onFallback });
+      smirk = new Smirk(made, core, { module: null, backend: CPU, fallbackReason: why, onFallback, isDefault });
     }
     onProgress?.(1, "decode");
     return smirk;
@@ -385,7 +403,7 @@ export class Smirk extends EventTarget {
     this.#live();
     const px = await pixelsOf(image);
     const seed = seedOf(options);
-    const landmarks = options.landmarks == null ? undefined : Float32Array.from(options.landmarks);
+    const landmarks = landmarksOf(options.landmarks, px.width, px.height);
     const box = options.box == null ? undefined : Float32Array.from(options.box);
     const r = await this.#run((core) => core.reconstructAsync(px.data, px.width, px.height, landmarks, box, seed));
     return guard(() => {

@@ -50,6 +50,10 @@ test("load reports the backend, adapter and manifest", () => {
   assert.equal(smirk.manifest.format, "smirk-bundle");
   assert.equal(smirk.manifest.storage, "f16");
   assert.ok(smirk.manifest.parameter_counts.encoder > 3_000_000);
+  // Converted from FLAME: its licence says non-commercial; not the package's default.
+  assert.equal(smirk.model.name, smirk.manifest.weights.name);
+  assert.equal(smirk.model.nonCommercial, true);
+  assert.equal(smirk.model.isDefault, false);
 });
 
 test("reconstruct gives typed arrays and pictures of the documented shapes", () => {
@@ -100,6 +104,19 @@ test("landmarks and a box are used", async () => {
   assert.deepEqual(withLandmarks.warnings, []);
   const withBox = await smirk.reconstruct(photoBytes(), { box: [20, 20, 200, 200] });
   assert.notDeepEqual(withBox.cropTransform, rec.cropTransform);
+
+  // MediaPipe's other forms give the same crop: nested pixel pairs (with or without z), the JS
+  // API's {x, y, z} objects normalised to the photo (256 x 256), and a FaceLandmarker result.
+  const pairs = Array.from({ length: 478 }, (_, i) => [l[2 * i], l[2 * i + 1]]);
+  const objects = pairs.map(([x, y]) => ({ x: x / 256, y: y / 256, z: 0.01 }));
+  for (const landmarks of [pairs, pairs.map((p) => [...p, 3]), objects, { faceLandmarks: [objects] }]) {
+    const r = await smirk.reconstruct(photoBytes(), { landmarks });
+    for (let k = 0; k < 9; k++) assert.ok(Math.abs(r.cropTransform[k] - withLandmarks.cropTransform[k]) < 1e-4, `crop ${k}`);
+  }
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: objects.map((p) => ({ x: p.x * 256, y: p.y * 256 })) }), "landmarks[0]: {x, y} objects are MediaPipe's normalised");
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: [...pairs.slice(0, 9), [1], ...pairs.slice(10)] }), "landmarks[9]: expected [x, y] or [x, y, z] pixel pairs");
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: { faceLandmarks: [] } }), "has no face");
+  await failsWith(() => smirk.reconstruct(photoBytes(), { landmarks: pairs.slice(1) }), "landmarks");
 });
 
 test("edit applies the changes and re-renders", async () => {
@@ -267,6 +284,12 @@ test("without a bundle, load gives the open default shipped in the package, at i
   const s = await Smirk.load();
   try {
     assert.match(s.manifest.weights.name, /open default/);
+    // What a developer reads first: a short name, and that it is non-commercial.
+    assert.ok(s.model.name.length <= 40, s.model.name);
+    assert.match(s.model.licence, /^non-commercial research use only/);
+    assert.equal(s.model.nonCommercial, true);
+    assert.equal(s.model.isDefault, true);
+    assert.match(s.model.source, /smirk-trainer/);
     assert.equal(s.imageSize, s.manifest.image_size);
     const r = await s.reconstruct(photoBytes());
     assert.equal(r.render.width, s.imageSize);
