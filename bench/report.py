@@ -69,7 +69,7 @@ def main():
     lscpu = sh("lscpu")
     model = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("Model name")), "?")
     cores = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("CPU(s)")), "?")
-    # Two vCPUs that are one core's SMT siblings share its vector units: the `threads` rows
+    # Two vCPUs that are one core's SMT siblings share its vector units: the all-core rows
     # then say little about scaling.
     smt = next((l.split(":", 1)[1].strip() for l in lscpu.splitlines() if l.startswith("Thread(s) per core")), "?")
     flags = next((l for l in lscpu.splitlines() if l.startswith("Flags")), "")
@@ -104,15 +104,15 @@ def main():
                              for name, k, _ in pairs)
         w(f"- Rounds: the native ours / onnxruntime rows ran {n_rounds} times over, every row once a "
           "round (`BENCH_ROUNDS`); each is its median round. Ours / onnxruntime round by round, "
-          f"1 thread: {spread}; `threads` against onnxruntime's default: {spread_t}.")
+          f"1 thread: {spread}; defaults (every core) against onnxruntime's default: {spread_t}.")
     agreement = (d / "agreement.txt").read_text().strip() if (d / "agreement.txt").exists() else ""
     w("- Same network, same weights: " + "; ".join(agreement.splitlines()) + ".")
     for fname, what in [("agreement_wasm_scalar.txt", "wasm: the shipped SIMD128 build against the scalar one")]:
         if (d / fname).exists():
             w(f"- {what}: " + "; ".join((d / fname).read_text().strip().splitlines()) + ".")
     threads = get("native.encoder.ours", "threads")
-    w(f"- Ours runs on the CPU natively on **{threads or '?'} thread(s)** "
-      "(`threads` in the JSON; see docs/performance.md): the encoder and translator in "
+    w(f"- Ours runs on the CPU natively on every core by default and on **{threads or '?'} thread(s)** "
+      "with `--threads 1` (`threads` in the JSON; see docs/performance.md): the encoder and translator in "
       "inference form (BatchNorm folded into the convolutions) on smirk's CPU kernels "
       "(`src/kernels`: depthwise/pointwise convolutions, Winograd F(2x2,3x3), gemm with AVX-512; "
       "SIMD128 in wasm), the rest on burn's `flex` backend; \"before\" is the same networks on "
@@ -123,7 +123,7 @@ def main():
     w("## Native CPU")
     w("")
     tthreads = get("native.encoder.threads", "threads")
-    w(f"| network | ours ({threads or '?'} thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours, `threads` build ({tthreads or '?'} threads) | threads / ort-default | ours on burn's convolutions (before) | before / ort-1 | target |")
+    w(f"| network | ours ({threads or '?'} thread) | onnxruntime 1 thread | ours / ort-1 | onnxruntime default threads | ours / ort-default | ours by default ({tthreads or '?'} threads) | default / ort-default | ours on burn's convolutions (before) | before / ort-1 | target |")
     w("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for key, name in [
         ("encoder", "encoder (3x MobileNetV3, 0.46 GMAC)"),

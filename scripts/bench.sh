@@ -12,10 +12,11 @@
 #   BENCH_ITERS=20 BENCH_ITERS_BIG=5 BENCH_WGPU=0 BENCH_VARIANTS=0 ...
 #   BENCH_ROUNDS=3 scripts/bench.sh       # the native ours / onnxruntime rows 3 times, interleaved
 #
-# BENCH_VARIANTS=1 (default) also times what the shipped builds replaced, for before/after in
-# one run: natively the same binary with `--burn-kernels` (the folded networks on burn flex's
-# convolutions instead of src/kernels) and a build with the `threads` feature (burn's rayon and
-# gemm on all cores, `smirk-threads`). BENCH_SCALAR=1 also builds the wasm package without
+# Natively each network runs defaults against defaults (ours on every core, onnxruntime's
+# default threads) and one thread against one thread (`smirk --threads 1`, onnxruntime's
+# intra-op 1). BENCH_VARIANTS=1 (default) also times what the shipped builds replaced, for
+# before/after in one run: natively the same binary with `--burn-kernels` (the folded networks
+# on burn flex's convolutions instead of src/kernels). BENCH_SCALAR=1 also builds the wasm package without
 # SIMD128 (RUSTFLAGS=-C target-feature=-simd128, a separate target dir, wasm-bindgen output in
 # out/bench/pkg-scalar/), the build shipped two rounds ago.
 #
@@ -52,11 +53,6 @@ cp "$native_target/release/smirk" "$out/smirk-cpu"
 if [[ "$wgpu" == 1 ]]; then
   CARGO_TARGET_DIR="$native_target" cargo build --release --features wgpu --bin smirk
   cp "$native_target/release/smirk" "$out/smirk-wgpu"
-fi
-if [[ "$variants" == 1 ]]; then
-  step "native build with the threads feature (burn's rayon)"
-  CARGO_TARGET_DIR="$native_target" cargo build --release --bin smirk --features threads
-  cp "$native_target/release/smirk" "$out/smirk-threads"
 fi
 step "wasm package"
 CARGO_TARGET_DIR="$wasm_target" nice -n "$build_nice" scripts/build-pkg.sh
@@ -148,8 +144,8 @@ record() {
 }
 ortpy() { "$py" bench/ort_bench.py "$@"; }
 node_bench() { (cd bench/wasm && node bench.mjs "$@"); }
-# A `threads` build's row, where BENCH_VARIANTS asks for them.
-threads_row() { if [[ "$variants" == 1 ]]; then record "$@"; fi; }
+# Ours on one thread (the rows named "ours") and with its defaults, every core ("threads").
+ours1() { "$smirk" --threads 1 "$@"; }
 
 # BENCH_ROUNDS=N runs the ours / onnxruntime rows N times over, every row once a round, and
 # the report takes each row's median round: a slow spell of the VM then falls on both sides
@@ -157,25 +153,25 @@ threads_row() { if [[ "$variants" == 1 ]]; then record "$@"; fi; }
 rounds="${BENCH_ROUNDS:-1}"
 for round in $(seq 1 "$rounds"); do
 step "native CPU$([[ "$rounds" == 1 ]] || echo ", round $round of $rounds")"
-# Each network's rows side by side: ours, onnxruntime on 1 thread, onnxruntime's default, ours
-# with `threads`, so that each ratio compares runs seconds apart.
-record native.encoder.ours "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+# Each network's rows side by side: ours on 1 thread, onnxruntime on 1 thread, onnxruntime's
+# default, ours by default (every core), so that each ratio compares runs seconds apart.
+record native.encoder.ours ours1 bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.encoder.ort1 ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 1 --iters "$iters"
 record native.encoder.ortN ortpy "$ref/smirk_encoder_random.onnx" --component encoder --threads 0 --iters "$iters"
-threads_row native.encoder.threads "$out/smirk-threads" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-record native.tr_fixture.ours "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+record native.encoder.threads "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+record native.tr_fixture.ours ours1 bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
 record native.tr_fixture.ort1 ortpy "$ref/smirk_generator_random.onnx" --component translator --threads 1 --iters "$iters"
 record native.tr_fixture.ortN ortpy "$ref/smirk_generator_random.onnx" --component translator --threads 0 --iters "$iters"
-threads_row native.tr_fixture.threads "$out/smirk-threads" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
-record native.tr_released.ours "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
+record native.tr_fixture.threads "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters"
+record native.tr_released.ours ours1 bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 record native.tr_released.ort1 ortpy "$out/generator_released.onnx" --component translator --threads 1 --iters "$big"
 record native.tr_released.ortN ortpy "$out/generator_released.onnx" --component translator --threads 0 --iters "$big"
-threads_row native.tr_released.threads "$out/smirk-threads" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
+record native.tr_released.threads "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big"
 done
 if [[ "$variants" == 1 ]]; then
-  record native.encoder.burn "$smirk" bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
-  record native.tr_fixture.burn "$smirk" bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
-  record native.tr_released.burn "$smirk" bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --burn-kernels
+  record native.encoder.burn ours1 bench --component encoder --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_fixture.burn ours1 bench --component translator --checkpoint "$ref/smirk_random.pt" --iters "$iters" --burn-kernels
+  record native.tr_released.burn ours1 bench --component translator --checkpoint "$out/smirk_released.pt" --iters "$big" --burn-kernels
 fi
 record native.flame.ours "$smirk" bench --component flame --bundle "$out/fixture.bundle" --iters "$iters"
 record native.render.ours "$smirk" bench --component render --bundle "$out/fixture.bundle" --iters "$iters"
