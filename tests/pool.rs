@@ -2,7 +2,8 @@
 //! repeated calls leave it the same size. It once gained each call's input buffer (made
 //! outside the pool, never asked for again) until it was full: the fixture translator's peak
 //! resident size went 62 → 115 MB over 40 calls. Its own test binary, as the pool is one per
-//! process.
+//! process. On one thread: with several, which worker hands back which map between calls
+//! varies, so the pool's size does too (bounded by its cap, but not the same call to call).
 
 use burn::tensor::{Device, Tensor, TensorData};
 use smirk::model::encoder::{EncoderConfig, SmirkEncoder};
@@ -16,6 +17,7 @@ fn uniform(n: usize, seed: u32) -> Vec<f32> {
 
 #[test]
 fn repeated_calls_leave_the_pool_as_it_was() {
+    smirk::device::set_threads(1).unwrap();
     // The CPU kernels run on burn's CPU backend.
     let device = Device::flex();
     let config = TranslatorConfig {
