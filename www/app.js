@@ -3,7 +3,9 @@
 // place by scripts/build-www.sh).
 
 import { MeshViewer } from "./viewer.js";
-import { detectFace } from "./facemesh.js";
+import { detectFace } from "./landmarker.js";
+import { showFaceReadout } from "./readout.js";
+import { showBackend, showModelFacts } from "./model-info.js";
 import { dots, download, downloadPicture, drawPicture, drawRenderOnPhoto, toImageData } from "./pictures.js";
 import { setUpOwnWeights } from "./own-weights.js";
 
@@ -23,6 +25,7 @@ const app = {
   photo: null, // canvas holding the photo at the size it is reconstructed at
   photoName: "photo",
   mpLandmarks: null, // MediaPipe 478 x 2, photo pixels
+  mpFace: null, // MediaPipe FaceLandmarker's reading: { landmarks, blendshapes, headPose }
   faceInput: null, // { landmarks } | { box } | {} — what the last reconstruction used
   rec: null,
   lastEdit: null,
@@ -137,21 +140,6 @@ function showTimings() {
 
 // ---------------------------------------------------------------- the model
 
-function isFixture(manifest) {
-  const names = [manifest.model?.name, manifest.weights?.name].join(" ");
-  return /random|fixture|synthetic/i.test(names);
-}
-
-/** Which backend and adapter the model runs on, and why not WebGPU when it is not. */
-function showBackend(inst) {
-  $("backend").textContent = inst.backend === "webgpu" ? "WebGPU" : "CPU (WebAssembly)";
-  $("adapter").textContent = inst.adapterName || "—";
-  $("backend-note").textContent = inst.fallbackReason || "—";
-  document.body.dataset.backend = inst.backend;
-  if (inst.fallbackReason) document.body.dataset.fallback = inst.fallbackReason;
-  else delete document.body.dataset.fallback;
-}
-
 async function loadModel(source) {
   setState("loading-model");
   const progress = $("progress");
@@ -185,16 +173,10 @@ async function loadModel(source) {
     app.source = source;
     progress.value = 1;
     label.textContent = "Model loaded";
-    const m = inst.manifest;
     showBackend(inst);
     // A WebGPU model that fails on the GPU moves to the CPU by itself: say so.
     inst.addEventListener?.("fallback", () => showBackend(inst));
-    $("model-name").textContent = m.model?.name || "—";
-    $("weights-name").textContent = m.weights ? m.weights.name : "none (no encoder or renderer weights)";
-    const fixture = isFixture(m);
-    $("random-warning").hidden = !fixture;
-    $("weights-name").classList.toggle("warn-text", fixture);
-    document.body.dataset.backend = inst.backend;
+    showModelFacts(inst);
     app.timings.load = { "load (wall)": performance.now() - t0 };
     showTimings();
     setState("ready");
@@ -249,8 +231,10 @@ async function openPhoto(file) {
   app.photo = c;
   app.photoName = file.name.replace(/\.[^.]*$/, "") || "photo";
   app.mpLandmarks = null;
+  app.mpFace = null;
   app.faceInput = null;
   app.rec = null;
+  showFaceReadout(null, null);
   app.dragBox = null;
   setBoxMode(false);
   clearResults();
@@ -262,28 +246,33 @@ async function openPhoto(file) {
 
 async function findFace() {
   setState("detecting");
-  faceStatus("Looking for a face (MediaPipe face mesh)…");
+  faceStatus("Looking for a face (MediaPipe FaceLandmarker)…");
+  await nextPaint();
   const t0 = performance.now();
-  let landmarks;
+  let face;
   try {
-    landmarks = await detectFace(app.photo);
+    face = await detectFace(app.photo);
   } catch (e) {
-    faceStatus(`Face detection could not run in this browser (${e.message}). Drag a box around the face on the photo, or use the whole photo.`);
+    showError(e, "face detection (MediaPipe FaceLandmarker)");
+    faceStatus(`Face detection could not run here (${e.message}). Drag a box around the face on the photo, or use the whole photo.`);
     setBoxMode(true);
     setState("need-box");
     return;
   }
   const detectMs = performance.now() - t0;
-  if (!landmarks) {
+  if (!face) {
     faceStatus("No face found. Drag a box around the face on the photo, or use the whole photo.");
     setBoxMode(true);
     setState("need-box");
     return;
   }
-  app.mpLandmarks = landmarks;
+  app.mpFace = face;
+  app.mpLandmarks = face.landmarks;
   drawPhoto();
+  showFaceReadout(face, null);
   faceStatus(`Face found: 478 MediaPipe landmarks (${detectMs.toFixed(0)} ms).`);
-  await reconstruct({ landmarks }, { "face detection (MediaPipe)": detectMs });
+  const timings = face.startMs == null ? {} : { "FaceLandmarker start (first photo)": face.startMs };
+  await reconstruct({ landmarks: face.landmarks }, { ...timings, "face detection (MediaPipe)": detectMs - (face.startMs ?? 0) });
 }
 
 async function reconstruct(input, extraTimings = {}) {
@@ -314,6 +303,7 @@ async function reconstruct(input, extraTimings = {}) {
     showPictures(rec);
     viewer.setMesh(rec.vertices, rec.faces);
     buildSliders(rec.params);
+    showFaceReadout(app.mpFace, rec);
     app.timings.reconstruct = { ...extraTimings, ...rec.timings, "reconstruct (wall)": wall };
     app.timings.edit = null;
     showTimings();
