@@ -3,7 +3,10 @@
 // scenario twice: with WebGPU (chromium's SwiftShader adapter: --enable-unsafe-webgpu is what
 // it takes here; lavapipe through --use-vulkan/--use-angle=vulkan gives no adapter in headless
 // chromium) and forced to the CPU backend. On WebGPU it then destroys the GPU device and checks
-// that the model falls back to the CPU and keeps working. Screenshots go to tests/e2e/artifacts/.
+// that the model falls back to the CPU and keeps working. The face is found by MediaPipe's
+// FaceLandmarker (tasks-vision, vendored in www/vendor/); on the CPU run the test also takes its
+// model away and checks that the page says so and falls back to a face box. Screenshots go to
+// tests/e2e/artifacts/.
 
 import { test } from "node:test";
 import assert from "node:assert/strict";
@@ -60,6 +63,7 @@ async function canvasSummary(page, id) {
 
 /** Drags a box around the face in test_image2.png (256 px, the face in about x 30..220, y 20..235). */
 async function dragFaceBox(page) {
+  await page.locator("#photo").scrollIntoViewIfNeeded(); // page.mouse does not scroll
   const r = await page.locator("#photo").boundingBox();
   const px = (x, y) => [r.x + (x / 256) * r.width, r.y + (y / 256) * r.height];
   await page.mouse.move(...px(30, 20));
@@ -68,6 +72,10 @@ async function dragFaceBox(page) {
   await page.mouse.move(...px(222, 236), { steps: 5 });
   await page.mouse.up();
 }
+
+/** Console errors that are not the page's: TFLite (inside tasks-vision's wasm) prints this INFO
+ * line to stderr, which emscripten sends to console.error. */
+const BENIGN_CONSOLE_ERRORS = [/^INFO: Created TensorFlow Lite XNNPACK delegate for CPU\.$/];
 
 async function waitState(page, states, timeout = TIMEOUT) {
   await page.waitForFunction(
@@ -91,18 +99,20 @@ for (const mode of MODES) {
       acceptDownloads: true,
     });
     const consoleErrors = [];
+    const requested = []; // paths asked of the server
     const shot = (name) => page.screenshot({ path: path.join(ARTIFACTS, `${mode.name}-${name}.png`), fullPage: true });
     let page;
     try {
       page = context.pages()[0] || (await context.newPage());
       page.on("console", (m) => {
-        if (m.type() === "error") consoleErrors.push(m.text());
+        if (m.type() === "error" && !BENIGN_CONSOLE_ERRORS.some((re) => re.test(m.text()))) consoleErrors.push(m.text());
         if (process.env.SMIRK_E2E_VERBOSE) t.diagnostic(`console.${m.type()}: ${m.text()}`);
       });
       page.on("pageerror", (e) => consoleErrors.push(`page error: ${e.message}`));
       page.on("requestfailed", (r) => consoleErrors.push(`request failed: ${r.url()} ${r.failure()?.errorText}`));
       page.on("request", (r) => {
         const u = new URL(r.url());
+        if (u.protocol === "http:") requested.push(u.pathname);
         if (!["127.0.0.1", "localhost"].includes(u.hostname) && !["data:", "blob:"].includes(u.protocol)) {
           consoleErrors.push(`request off this machine: ${r.url()}`);
         }
@@ -140,10 +150,21 @@ for (const mode of MODES) {
       // it is made from the fixtures, and the page must say the weights are random.
       const weights = await page.locator("#weights-name").textContent();
       t.diagnostic(`default weights: ${weights}`);
+      // The Weights line is short: a name, the licence and a link to the whole manifest (which
+      // keeps the weights' full description).
+      assert.ok(weights.length <= 120, `the Weights line is short (${weights.length} characters): ${weights}`);
+      assert.ok((await page.locator("#weights-licence").textContent()).length > 0, "the Weights line names the licence");
+      const manifest = await page.evaluate(async () => {
+        const a = document.getElementById("weights-link");
+        return a && a.href.startsWith("blob:") ? (await fetch(a.href)).json() : null;
+      });
+      assert.ok(manifest?.weights?.name?.startsWith(await page.locator("#weights-short").textContent().then((s) => s.replace(/…$/, ""))),
+        "the Weights link opens the bundle's manifest, with the full weights name");
       const randomShown = await page.locator("#random-warning").isVisible();
       if (/RANDOM/.test(weights)) assert.ok(randomShown, "the page says the default weights are random");
       else {
         assert.match(weights, /open default/, "the default bundle is the project's open one");
+        assert.match(await page.locator("#weights-licence").textContent(), /^non-commercial research use/, "the open default's licence, in short");
         assert.ok(!randomShown, "no random-weights warning on the open default");
       }
       const imageSize = await page.evaluate(() => window.smirkDemo.smirk?.imageSize ?? 224);
@@ -151,23 +172,48 @@ for (const mode of MODES) {
       assert.equal(await page.evaluate(() => window.smirkDemo.smirk.views), 5, "five test-time views, as the menu");
       await shot("1-loaded");
 
-      // 2. upload the photo; MediaPipe finds the face, or the test drags a box around it
+      // 2. upload the photo; MediaPipe's FaceLandmarker (tasks-vision) finds the face
       await page.setInputFiles("#photo-input", IMAGE);
       const state = await waitState(page, ["reconstructed", "need-box"]);
-      if (state === "need-box") {
-        t.diagnostic(`no landmarks: ${await page.locator("#face-status").textContent()}`);
-        await shot("2-no-face");
-        await dragFaceBox(page);
-        await waitState(page, ["reconstructed"]);
-      }
       const face = await page.evaluate(() => document.body.dataset.face);
-      t.diagnostic(`face from: ${face}`);
-      assert.ok(["landmarks", "box"].includes(face));
-      if (face === "landmarks") {
-        const fit = await page.evaluate(() => window.smirkDemo.rec.fit);
-        t.diagnostic(`fit: ${JSON.stringify(fit)}`);
-        assert.ok(fit && fit.steps >= 1, "the demo fits the face model to MediaPipe's landmarks");
+      t.diagnostic(`face from: ${face} (${await page.locator("#face-status").textContent()})`);
+      if (state === "need-box") await shot("2-no-face");
+      assert.equal(face, "landmarks", "FaceLandmarker finds the face in the demo photo");
+      for (const p of ["/vendor/tasks-vision/vision_bundle.mjs", "/vendor/face_landmarker/face_landmarker.task"]) {
+        assert.ok(requested.includes(p), `the page loads ${p}`);
       }
+      assert.ok(requested.some((p) => /^\/vendor\/tasks-vision\/wasm\/vision_wasm_(nosimd_)?internal\.wasm$/.test(p)), "the page loads tasks-vision's wasm");
+      const mp = await page.evaluate(() => {
+        const f = window.smirkDemo.mpFace, c = document.getElementById("photo");
+        const pts = Array.from(f.landmarks);
+        const inside = pts.every((v, i) => v >= 0 && v <= (i % 2 ? c.height : c.width));
+        return { n: pts.length / 2, inside, blendshapes: f.blendshapes, headPose: f.headPose };
+      });
+      t.diagnostic(`MediaPipe: head pose ${JSON.stringify(mp.headPose)}; jawOpen ${mp.blendshapes.jawOpen?.toFixed(3)}, eyeBlinkLeft ${mp.blendshapes.eyeBlinkLeft?.toFixed(3)}, eyeBlinkRight ${mp.blendshapes.eyeBlinkRight?.toFixed(3)}`);
+      assert.equal(mp.n, 478);
+      assert.ok(mp.inside, "the landmarks lie on the photo");
+      for (const k of ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "mouthSmileLeft", "mouthSmileRight"]) {
+        assert.ok(mp.blendshapes[k] >= 0 && mp.blendshapes[k] <= 1, `blendshape ${k}: ${mp.blendshapes[k]}`);
+      }
+      assert.equal(Object.keys(mp.blendshapes).length, 52, "52 blendshape scores");
+      // test_image2.png looks at the camera: a small head turn
+      assert.ok(["yaw", "pitch", "roll"].every((k) => Math.abs(mp.headPose[k]) < 25), JSON.stringify(mp.headPose));
+      // The readout beside SMIRK's reading: both columns filled
+      assert.ok(await page.locator("#face-readout").isVisible(), "the blendshape / head-pose readout is shown");
+      const readout = await page.locator("#face-readout tbody tr").evaluateAll((rows) => rows.map((r) => [...r.cells].map((c) => c.textContent)));
+      t.diagnostic(`readout: ${JSON.stringify(readout)}`);
+      const cell = (label) => readout.find((r) => r[0].startsWith(label));
+      const POSE = /^-?\d+ \/ -?\d+ \/ -?\d+°$/;
+      assert.match(cell("head")[1], POSE);
+      assert.match(cell("head")[2], POSE);
+      assert.equal(cell("jaw open")[1], mp.blendshapes.jawOpen.toFixed(2));
+      assert.match(cell("jaw open")[2], /^-?\d+\.\d\d rad$/);
+      assert.match(cell("eye closed")[1], /^\d\.\d\d \/ \d\.\d\d$/);
+      assert.match(cell("eye closed")[2], /^-?\d\.\d\d \/ -?\d\.\d\d$/);
+      assert.match(cell("smile")[1], /^\d\.\d\d \/ \d\.\d\d$/);
+      const fit = await page.evaluate(() => window.smirkDemo.rec.fit);
+      t.diagnostic(`fit: ${JSON.stringify(fit)}`);
+      assert.ok(fit && fit.steps >= 1, "the demo fits the face model to MediaPipe's landmarks");
       for (const id of ["render", "masked", "synth"]) {
         const s = await canvasSummary(page, id);
         assert.equal(s.width, imageSize, `${id} is ${imageSize} wide (the bundle's image size)`);
@@ -202,6 +248,7 @@ for (const mode of MODES) {
       t.diagnostic(`timings (${backend}): ${await page.evaluate(() => JSON.stringify(window.smirkDemo.timings))}`);
 
       // 4. turn the 3D view, download the OBJ
+      await page.locator("#mesh3d").scrollIntoViewIfNeeded(); // page.mouse does not scroll
       const mb = await page.locator("#mesh3d").boundingBox();
       const mesh0 = await canvasSummary(page, "mesh3d");
       await page.mouse.move(mb.x + mb.width / 2, mb.y + mb.height / 2);
@@ -262,8 +309,8 @@ for (const mode of MODES) {
         await shot("5-device-lost");
       }
 
-      // 6. the box fallback, when MediaPipe found the face above (once, on the CPU run: it is slow)
-      if (face === "landmarks" && mode.name === "cpu") {
+      // 6. the box fallback (once, on the CPU run: it is slow)
+      if (mode.name === "cpu") {
         await page.click("#box-draw");
         await dragFaceBox(page);
         await page.waitForFunction(() => document.body.dataset.face === "box" && document.body.dataset.state === "reconstructed", null, { timeout: TIMEOUT, polling: 250 });
@@ -298,6 +345,29 @@ for (const mode of MODES) {
 
       assert.deepEqual(consoleErrors, [], "no console errors");
       assert.deepEqual(await page.locator("#errors p").allTextContents(), []);
+
+      // 8. FaceLandmarker cannot start (its model is missing): the page says so and asks for a
+      //    face box (CPU run only; a page of its own, so nothing of the above is loaded)
+      if (mode.name === "cpu") {
+        const broken = await context.newPage();
+        try {
+          await broken.route("**/vendor/face_landmarker/face_landmarker.task", (r) => r.fulfill({ status: 404, body: "gone" }));
+          await broken.goto(BASE + mode.query);
+          await waitState(broken, ["ready"]);
+          await broken.setInputFiles("#photo-input", IMAGE);
+          await broken.waitForFunction(() => document.body.dataset.state === "need-box", null, { timeout: TIMEOUT, polling: 250 });
+          const errors = await broken.locator("#errors p").allTextContents();
+          const status = await broken.locator("#face-status").textContent();
+          t.diagnostic(`without face_landmarker.task: ${errors.join(" | ")} / ${status}`);
+          assert.ok(errors.some((e) => /FaceLandmarker/.test(e) && /face_landmarker\.task: HTTP 404/.test(e)), errors.join(" | "));
+          assert.match(status, /could not run.*box/);
+          assert.ok(await broken.locator("#photo.boxing").count(), "the photo waits for a face box");
+          assert.ok(!(await broken.locator("#face-readout").isVisible()), "no MediaPipe readout without MediaPipe");
+          await broken.screenshot({ path: path.join(ARTIFACTS, `${mode.name}-7-no-landmarker.png`), fullPage: true });
+        } finally {
+          await broken.close();
+        }
+      }
     } catch (e) {
       if (page) await shot("failure").catch(() => {});
       throw e;
