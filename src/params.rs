@@ -273,6 +273,17 @@ mod tests {
         assert_eq!(q.expression, vec![2.0; 3]);
     }
 
+    /// A number from JavaScript is read as the f64 JavaScript meant, then rounded to f32 as
+    /// `Math.fround` does: serde_json's fast parse was one f64 step off for some decimals, which
+    /// then rounded to the neighbouring f32.
+    #[test]
+    fn json_numbers_round_as_javascript_does() {
+        let mut q = p();
+        q.apply_changes_json(r#"{"expression.1": -0.24482173472642899}"#)
+            .unwrap();
+        assert_eq!(q.expression[1], -0.244_821_734_726_428_99_f64 as f32);
+    }
+
     #[test]
     fn bad_json_changes_are_errors_and_change_nothing() {
         for (bad, needle) in [
