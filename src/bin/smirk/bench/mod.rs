@@ -248,7 +248,10 @@ pub fn report(
     m.insert("batch".into(), json!(1));
     m.insert("resolution".into(), json!(CROP_SIZE));
     let (backend, threads) = match device_name {
-        "cpu" => ("cpu (burn flex)".to_string(), json!(smirk::device::threads())),
+        "cpu" => (
+            "cpu (burn flex)".to_string(),
+            json!(smirk::device::threads()),
+        ),
         other => (other.to_string(), Value::Null),
     };
     m.insert("backend".into(), json!(backend));
