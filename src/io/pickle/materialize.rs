@@ -20,7 +20,7 @@ impl Materializer<'_, '_> {
         self.nodes_left = self
             .nodes_left
             .checked_sub(1)
-            .ok_or_else(|| err("object too large"))?;
+            .ok_or_else(|| err("too many objects once shared ones are copied out"))?;
         // A node is moved out on the last of its parents' visits, if that parent was moved too;
         // visits below a copied node copy as well and do not count.
         let last = moving && {
@@ -41,7 +41,7 @@ impl Materializer<'_, '_> {
             self.bytes_left = self
                 .bytes_left
                 .checked_sub(size)
-                .ok_or_else(|| err("object too large"))?;
+                .ok_or_else(|| err("shared str/bytes copied out past twice the input and 4 MiB"))?;
             return Ok(v.clone());
         }
         let seq = |m: &mut Self, ids: Vec<usize>| -> Result<Vec<Value>> {

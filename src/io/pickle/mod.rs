@@ -10,16 +10,17 @@
 //! (`Object::Opaque(name)`, its state dropped). FLAME's `generic_model.pkl` needs all three.
 //!
 //! Hardening: no globals are ever imported or called; truncated input, unknown opcodes, stack
-//! underflow, cycles and over-deep nesting are [`SmirkError::Format`], never a panic; shared
-//! sub-objects are copied at most within a size budget (no exponential blow-up).
+//! underflow, cycles and over-deep nesting are [`SmirkError::Format`], never a panic; what
+//! the opcodes build (container slots, copied bytes) and shared sub-objects copied out are
+//! held to budgets proportional to the input (no exponential or quadratic blow-up).
 
 mod materialize;
 mod numpy;
 mod text;
 mod vm;
 
+pub(crate) use numpy::{MAX_DENSE, storage_id, to_ndarray_with};
 pub use numpy::{arrays_in_dict, is_array_like, to_ndarray};
-pub(crate) use numpy::{storage_id, to_ndarray_with};
 use {materialize::*, text::*, vm::*};
 
 use std::borrow::Cow;
@@ -161,11 +162,14 @@ pub fn loads(bytes: &[u8]) -> Result<Value> {
 pub(crate) fn loads_prefix(bytes: &[u8]) -> Result<(Value, usize)> {
     let mut vm = Vm {
         r: Reader { b: bytes, pos: 0 },
+        budget: budget(bytes.len()),
         ..Vm::default()
     };
     let root = vm.run()?;
     let budget = 4 * vm.nodes.len() + 1_000_000;
-    let byte_budget = 2 * bytes.len() + (256 << 20);
+    // Copies of shared str/bytes: twice the input and 4 MiB (each copy may be decoded into
+    // an array, a `|S1` one at 25 bytes an element).
+    let byte_budget = 2 * bytes.len() + (4 << 20);
     let mut m = Materializer {
         vm: &mut vm,
         nodes_left: budget,

@@ -17,6 +17,10 @@ pub(crate) fn encode(s: &str, enc: &str) -> Option<Vec<u8>> {
     }
 }
 
+/// The most digits a protocol 0 LONG may have (Python's `sys.get_int_max_str_digits()`
+/// default): conversion is quadratic in the digits.
+pub(crate) const MAX_DIGITS: usize = 4300;
+
 /// Protocol 0 LONG: decimal text, to the same value LONG1 would give.
 pub(crate) fn decimal(s: &str) -> Option<Value> {
     if let Ok(i) = s.parse::<i64>() {

@@ -78,10 +78,27 @@ pub(crate) struct Vm<'a> {
     pub(crate) stack: Vec<usize>,
     pub(crate) marks: Vec<usize>,
     pub(crate) memo: HashMap<u64, usize>,
+    /// Bytes of container slots and copied data built so far, and the most allowed
+    /// ([`budget`]): what stops a few bytes of opcodes from doubling a dict with BUILD or
+    /// copying one `bytes` a thousand times.
+    pub(crate) spent: usize,
+    pub(crate) budget: usize,
+}
+
+/// What a pickle of `len` bytes may build: 32 bytes a byte and 16 MiB more. An honest pickle
+/// spends about 8 a byte: each value it pushes (an opcode of a byte or more) lands in a
+/// container slot of 8 bytes, perhaps twice (a list made a set), and its data is read once.
+pub(crate) fn budget(len: usize) -> usize {
+    len.saturating_mul(32).saturating_add(16 << 20)
 }
 
 impl Vm<'_> {
     pub(crate) fn node(&mut self, n: Node) -> usize {
+        if let Node::Leaf(Value::Str(s)) = &n {
+            self.spend(s.len());
+        } else if let Node::Leaf(Value::Bytes(b) | Value::BigInt(b)) = &n {
+            self.spend(b.len());
+        }
         let uses: Vec<usize> = match &n {
             Node::Leaf(_) => vec![],
             Node::Tuple(v) | Node::List(v) | Node::Set(v) => v.clone(),
@@ -99,7 +116,11 @@ impl Vm<'_> {
         self.uses(&uses);
         self.nodes.len() - 1
     }
+    pub(crate) fn spend(&mut self, bytes: usize) {
+        self.spent = self.spent.saturating_add(bytes);
+    }
     pub(crate) fn uses(&mut self, ids: &[usize]) {
+        self.spend(ids.len().saturating_mul(8));
         for &i in ids {
             self.refs[i] = self.refs[i].saturating_add(1);
         }
@@ -223,11 +244,13 @@ impl Vm<'_> {
             Node::Dict(kv) => Some(kv.clone()),
             _ => None,
         };
+        let added = dict_state.as_ref().map_or(0, Vec::len);
         match &mut self.nodes[target] {
             Node::Obj { state: s, .. } => *s = Some(state),
             Node::Dict(kv) => kv.extend(dict_state.ok_or_else(|| err("BUILD on dict"))?),
             _ => return Err(err(format!("BUILD on a non-object at {}", self.r.pos))),
         }
+        self.spend(added.saturating_mul(16));
         self.uses(&[state]);
         Ok(())
     }
@@ -264,6 +287,13 @@ impl Vm<'_> {
     pub(crate) fn run(&mut self) -> Result<usize> {
         loop {
             let at = self.r.pos;
+            if self.spent > self.budget {
+                return Err(err(format!(
+                    "{} bytes of opcodes build over {} MiB (at {at}): refused as a pickle bomb",
+                    self.r.b.len(),
+                    self.budget >> 20
+                )));
+            }
             let op = self.r.u8()?;
             match op {
                 b'(' => self.marks.push(self.stack.len()),
@@ -298,6 +328,12 @@ impl Vm<'_> {
                 }
                 b'L' => {
                     let s = self.r.line_str()?.trim().trim_end_matches('L');
+                    if s.len() > MAX_DIGITS {
+                        return Err(err(format!(
+                            "LONG of {} digits at {at} (more than {MAX_DIGITS}, Python's own limit)",
+                            s.len()
+                        )));
+                    }
                     let v = decimal(s).ok_or_else(|| err(format!("bad long {s:?}")))?;
                     self.leaf(v);
                 }
