@@ -223,7 +223,8 @@ pub fn read_npz(bytes: &[u8]) -> Result<BTreeMap<String, NdArray>> {
         let Some(key) = name.strip_suffix(".npy") else {
             continue;
         };
-        let mut buf = Vec::with_capacity(f.size().min(1 << 26) as usize);
+        // The size in the zip's directory is a claim: reserve no more than the archive holds.
+        let mut buf = Vec::with_capacity(f.size().min(bytes.len() as u64) as usize);
         f.read_to_end(&mut buf)
             .map_err(|e| SmirkError::format("npz", format!("{name}: {e}")))?;
         let a = read_npy(&buf).map_err(super::in_key(key))?;

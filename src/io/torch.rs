@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::io::{Cursor, Read};
 
 use super::NdArray;
-use super::pickle::{Value, is_array_like, loads, storage_id, to_ndarray_with};
+use super::pickle::{MAX_DENSE, Value, is_array_like, loads, storage_id, to_ndarray_with};
 use crate::error::{Result, SmirkError};
 
 fn bad(msg: impl Into<String>) -> SmirkError {
@@ -38,7 +38,9 @@ pub fn read_checkpoint(bytes: &[u8]) -> Result<BTreeMap<String, NdArray>> {
     let prefix = pkl[..pkl.len() - "data.pkl".len()].to_owned();
     let mut read = |name: &str, limit: usize| -> Result<Vec<u8>> {
         let f = z.by_name(name).map_err(zerr)?;
-        let mut out = Vec::with_capacity((f.size() as usize).min(limit));
+        // The size in the zip's directory is a claim: reserve no more than the archive holds.
+        let claimed = usize::try_from(f.size()).unwrap_or(usize::MAX);
+        let mut out = Vec::with_capacity(claimed.min(limit).min(bytes.len()));
         f.take(limit as u64)
             .read_to_end(&mut out)
             .map_err(|e| bad(format!("{name}: {e}")))?;
@@ -72,10 +74,10 @@ pub fn read_checkpoint(bytes: &[u8]) -> Result<BTreeMap<String, NdArray>> {
         }
         super::dtype::decode(dt, &raw, n)
     };
-    let mut out = BTreeMap::new();
+    let (mut out, mut dense_left) = (BTreeMap::new(), MAX_DENSE);
     for (k, v) in items {
         if let (Some(k), true) = (k.as_str(), is_array_like(v)) {
-            let a = to_ndarray_with(v, &mut storages).map_err(super::in_key(k))?;
+            let a = to_ndarray_with(v, &mut storages, &mut dense_left).map_err(super::in_key(k))?;
             out.insert(k.to_owned(), a);
         }
     }

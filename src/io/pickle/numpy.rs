@@ -13,9 +13,21 @@ pub(crate) fn np_module(module: &str, sub: &str) -> bool {
         == Some(sub)
 }
 
-/// Largest dense array built from a smaller representation (sparse matrix, broadcast view):
-/// 2^26 elements, so corrupt shapes fail instead of exhausting memory.
-pub(crate) const MAX_DENSE: usize = 1 << 26;
+/// Most elements that arrays built from a smaller representation (sparse matrices densified,
+/// broadcast tensor views) may add up to in one file: 2^22 (32 MiB of f64; FLAME's sparse
+/// regressor is 25 115), so that corrupt shapes — or many small entries each expanding to the
+/// limit — fail instead of exhausting memory and time.
+pub(crate) const MAX_DENSE: usize = 1 << 22;
+
+/// Takes `n` expanded elements out of a file's [`MAX_DENSE`] allowance.
+pub(crate) fn expand(dense_left: &mut usize, n: usize, what: &str) -> Result<()> {
+    *dense_left = dense_left.checked_sub(n).ok_or_else(|| {
+        bad(format!(
+            "{what} of {n} elements: over the {MAX_DENSE} elements that sparse and broadcast arrays may expand to in one file"
+        ))
+    })?;
+    Ok(())
+}
 
 /// Whether `v` is one of the objects [`to_ndarray`] understands.
 pub fn is_array_like(v: &Value) -> bool {
@@ -33,14 +45,17 @@ pub fn is_array_like(v: &Value) -> bool {
 /// `numpy.core` and numpy 2 `numpy._core` names, protocol 5 `_frombuffer`), numpy scalars,
 /// chumpy `Ch` (its `x`), scipy CSC/CSR matrices (densified, float64) and torch tensors.
 pub fn to_ndarray(v: &Value) -> Result<NdArray> {
-    to_ndarray_with(v, &mut storage)
+    let mut dense_left = MAX_DENSE;
+    to_ndarray_with(v, &mut storage, &mut dense_left)
 }
 
 /// [`to_ndarray`], with torch tensor storages resolved by `storages` — for a torch archive,
-/// whose tensors name their storage by a persistent id that only the archive can resolve.
+/// whose tensors name their storage by a persistent id that only the archive can resolve;
+/// `dense_left` is what remains of the file's [`MAX_DENSE`] allowance.
 pub(crate) fn to_ndarray_with(
     v: &Value,
     storages: &mut dyn FnMut(&Value) -> Result<ArrayData>,
+    dense_left: &mut usize,
 ) -> Result<NdArray> {
     let o = v.as_object().ok_or_else(|| bad("not an array object"))?;
     let Some((m, n)) = o.callable.global() else {
@@ -70,13 +85,17 @@ pub(crate) fn to_ndarray_with(
             let x = v
                 .get("x")
                 .ok_or_else(|| bad(format!("{m}.{n} without 'x'")))?;
-            to_ndarray_with(x, storages)
+            to_ndarray_with(x, storages, dense_left)
         }
         "csc_matrix" | "csr_matrix" if m.starts_with("scipy.sparse") => {
-            sparse(v, n == "csc_matrix")
+            sparse(v, n == "csc_matrix", dense_left)
         }
-        "_rebuild_parameter" if m == "torch._utils" => to_ndarray_with(&args(o, 1)?[0], storages),
-        "_rebuild_tensor_v2" | "_rebuild_tensor" if m == "torch._utils" => tensor(o, storages),
+        "_rebuild_parameter" if m == "torch._utils" => {
+            to_ndarray_with(&args(o, 1)?[0], storages, dense_left)
+        }
+        "_rebuild_tensor_v2" | "_rebuild_tensor" if m == "torch._utils" => {
+            tensor(o, storages, dense_left)
+        }
         _ => Err(bad(format!("unsupported object {m}.{n}"))),
     }
 }
@@ -86,10 +105,11 @@ pub fn arrays_in_dict(v: &Value) -> Result<BTreeMap<String, NdArray>> {
     let Value::Dict(items) = v else {
         return Err(bad("expected a dict at the top level"));
     };
-    let mut out = BTreeMap::new();
+    let (mut out, mut dense_left) = (BTreeMap::new(), MAX_DENSE);
     for (k, v) in items {
         if let (Some(k), true) = (k.as_str(), is_array_like(v)) {
-            out.insert(k.to_owned(), to_ndarray(v).map_err(in_key(k))?);
+            let a = to_ndarray_with(v, &mut storage, &mut dense_left).map_err(in_key(k))?;
+            out.insert(k.to_owned(), a);
         }
     }
     Ok(out)
@@ -172,7 +192,7 @@ pub(crate) fn reconstruct(o: &Object) -> Result<NdArray> {
 }
 
 /// A scipy compressed sparse matrix (state: data, indices, indptr, _shape) as a dense f64.
-pub(crate) fn sparse(v: &Value, csc: bool) -> Result<NdArray> {
+pub(crate) fn sparse(v: &Value, csc: bool, dense_left: &mut usize) -> Result<NdArray> {
     let field = |k: &str| {
         v.get(k)
             .ok_or_else(|| bad(format!("sparse matrix without '{k}'")))
@@ -202,10 +222,8 @@ pub(crate) fn sparse(v: &Value, csc: bool) -> Result<NdArray> {
     if !ok {
         return Err(bad("inconsistent sparse indptr"));
     }
-    let n = count(&shape)
-        .ok()
-        .filter(|&n| n <= MAX_DENSE)
-        .ok_or_else(|| bad("sparse matrix too large to densify"))?;
+    let n = count(&shape).map_err(|_| bad("sparse matrix too large to densify"))?;
+    expand(dense_left, n, &format!("sparse matrix {rows}x{cols}"))?;
     let mut dense = vec![0.0; n];
     for j in 0..major {
         for k in indptr[j]..indptr[j + 1] {
@@ -224,6 +242,7 @@ pub(crate) fn sparse(v: &Value, csc: bool) -> Result<NdArray> {
 pub(crate) fn tensor(
     o: &Object,
     storages: &mut dyn FnMut(&Value) -> Result<ArrayData>,
+    dense_left: &mut usize,
 ) -> Result<NdArray> {
     let a = args(o, 4)?;
     let storage = storages(&a[0])?;
@@ -244,8 +263,8 @@ pub(crate) fn tensor(
             return Err(bad("tensor view exceeds its storage"));
         }
     }
-    if n > storage.len() && n > MAX_DENSE {
-        return Err(bad("broadcast tensor too large"));
+    if n > storage.len() {
+        expand(dense_left, n, &format!("broadcast tensor {shape:?}"))?;
     }
     let idx = strided_indices(&shape, &stride, offset);
     NdArray::new(shape, storage.gather(&idx))
