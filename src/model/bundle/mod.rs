@@ -352,23 +352,23 @@ impl Bundle {
         let st = SafeTensors::deserialize(bytes).map_err(not_a_bundle)?;
         let r = Reader { st: &st };
         let (v, j) = (manifest.num_vertices, manifest.num_joints);
-        let k = manifest.shape_total + manifest.exp_total;
         if j < 3 || v == 0 {
             return Err(SmirkError::Invalid(format!(
                 "bundle manifest: {v} vertices and {j} joints"
             )));
         }
-        let faces_flat = r.u32s("flame.faces", Some(manifest.num_faces * 3))?;
+        let n = Sizes::of(&manifest)?;
+        let faces_flat = r.u32s("flame.faces", Some(n.faces))?;
         let flame = FlameData {
             num_vertices: v,
             num_joints: j,
-            v_template: r.f32s("flame.v_template", v * 3)?,
-            shapedirs: r.f32s("flame.shapedirs", v * 3 * k)?,
+            v_template: r.f32s("flame.v_template", n.vertices)?,
+            shapedirs: r.f32s("flame.shapedirs", n.shapedirs)?,
             shape_total: manifest.shape_total,
             exp_total: manifest.exp_total,
-            posedirs: r.f32s("flame.posedirs", v * 3 * 9 * (j - 1))?,
-            j_regressor: r.f32s("flame.j_regressor", j * v)?,
-            weights: r.f32s("flame.weights", v * j)?,
+            posedirs: r.f32s("flame.posedirs", n.posedirs)?,
+            j_regressor: r.f32s("flame.j_regressor", n.joints_by_vertices)?,
+            weights: r.f32s("flame.weights", n.joints_by_vertices)?,
             parents: r.i64s("flame.parents", j)?,
             faces: faces_flat
                 .chunks_exact(3)
@@ -393,8 +393,8 @@ impl Bundle {
             Ok(out)
         };
         let assets = SmirkAssets {
-            l_eyelid: r.f32s("assets.l_eyelid", v * 3)?,
-            r_eyelid: r.f32s("assets.r_eyelid", v * 3)?,
+            l_eyelid: r.f32s("assets.l_eyelid", n.vertices)?,
+            r_eyelid: r.f32s("assets.r_eyelid", n.vertices)?,
             mediapipe: emb("mediapipe")?,
             mediapipe_indices: r.u32s("assets.mediapipe_indices", None)?,
             fan_static: emb("fan_static")?,
@@ -451,6 +451,39 @@ impl Bundle {
             e.pose_shape_size = self.manifest.pose_shape_image_size;
         }
         Ok(n)
+    }
+}
+
+/// How many values each FLAME tensor of a bundle holds, by its manifest's sizes (V·3,
+/// V·3·K, V·3·9·(J−1), J·V, F·3) — an error where they overflow, as a corrupt manifest's do.
+struct Sizes {
+    faces: usize,
+    vertices: usize,
+    shapedirs: usize,
+    posedirs: usize,
+    joints_by_vertices: usize,
+}
+
+impl Sizes {
+    /// For a manifest with at least one joint.
+    fn of(m: &Manifest) -> Result<Self> {
+        let mul = |xs: &[usize]| xs.iter().try_fold(1usize, |a, &x| a.checked_mul(x));
+        let (v, j) = (m.num_vertices, m.num_joints);
+        let sizes = (|| {
+            Some(Sizes {
+                faces: mul(&[m.num_faces, 3])?,
+                vertices: mul(&[v, 3])?,
+                shapedirs: mul(&[v, 3, m.shape_total.checked_add(m.exp_total)?])?,
+                posedirs: mul(&[v, 3, 9, j.checked_sub(1)?])?,
+                joints_by_vertices: mul(&[j, v])?,
+            })
+        })();
+        sizes.ok_or_else(|| {
+            SmirkError::Invalid(format!(
+                "bundle manifest: sizes overflow ({v} vertices, {} faces, {j} joints, {} + {} components)",
+                m.num_faces, m.shape_total, m.exp_total
+            ))
+        })
     }
 }
 
