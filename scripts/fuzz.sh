@@ -10,9 +10,9 @@ seconds="${SMIRK_FUZZ_SECONDS:-30}"
 
 # The fuzz profile: release code with overflow checks and debug assertions (Cargo.toml); its
 # first build compiles every dependency again (~20 min on 2 cores). SMIRK_FUZZ_PROFILE=release
-# (what CI uses) takes the workspace's release build instead, which `cargo test --release
-# --workspace` has just made: panics, hangs and allocations are caught the same, arithmetic
-# overflow wraps unnoticed.
+# (what CI uses) takes the binary `cargo test --release --workspace` has just built (the same
+# command again is a no-op; any other would resolve features differently and rebuild burn):
+# panics, hangs and allocations are caught the same, arithmetic overflow wraps unnoticed.
 profile="${SMIRK_FUZZ_PROFILE:-fuzz}"
 case "$profile" in
   fuzz)
@@ -20,7 +20,7 @@ case "$profile" in
     bin="$CARGO_TARGET_DIR/fuzz/smirk-fuzz"
     ;;
   release)
-    cargo build --release --workspace
+    cargo test --release --workspace --no-run
     bin="$CARGO_TARGET_DIR/release/smirk-fuzz"
     ;;
   *)
