@@ -15,7 +15,7 @@ STAGES = [
     ["model"],
     ["render", "image"],
     ["pipeline"],
-    ["eval"],
+    ["eval", "track"],
     ["wasm"],
 ]
 RANK = {m: i for i, stage in enumerate(STAGES) for m in stage}

@@ -23,6 +23,7 @@ pub mod render;
 pub mod pipeline;
 
 pub mod eval;
+pub mod track;
 #[cfg(target_arch = "wasm32")]
 pub mod wasm;
 
