@@ -6,6 +6,7 @@
 pub mod assets;
 mod dtype;
 pub mod flame_file;
+pub mod gltf;
 pub mod image;
 pub mod model_data;
 pub mod npy;

@@ -5,6 +5,7 @@
 
 pub mod landmarks;
 pub mod mirror;
+pub mod rig;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
