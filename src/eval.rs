@@ -11,38 +11,63 @@ use crate::pipeline::Reconstruction;
 /// [`read_blendshapes`] returns them.
 pub const BLENDSHAPE_COLUMNS: [&str; 3] = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"];
 
-/// Per photo name, the [`BLENDSHAPE_COLUMNS`] scores of a blendshape table
-/// (`open-model/blendshapes.py`'s .npz: `names` N, `categories` 52, `scores` N x 52); `what`
-/// names the file in errors (missing arrays or categories, a row count that is not the names').
-pub fn read_blendshapes(bytes: &[u8], what: &str) -> Result<BTreeMap<String, [f32; 3]>> {
-    let a = crate::io::read_npz(bytes).map_err(|e| SmirkError::format(what, e.to_string()))?;
-    let get = |k: &str| {
-        a.get(k)
-            .ok_or_else(|| SmirkError::missing(what, vec![k.into()]))
-    };
-    let names = get("names")?.to_strings()?;
-    let cats = get("categories")?.to_strings()?;
-    let table = get("scores")?;
-    let k = cats.len();
-    if table.shape != [names.len(), k] {
-        return Err(SmirkError::shape(
-            format!("{what} scores"),
-            format!("[{}, {k}] (names x categories)", names.len()),
-            format!("{:?}", table.shape),
-        ));
+/// A blendshape table (`open-model/blendshapes.py`'s .npz: `names` N, `categories` K,
+/// `scores` N x K): the categories, and each photo name's K scores.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BlendshapeTable {
+    pub categories: Vec<String>,
+    pub rows: BTreeMap<String, Vec<f32>>,
+}
+
+impl BlendshapeTable {
+    /// Read one; `what` names the file in errors (missing arrays, a `scores` shape that is not
+    /// names x categories).
+    pub fn read(bytes: &[u8], what: &str) -> Result<Self> {
+        let a = crate::io::read_npz(bytes).map_err(|e| SmirkError::format(what, e.to_string()))?;
+        let get = |k: &str| {
+            a.get(k)
+                .ok_or_else(|| SmirkError::missing(what, vec![k.into()]))
+        };
+        let names = get("names")?.to_strings()?;
+        let categories = get("categories")?.to_strings()?;
+        let table = get("scores")?;
+        let k = categories.len();
+        if table.shape != [names.len(), k] {
+            return Err(SmirkError::shape(
+                format!("{what} scores"),
+                format!("[{}, {k}] (names x categories)", names.len()),
+                format!("{:?}", table.shape),
+            ));
+        }
+        let scores = table.to_f32()?;
+        let rows = names
+            .into_iter()
+            .enumerate()
+            .map(|(i, n)| (n, scores[i * k..(i + 1) * k].to_vec()))
+            .collect();
+        Ok(BlendshapeTable { categories, rows })
     }
-    let scores = table.to_f32()?;
-    let mut cols = [0usize; 3];
-    for (c, name) in cols.iter_mut().zip(BLENDSHAPE_COLUMNS) {
-        *c = cats
+
+    /// The column of category `name`; `what` names the file in the error.
+    pub fn column(&self, name: &str, what: &str) -> Result<usize> {
+        self.categories
             .iter()
             .position(|x| x == name)
-            .ok_or_else(|| SmirkError::missing(format!("{what} categories"), vec![name.into()]))?;
+            .ok_or_else(|| SmirkError::missing(format!("{what} categories"), vec![name.into()]))
     }
-    Ok(names
+}
+
+/// Per photo name, the [`BLENDSHAPE_COLUMNS`] scores of a [`BlendshapeTable`]; `what`
+/// names the file in errors (missing arrays or categories, a row count that is not the names').
+pub fn read_blendshapes(bytes: &[u8], what: &str) -> Result<BTreeMap<String, [f32; 3]>> {
+    let t = BlendshapeTable::read(bytes, what)?;
+    let mut cols = [0usize; 3];
+    for (c, name) in cols.iter_mut().zip(BLENDSHAPE_COLUMNS) {
+        *c = t.column(name, what)?;
+    }
+    Ok(t.rows
         .into_iter()
-        .enumerate()
-        .map(|(i, n)| (n, cols.map(|c| scores[i * k + c])))
+        .map(|(n, r)| (n, cols.map(|c| r[c])))
         .collect())
 }
 

@@ -77,6 +77,10 @@ pub struct Manifest {
     /// Free-form notes on how the bundle was made (training recipe, compromises).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub notes: String,
+    /// The map from the parameters to ARKit's 52 blendshape scores (`smirk blendshapes`),
+    /// when fitted. Absent in older bundles; readers that predate it ignore it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arkit: Option<crate::model::arkit::ArkitMap>,
 }
 
 fn default_image_size() -> usize {
@@ -176,6 +180,7 @@ impl Bundle {
             image_size: crate::camera::CROP_SIZE,
             pose_shape_image_size: None,
             notes: String::new(),
+            arkit: None,
         };
         Ok(Bundle {
             manifest,
@@ -320,6 +325,10 @@ impl Bundle {
                     manifest.image_size
                 ),
             ));
+        }
+        if let Some(map) = &manifest.arkit {
+            map.check()
+                .map_err(|e| SmirkError::format("bundle manifest arkit", e.to_string()))?;
         }
         Ok(manifest)
     }

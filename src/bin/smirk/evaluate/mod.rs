@@ -20,6 +20,7 @@ use smirk::pipeline::{FaceHint, FitOptions, MaskOptions, Smirk};
 
 use crate::{DeviceArg, ReadArgs, bundle_or_default, load_bundle};
 
+mod arkit;
 mod report;
 
 use report::{Totals, print_summary, summary};
@@ -51,6 +52,9 @@ pub struct EvaluateArgs {
     /// Per-photo numbers as CSV.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+    /// Per-name agreement of the bundle's ARKit map with `--blendshapes`, as CSV.
+    #[arg(long)]
+    pub arkit_csv: Option<PathBuf>,
     #[command(flatten)]
     pub read: ReadArgs,
     #[command(flatten)]
@@ -88,7 +92,7 @@ fn name_matches(pattern: &str, name: &str) -> bool {
 }
 
 /// A `names` + 2D/3D points table from an .npz (`landmarks.npz`, blendshape scores).
-fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32>)> {
+pub(crate) fn npz_table(path: &Path, key: &str) -> Result<(Vec<String>, Vec<usize>, Vec<f32>)> {
     let a = io::read_npz(&fs::read(path)?)
         .map_err(|e| SmirkError::format(path.display().to_string(), e.to_string()))?;
     let get = |k: &str| {
@@ -219,6 +223,10 @@ struct Row {
     reference_pose: [f32; 3],
     /// The fit's mean landmark error before and after (crop pixels) and its time (ms).
     fit: Option<[f32; 3]>,
+    /// The bundle's ARKit scores, when it has a map.
+    arkit: Option<Vec<f32>>,
+    /// The cycle's confidence, when the bundle has a translator.
+    confidence: Option<f32>,
 }
 
 impl Row {
@@ -285,6 +293,11 @@ fn measure_photo(
         .find(|(s, _)| *s == "fit")
         .map_or(0.0, |(_, ms)| *ms as f32);
     Ok(Row {
+        confidence: rec.cycle.map(|c| c.confidence),
+        arkit: smirk
+            .arkit_map()
+            .map(|m| m.scores(&rec.params))
+            .transpose()?,
         nme_held_out: nme_on(&rec.landmarks_mp_image, pts, idx, &held_out_points())?
             .unwrap_or(f32::NAN),
         pose: head_pose_deg(&rec.params.pose),
@@ -312,13 +325,13 @@ fn measure_photo(
     })
 }
 
-const CSV_HEADER: &str = "name,nme,mouth_opening,jaw_opening,jaw_param,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight,nme_held_out,yaw,pitch,roll,reference_yaw,reference_pitch,reference_roll,fit_before_px,fit_after_px,fit_ms\n";
+const CSV_HEADER: &str = "name,nme,mouth_opening,jaw_opening,jaw_param,eyelid_left,eyelid_right,eye_closure_right,eye_closure_left,l1_face,jawOpen,eyeBlinkLeft,eyeBlinkRight,nme_held_out,yaw,pitch,roll,reference_yaw,reference_pitch,reference_roll,fit_before_px,fit_after_px,fit_ms,confidence\n";
 
 /// Photo `name`'s CSV line.
 fn csv_line(name: &str, r: &Row, scores: Option<&[f32; 3]>) -> String {
     let f = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.5}"));
     format!(
-        "{name},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{},{:.5},{:.2},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{}\n",
+        "{name},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{},{},{:.5},{:.2},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{}\n",
         r.nme,
         r.mouth,
         r.jaw,
@@ -341,6 +354,7 @@ fn csv_line(name: &str, r: &Row, scores: Option<&[f32; 3]>) -> String {
         f(r.fit.map(|x| x[0])),
         f(r.fit.map(|x| x[1])),
         f(r.fit.map(|x| x[2])),
+        f(r.confidence),
     )
 }
 
@@ -349,6 +363,7 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
     let idx = &b.assets.mediapipe_indices;
     let mut csv = String::from(CSV_HEADER);
     let mut totals = Totals::default();
+    let mut arkit = arkit::Pairs::open(smirk, args)?;
     let t0 = Instant::now();
     let n = folder.keep.len();
     for (k, &i) in folder.keep.iter().enumerate() {
@@ -369,6 +384,9 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
             totals.theirs.push(s.map(|x| x as f64));
         }
         csv.push_str(&csv_line(name, &row, scores));
+        if let Some(a) = arkit.as_mut() {
+            a.add(name, row.arkit.as_ref());
+        }
         totals.add_split(&row, scores);
         if (k + 1) % 25 == 0 || k + 1 == n {
             eprintln!(
@@ -382,8 +400,11 @@ fn evaluate_folder(b: &Bundle, smirk: &Smirk, args: &EvaluateArgs) -> Result<()>
         fs::write(path, csv.as_bytes())?;
     }
     let source = folder.poses.as_ref().map(|(_, s)| s.as_str());
-    let report = summary(args, smirk, n, idx.len(), &totals, source);
+    let mut report = summary(args, smirk, n, idx.len(), &totals, source);
     print_summary(&report, n, args, totals.ours.len());
+    if let Some(a) = arkit {
+        a.finish(args, &mut report)?;
+    }
     println!("{report}");
     Ok(())
 }

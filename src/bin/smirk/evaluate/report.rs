@@ -35,6 +35,8 @@ pub(super) struct Totals {
     splits: Vec<Split>,
     /// Fit error before / after (crop pixels), its time (ms).
     fits: Vec<[f32; 3]>,
+    /// (confidence, NME) of the photos with a cycle confidence.
+    confidence: Vec<(f64, f64)>,
 }
 
 impl Totals {
@@ -49,6 +51,9 @@ impl Totals {
         });
         if let Some(f) = r.fit {
             self.fits.push(f);
+        }
+        if let Some(c) = r.confidence {
+            self.confidence.push((c as f64, r.nme as f64));
         }
     }
 }
@@ -159,6 +164,7 @@ pub(super) fn summary(
     };
     let mut sorted = t.nmes.clone();
     sorted.sort_by(f64::total_cmp);
+    let (conf, conf_nme): (Vec<f64>, Vec<f64>) = t.confidence.iter().copied().unzip();
     let mut report = serde_json::json!({
         "data": args.data.display().to_string(),
         "fit_steps": smirk.fit_options().steps,
@@ -195,6 +201,10 @@ pub(super) fn summary(
         },
         "blendshape_photos": t.ours.len(),
         "rerender_l1_face": mean(&t.l1s),
+        "confidence_mean": mean(&conf),
+        // Higher confidence should go with lower error: this is negative when it does.
+        "confidence_vs_nme_spearman": spearman(&conf, &conf_nme),
+        "confidence_vs_nme_spearman_ci95": spearman_interval(&conf, &conf_nme, 1000, 0),
     });
     if let (Some(r), serde_json::Value::Object(extra)) = (report.as_object_mut(), splits(t)) {
         r.extend(extra);
