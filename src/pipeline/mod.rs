@@ -6,16 +6,20 @@
 //! once from the projected FLAME landmarks ("self-crop"); the hull mask then uses the 105
 //! projected MediaPipe points instead of MediaPipe's 478.
 
+mod cycle;
 mod edit;
 mod fit;
 #[cfg(feature = "wgpu")]
 mod on_gpu;
 mod reconstruct;
+mod summary;
 mod timings;
 
+pub use cycle::{CYCLE_SCALE, Cycle};
 pub use edit::{Edit, EditBase};
 pub use fit::FitOptions;
-pub use reconstruct::{Posed, Reconstruction, Summary};
+pub use reconstruct::{Posed, Reconstruction};
+pub use summary::Summary;
 pub use timings::Timings;
 
 use burn::tensor::{Device, Tensor, TensorData};
@@ -138,6 +142,8 @@ pub struct Smirk {
     fit: std::sync::RwLock<FitOptions>,
     /// The MediaPipe index of each of the model's landmarks (what a fit's targets are).
     mediapipe_indices: Vec<u32>,
+    /// The bundle's map to ARKit's blendshape scores, when it has one ([`Self::blendshapes`]).
+    arkit: Option<crate::model::arkit::ArkitMap>,
 }
 
 /// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
@@ -209,6 +215,7 @@ impl Smirk {
         )?;
         s.device = device.clone();
         s.size = bundle.manifest.image_size;
+        s.arkit = bundle.manifest.arkit.clone();
         Ok(s)
     }
 
@@ -263,6 +270,7 @@ impl Smirk {
             views: std::sync::RwLock::new(vec![View::CENTRE]),
             fit: Default::default(),
             mediapipe_indices: assets.mediapipe_indices.clone(),
+            arkit: None,
         })
     }
 
@@ -314,6 +322,21 @@ impl Smirk {
         crate::image::views::check_views(views)?;
         *self.views.write().unwrap_or_else(|e| e.into_inner()) = views.to_vec();
         Ok(())
+    }
+
+    /// ARKit's blendshape scores of `params` (name → score in [0, 1], in the map's order), or
+    /// `None` when the bundle has no map (see `smirk blendshapes`); an error where the
+    /// parameters' lengths are not the map's inputs.
+    pub fn blendshapes(
+        &self,
+        params: &FaceParams,
+    ) -> Option<Result<crate::model::arkit::Blendshapes>> {
+        self.arkit.as_ref().map(|m| m.named_scores(params))
+    }
+
+    /// The bundle's blendshape map, when it has one.
+    pub fn arkit_map(&self) -> Option<&crate::model::arkit::ArkitMap> {
+        self.arkit.as_ref()
     }
 
     /// The views each reconstruction reads ([`Self::set_views`]).

@@ -1,5 +1,5 @@
 //! Photo → parameters: the crop, the encoder's reads (views, mirror averaging), FLAME, the
-//! projection and the render; and a reconstruction rebuilt from its summary.
+//! projection and the render.
 
 use super::*;
 
@@ -55,6 +55,8 @@ pub struct Reconstruction {
     pub timings: Timings,
     /// The test-time fit, when one ran ([`Smirk::set_fit`]); `params` are then its result.
     pub fit: Option<crate::model::fit::Fit>,
+    /// SMIRK's cycle on the re-render (`super::cycle`), when the model has a translator.
+    pub cycle: Option<super::Cycle>,
 }
 
 impl Smirk {
@@ -239,15 +241,38 @@ impl Smirk {
         hint: &FaceHint,
         mask: MaskOptions,
     ) -> Result<Reconstruction> {
-        let image = image.into();
+        self.reconstruct_tracked_async(image.into(), hint, None, mask, true)
+            .await
+    }
+
+    /// [`Self::reconstruct_async`] for a tracker: without landmarks, `projected` (a previous
+    /// read's projected MediaPipe points, photo pixels) is the crop, at the self-crop's
+    /// scale, read once; an error where it or the read is no face in the photo. `rerender:
+    /// false` leaves the translator out (no masked photo, re-render or cycle).
+    pub(crate) async fn reconstruct_tracked_async(
+        &self,
+        image: Photo<'_>,
+        hint: &FaceHint,
+        projected: Option<&[[f32; 2]]>,
+        mask: MaskOptions,
+        rerender: bool,
+    ) -> Result<Reconstruction> {
         let mut timings = Timings::default();
         let mut clock = Instant::now();
         let crop_of = |t: &CropTransform| crop::crop_photo(image, t, self.size);
-        let (mut tform, hull_image_points) = first_crop(image, hint, self.size)?;
+        let projected = projected.filter(|_| hint.landmarks.is_none());
+        let (mut tform, hull_image_points) = match projected {
+            Some(p) => {
+                check_found(p, image)?;
+                let t = CropTransform::from_landmarks(p, SELF_CROP_SCALE, self.size)?;
+                (t, None)
+            }
+            None => first_crop(image, hint, self.size)?,
+        };
         let mut crop_image = crop_of(&tform)?;
         timings.lap("crop", &mut clock);
         // Without landmarks the first read only finds the face: the views are for the last.
-        let self_crop = hull_image_points.is_none();
+        let self_crop = hull_image_points.is_none() && projected.is_none();
         let mut params = self
             .encode_views(&crop_of, &tform, &crop_image, self_crop)
             .await?;
@@ -277,6 +302,9 @@ impl Smirk {
                 }
             }
         }
+        if projected.is_some() {
+            check_found(&tform.points_to_image(&placed.landmarks_mp_crop), image)?;
+        }
         let fit = self
             .fit_reconstruction(
                 hull_image_points.as_deref(),
@@ -300,9 +328,17 @@ impl Smirk {
                 &crop_image,
                 &hull_points,
                 mask,
+                rerender,
                 (&mut timings, &mut clock),
             )
             .await?;
+        let cycle = match &synth {
+            Some(s) => Some(self.cycle(s, &posed.landmarks_mp_crop).await?),
+            None => None,
+        };
+        if cycle.is_some() {
+            timings.lap("cycle", &mut clock);
+        }
         Ok(Reconstruction {
             params,
             crop: tform,
@@ -315,6 +351,7 @@ impl Smirk {
             warnings,
             timings,
             fit,
+            cycle,
         })
     }
 
@@ -326,9 +363,10 @@ impl Smirk {
         crop_image: &[f32],
         hull_points: &[[f32; 2]],
         mask: MaskOptions,
+        rerender: bool,
         (timings, clock): (&mut Timings, &mut Instant),
     ) -> Result<(Posed, Option<Vec<f32>>, Option<Vec<f32>>)> {
-        if self.translator.is_none() {
+        if self.translator.is_none() || !rerender {
             let render = self
                 .rasterize(&placed.screen_vertices, &placed.vertices)
                 .await?;
@@ -474,103 +512,4 @@ pub(super) fn box_crop(b: [f32; 4], image: Photo, size: usize) -> Result<CropTra
     let corners = [[b[0], b[1]], [b[0] + b[2], b[1] + b[3]]];
     check_found(&corners, image)?;
     CropTransform::from_landmarks(&corners, 1.0, size)
-}
-
-/// What `params.json` holds: the parameters and enough of the reconstruction to edit it later
-/// without running the encoder again.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Summary {
-    #[serde(flatten)]
-    pub params: FaceParams,
-    /// Photo → crop similarity, a 3x3 matrix on (x, y, 1) pixel coordinates.
-    pub crop_transform: [[f64; 3]; 3],
-    /// [width, height] of the photo.
-    pub image_size: [usize; 2],
-    /// The 105 MediaPipe landmarks projected into the photo's pixels.
-    pub landmarks_mp_image: Vec<[f32; 2]>,
-    /// Which of MediaPipe's 478 points those are.
-    pub landmarks_mp_indices: Vec<u32>,
-    /// Hull-mask points in crop pixels.
-    pub hull_points: Vec<[f32; 2]>,
-}
-
-impl Reconstruction {
-    /// The parts of it an edit reads.
-    pub fn edit_base(&self) -> EditBase<'_> {
-        EditBase {
-            crop_image: &self.crop_image,
-            hull_points: &self.hull_points,
-            screen_vertices: &self.posed.screen_vertices,
-        }
-    }
-
-    pub fn summary<'a>(&self, image: impl Into<Photo<'a>>, mediapipe_indices: &[u32]) -> Summary {
-        let image = image.into();
-        Summary {
-            params: self.params.clone(),
-            crop_transform: self.crop.matrix,
-            image_size: [image.width(), image.height()],
-            landmarks_mp_image: self.landmarks_mp_image.clone(),
-            landmarks_mp_indices: mediapipe_indices.to_vec(),
-            hull_points: self.hull_points.clone(),
-        }
-    }
-}
-
-impl Smirk {
-    /// Rebuild a reconstruction of `image` from its summary (no encoder run).
-    pub fn restore<'a>(&self, image: impl Into<Photo<'a>>, s: &Summary) -> Result<Reconstruction> {
-        let image = image.into();
-        let (w, h) = (image.width(), image.height());
-        if s.image_size != [w, h] {
-            return Err(SmirkError::shape(
-                "photo for these parameters",
-                format!("{}x{}", s.image_size[0], s.image_size[1]),
-                format!("{w}x{h}"),
-            ));
-        }
-        let crop = CropTransform {
-            matrix: s.crop_transform,
-        };
-        let crop_image = crop::crop_photo(image, &crop, self.size)?;
-        self.restore_crop(crop_image, s)
-    }
-
-    /// Rebuild a reconstruction from its summary and the 224 crop (CHW in [0, 1]) alone —
-    /// what a caller that kept the crop but not the photo can do.
-    pub fn restore_crop(&self, crop_image: Vec<f32>, s: &Summary) -> Result<Reconstruction> {
-        if crop_image.len() != 3 * self.size * self.size {
-            return Err(SmirkError::shape(
-                "crop image",
-                format!("3x{0}x{0}", self.size),
-                format!("{} values", crop_image.len()),
-            ));
-        }
-        if s.crop_transform.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(SmirkError::Invalid("crop_transform is not finite".into()));
-        }
-        if s.hull_points.len() < 3 || s.hull_points.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(SmirkError::Invalid(format!(
-                "hull_points: need at least 3 finite points, got {}",
-                s.hull_points.len()
-            )));
-        }
-        let crop = CropTransform {
-            matrix: s.crop_transform,
-        };
-        let posed = self.pose(&s.params)?;
-        Ok(Reconstruction {
-            params: s.params.clone(),
-            landmarks_mp_image: crop.points_to_image(&posed.landmarks_mp_crop),
-            crop,
-            crop_image,
-            posed,
-            hull_points: s.hull_points.clone(),
-            masked: None,
-            synth: None,
-            warnings: Vec::new(),
-            timings: Timings::default(),
-            fit: None,
-        })
-    }
 }
