@@ -21,12 +21,15 @@ use smirk::pipeline::{FitOptions, Smirk};
 static ALLOC: smirk::kernels::alloc::CacheAligned = smirk::kernels::alloc::CacheAligned;
 
 mod bench;
+mod blendshapes;
 mod convert;
 mod edit;
 mod eval;
 mod evaluate;
 mod profile;
 mod reconstruct;
+mod track;
+mod video;
 
 #[derive(Parser)]
 #[command(
@@ -95,6 +98,12 @@ enum Command {
     /// Turn the faces of a folder (`landmarks3d.npz` + `images/`) to large head poses: a
     /// synthetic set with exact landmarks and head poses, for `smirk evaluate`.
     Profile(profile::ProfileArgs),
+    /// Fit the map from the parameters to ARKit's 52 blendshape scores on photos MediaPipe
+    /// scored, and write the bundle with it.
+    Blendshapes(blendshapes::BlendshapesArgs),
+    /// Track the face through a video (or a folder of frames): frames.jsonl, one
+    /// params.json-like line a frame, smoothed over time; track.json with jitter and lag.
+    Track(track::TrackArgs),
 }
 
 fn parse_box(s: &str) -> std::result::Result<[f32; 4], String> {
@@ -108,7 +117,8 @@ fn parse_box(s: &str) -> std::result::Result<[f32; 4], String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match smirk::device::set_threads(cli.threads).and_then(|()| run(cli.command)) {
+    let threads = cli.threads;
+    match smirk::device::set_threads(threads).and_then(|()| run(cli.command, threads)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -117,7 +127,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cmd: Command) -> Result<()> {
+fn run(cmd: Command, threads: usize) -> Result<()> {
     match cmd {
         Command::Convert(args) => convert::run(args),
         Command::Evaluate(args) => evaluate::run(args),
@@ -126,6 +136,8 @@ fn run(cmd: Command) -> Result<()> {
         Command::Eval(e) => eval::run(e),
         Command::Bench(a) => bench::command(a),
         Command::Profile(a) => profile::run(a),
+        Command::Blendshapes(a) => blendshapes::run(a),
+        Command::Track(a) => track::run(a, threads),
     }
 }
 

@@ -35,6 +35,10 @@ pub struct ReconstructArgs {
     /// Seed of the masking step's random mesh points.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also write mesh.glb: glTF 2.0 with the expression blendshapes as morph targets and
+    /// FLAME's joints as a skin (see docs/usage.md, "glTF export").
+    #[arg(long)]
+    pub glb: bool,
     #[command(flatten)]
     pub read: ReadArgs,
     #[command(flatten)]
@@ -49,6 +53,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         bbox,
         out,
         seed,
+        glb,
         read,
         device,
     } = args;
@@ -75,11 +80,19 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
             f.steps, f.error_before_px, f.error_after_px
         );
     }
+    if let Some(c) = rec.cycle {
+        eprintln!(
+            "confidence {:.2} (the re-render read again moves the landmarks {:.1}% of the crop)",
+            c.confidence,
+            100.0 * c.movement
+        );
+    }
     std::fs::create_dir_all(&out).map_err(|source| SmirkError::Io {
         path: out.display().to_string(),
         source,
     })?;
-    let summary = rec.summary(photo, &b.assets.mediapipe_indices);
+    let mut summary = rec.summary(photo, &b.assets.mediapipe_indices);
+    summary.blendshapes = smirk.blendshapes(&rec.params).transpose()?;
     let json =
         serde_json::to_string_pretty(&summary).map_err(|e| SmirkError::Invalid(e.to_string()))?;
     fs::write(&out.join("params.json"), json.as_bytes())?;
@@ -87,6 +100,11 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         &out.join("mesh.obj"),
         smirk::io::obj::to_obj(&rec.posed.vertices, smirk.flame().faces()).as_bytes(),
     )?;
+    if glb {
+        let rig = smirk::model::flame::rig::Rig::new(smirk.flame())?;
+        let options = smirk::model::flame::rig::GltfOptions::default();
+        fs::write(&out.join("mesh.glb"), &rig.glb(&rec.params, &options)?)?;
+    }
     write_chw(&out.join("render.png"), &rec.posed.render.image)?;
     write_chw(&out.join("crop.png"), &rec.crop_image)?;
     let overlay = smirk.overlay_rgba8(photo, &rec.crop, &rec.posed.render)?;
