@@ -110,6 +110,18 @@ export interface Reconstruction {
    * fit that ended with a larger landmark error is dropped (`kept: false`, the network's
    * parameters stand, and a warning says so). */
   fit: FitReport | null;
+  /**
+   * ARKit's 52 blendshape scores (`{ jawOpen: 0.4, ... }`, each in [0, 1], MediaPipe's names
+   * and order, then `tongueOut`) from the bundle's fitted map, or null when the bundle has
+   * none (see docs/blendshapes.md for which names it reads).
+   */
+  blendshapes: Record<string, number> | null;
+  /**
+   * How well the parameters explain the photo, in (0, 1], higher is better: SMIRK's cycle —
+   * the unedited re-render read by the encoder again, and how far its face lands from this
+   * one's (docs/usage.md, "Confidence"). Null when the bundle has no translator.
+   */
+  confidence: number | null;
 }
 
 export interface FitReport {
@@ -142,7 +154,71 @@ export interface EditResult {
   masked: Picture;
   synth: Picture;
   params: FlameParams;
+  /** ARKit's blendshape scores of the edited parameters, or null (see `Reconstruction`). */
+  blendshapes: Record<string, number> | null;
   timings: Record<string, number>;
+}
+
+/** One video frame for `track`: an image, or the image with its time and landmarks. */
+export type TrackFrame =
+  | ImageInput
+  | {
+      image: ImageInput;
+      /** Seconds since the video's start, increasing; default `index / fps`. */
+      time?: number;
+      /** MediaPipe's 478 landmarks for this frame, in any form `reconstruct` takes; without
+       * them the frame is cropped where the previous frame's face was. */
+      landmarks?: ReconstructOptions["landmarks"];
+    };
+
+/** The one-euro filter's knobs (Casiez et al. 2012): `minCutoff` (Hz) smooths a still face,
+ * `beta` lets fast moves through with less lag, `dCutoff` (Hz) smooths the speed estimate.
+ * Each one left out is the default's (1.5, 0.5, 1). */
+export interface OneEuroOptions {
+  minCutoff?: number;
+  beta?: number;
+  dCutoff?: number;
+}
+
+export interface TrackOptions {
+  /** Smoothing over time: true (default: the one-euro filter with its default knobs), false
+   * (each frame's own read), or the knobs. Bad knobs (beta < 0, a cutoff ≤ 0) are an Error. */
+  smooth?: boolean | OneEuroOptions;
+  /** Frame rate for frames without a `time` (default 30). */
+  fps?: number;
+  /** Stops cleanly after the current frame (the generator then returns). */
+  signal?: AbortSignal;
+  /** Called as each frame is tracked, before it is yielded. */
+  onProgress?: (progress: { frame: number; time: number }) => void;
+  /** Run the translator on each frame (default true): its masked photo and re-render, and
+   * `confidence`. False makes a frame cheaper. */
+  rerender?: boolean;
+  /** Keep what `edit` needs with each frame, and its `overlay`, `crop`, `masked` and `synth`
+   * pictures (default false: a video's frames add up; `render` is always kept). */
+  editable?: boolean;
+  /** Seed of the masking step's random mesh points (as `reconstruct`'s). */
+  seed?: number;
+}
+
+/** One tracked frame: a `Reconstruction` of the smoothed parameters (`params`, `vertices`,
+ * `landmarks` are smoothed; the crop is the frame's own), which `exportObj` takes, and `edit`
+ * with `editable: true`; the photo-sized pictures only with `editable`. */
+export interface TrackedFrame extends Omit<Reconstruction, "overlay" | "crop"> {
+  /** Index since the start, frames where the face was lost included. */
+  frame: number;
+  /** Seconds. */
+  time: number;
+  /** False when the face was lost: the previous frame's result is held (and a warning says so). */
+  found: boolean;
+  /** The frame's own read, before smoothing. */
+  rawParams: FlameParams;
+  /** The cycle confidence in (0, 1], higher is better, when the re-render ran; a frame below
+   * the library's threshold also has a "low confidence" warning. */
+  confidence?: number;
+  /** ARKit's blendshape scores (`{ name: score }`), when the bundle has a map. */
+  blendshapes?: Record<string, number> | null;
+  overlay?: Picture;
+  crop?: Picture;
 }
 
 /** The loaded model as a visitor should see it (from the manifest). */
@@ -232,7 +308,7 @@ export declare class Smirk extends EventTarget {
   reconstruct(image: ImageInput, options?: ReconstructOptions): Promise<Reconstruction>;
   /** `options.photo` (true by default) also composes the edit into the whole photo
    * (`result.photo`); the reconstruction keeps a reference to the photo's pixels for that. */
-  edit(reconstruction: Reconstruction, changes: Changes, options?: { seed?: number; photo?: boolean }): Promise<EditResult>;
+  edit(reconstruction: Reconstruction | TrackedFrame, changes: Changes, options?: { seed?: number; photo?: boolean }): Promise<EditResult>;
   /** Runs the model once on a blank picture (a reconstruction, and an edit where the bundle has
    * a translator), results dropped, so that the first real call does not pay for compiling the
    * wasm code (or the WebGPU shaders); resolves to the milliseconds it took. */
@@ -240,7 +316,17 @@ export declare class Smirk extends EventTarget {
   /** The shaded 224 render of the mesh only, for parameters (in their crop's camera). */
   render(params: FlameParams): Promise<Picture>;
   /** Wavefront OBJ of the reconstruction's mesh. */
-  exportObj(reconstruction: Reconstruction): string;
+  exportObj(reconstruction: Reconstruction | TrackedFrame): string;
+  /** glTF 2.0 binary (.glb): the neutral shaped mesh, the expression blendshapes (all, or the
+   * `targets` strongest) and the two eyelids as morph targets with the reconstruction's values
+   * as default weights, FLAME's joints as a skin with the jaw (and with `globalPose`, true by
+   * default, the head) rotation. FLAME's pose correctives are not in the file. */
+  exportGlb(reconstruction: Reconstruction | TrackedFrame, options?: { targets?: number; globalPose?: boolean }): Uint8Array;
+  /** Faces through a video: one result per frame, in order, each frame reconstructed (from
+   * its landmarks, or cropped where the last face was) and its parameters smoothed over time.
+   * Bad options throw at the call; a failing frame (another size than the first, a time that
+   * does not move forward) rejects that `next()`, the frames before it staying valid. */
+  track(frames: Iterable<TrackFrame> | AsyncIterable<TrackFrame>, options?: TrackOptions): AsyncGenerator<TrackedFrame, void, undefined>;
   /** For tests: destroy the page's WebGPU device, as a GPU reset would. False if WebGPU never started. */
   static loseWebGpuDeviceForTesting(): Promise<boolean>;
   /** Release the model's memory; later calls reject with an Error. */

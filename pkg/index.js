@@ -14,6 +14,7 @@
 
 import init, { SmirkCore, assetFileNames, convert as coreConvert } from "./wasm/smirk.js";
 import { asError, bytesOf, cropToPhoto, guard, landmarksOf, picture, pixelsOf } from "./images.js";
+import { track as trackFrames } from "./track.js";
 
 const CPU = "cpu";
 const WEBGPU = "webgpu";
@@ -434,6 +435,8 @@ export class Smirk extends EventTarget {
       warnings: r.warnings,
       timings: JSON.parse(r.timings),
       fit: JSON.parse(r.fit),
+      blendshapes: JSON.parse(r.blendshapes),
+      confidence: r.confidence ?? null,
     };
     coreOf.set(rec, { crop: r.cropImage, hull: r.hullPoints, screen: r.screenVertices, module: this.#module, photo });
     return rec;
@@ -468,6 +471,7 @@ export class Smirk extends EventTarget {
           masked: picture(e.masked, this.imageSize, this.imageSize),
           synth: picture(e.synth, this.imageSize, this.imageSize),
           params: paramsFromJson(e.params),
+          blendshapes: JSON.parse(e.blendshapes),
           timings: JSON.parse(e.timings),
         };
       } finally {
@@ -505,6 +509,30 @@ export class Smirk extends EventTarget {
     const core = this.#live();
     if (!reconstruction?.vertices) throw new Error("exportObj: expected a reconstruction with vertices");
     return guard(() => core.exportObj(Float32Array.from(reconstruction.vertices)));
+  }
+
+  /** glTF 2.0 binary (.glb) of the reconstruction's face: morph targets and a skin (see
+   * docs/usage.md, "glTF export"). `targets`: keep the N strongest expression blendshapes. */
+  exportGlb(reconstruction, { targets, globalPose = true } = {}) {
+    const core = this.#live();
+    if (!reconstruction?.params) throw new Error("exportGlb: expected a reconstruction with params");
+    if (targets != null && !(Number.isInteger(targets) && targets >= 0)) throw new Error("exportGlb: targets must be a whole number >= 0");
+    return guard(() => core.exportGlb(toJson(reconstruction.params), targets ?? undefined, Boolean(globalPose)));
+  }
+
+  /** Faces through a video's frames, smoothed over time: an async generator of one result per
+   * frame (pkg/track.js; index.d.ts, `TrackOptions`). */
+  track(frames, options = {}) {
+    this.#live();
+    return trackFrames({
+      module: this.#module,
+      run: (call) => this.#run(call),
+      reconstruction: (r, photo) => this.#reconstruction(r, photo),
+      params: paramsFromJson,
+      picture: (rgba) => picture(rgba, this.imageSize, this.imageSize),
+      faces: this.#faces,
+      landmarkIndices: this.#landmarkIndices,
+    }, frames, options);
   }
 
   /**

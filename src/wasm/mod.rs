@@ -21,6 +21,7 @@ use wasm_bindgen_futures::future_to_promise;
 
 mod files;
 mod results;
+mod track;
 
 pub use files::{DecodedImage, asset_file_names, convert, decode_image};
 pub use results::{EditCore, ReconstructionCore};
@@ -192,6 +193,7 @@ fn reconstruction_core(
         .overlay_rgba8(image, &rec.crop, &rec.posed.render)
         .map_err(js)?;
     Ok(ReconstructionCore {
+        blendshapes: blendshapes_json(smirk, &rec.params)?,
         overlay,
         width: image.width(),
         height: image.height(),
@@ -212,8 +214,22 @@ fn crop_of(t: &[f64]) -> Result<crate::image::crop::CropTransform, JsError> {
     })
 }
 
-fn edit_core(params: &FaceParams, edit: &pipeline::Edit) -> Result<EditCore, JsError> {
+/// ARKit's blendshape scores of `params` as a JSON object (name → score), or `null` when the
+/// bundle has no map.
+fn blendshapes_json(smirk: &Smirk, params: &FaceParams) -> Result<String, JsError> {
+    match smirk.blendshapes(params) {
+        Some(b) => json(&b.map_err(js)?),
+        None => Ok("null".into()),
+    }
+}
+
+fn edit_core(
+    smirk: &Smirk,
+    params: &FaceParams,
+    edit: &pipeline::Edit,
+) -> Result<EditCore, JsError> {
     Ok(EditCore {
+        blendshapes: blendshapes_json(smirk, params)?,
         photo: None,
         params: json(params)?,
         vertices: edit.posed.vertices.clone(),
@@ -454,7 +470,7 @@ impl SmirkCore {
             .smirk()
             .edit_base(base, &params, mask_options(seed))
             .map_err(|e| self.engine.fail(e))?;
-        edit_core(&params, &edit)
+        edit_core(self.smirk(), &params, &edit)
     }
 
     /// `edit` on any backend: a Promise of an `EditCore`. With the reconstruction's photo
@@ -502,7 +518,7 @@ impl SmirkCore {
                 .edit_base_async(base, &params, mask_options(seed))
                 .await
                 .map_err(|e| engine.fail(e))?;
-            let mut core = edit_core(&params, &edit)?;
+            let mut core = edit_core(&engine.smirk, &params, &edit)?;
             if let Some((px, tform)) = target {
                 let image = Pixels::new(&px, width, height).map_err(js)?;
                 let rgba = engine
@@ -554,5 +570,25 @@ impl SmirkCore {
             vertices,
             self.smirk().flame().faces(),
         ))
+    }
+
+    /// glTF 2.0 binary of `params_json` (FaceParams JSON): the neutral shaped mesh, the
+    /// expression (the `targets` strongest blendshapes, all when absent) and eyelids as morph
+    /// targets, FLAME's joints as a skin with the jaw (and, with `global_pose`, the head)
+    /// rotation (`model::flame::rig`).
+    #[wasm_bindgen(js_name = exportGlb)]
+    pub fn export_glb(
+        &self,
+        params_json: &str,
+        targets: Option<u32>,
+        global_pose: bool,
+    ) -> Result<Vec<u8>, JsError> {
+        let p = params_from_json(params_json, None)?;
+        let rig = crate::model::flame::rig::Rig::new(self.smirk().flame()).map_err(js)?;
+        let options = crate::model::flame::rig::GltfOptions {
+            targets: targets.map(|n| n as usize),
+            global_pose,
+        };
+        rig.glb(&p, &options).map_err(js)
     }
 }

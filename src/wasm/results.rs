@@ -15,6 +15,8 @@ pub struct ReconstructionCore {
     pub(super) overlay: Vec<u8>,
     pub(super) width: usize,
     pub(super) height: usize,
+    /// ARKit's blendshape scores as JSON (`null` without a map in the bundle).
+    pub(super) blendshapes: String,
 }
 
 #[wasm_bindgen]
@@ -111,6 +113,19 @@ impl ReconstructionCore {
         self.rec.warnings.clone()
     }
 
+    /// The cycle's confidence in (0, 1] (higher is better), when the bundle has a translator.
+    #[wasm_bindgen(getter)]
+    pub fn confidence(&self) -> Option<f32> {
+        self.rec.cycle.map(|c| c.confidence)
+    }
+
+    /// ARKit's 52 blendshape scores, `{name: score}` JSON in [0, 1], or `null` when the
+    /// bundle has no map.
+    #[wasm_bindgen(getter)]
+    pub fn blendshapes(&self) -> String {
+        self.blendshapes.clone()
+    }
+
     /// `{stage: ms, ..., total}` JSON.
     #[wasm_bindgen(getter)]
     pub fn timings(&self) -> Result<String, JsError> {
@@ -147,6 +162,8 @@ pub struct EditCore {
     pub(super) masked: Vec<u8>,
     pub(super) synth: Vec<u8>,
     pub(super) timings: String,
+    /// ARKit's blendshape scores of the edited parameters as JSON (`null` without a map).
+    pub(super) blendshapes: String,
 }
 
 #[wasm_bindgen]
@@ -175,6 +192,11 @@ impl EditCore {
     #[wasm_bindgen(getter)]
     pub fn timings(&self) -> String {
         self.timings.clone()
+    }
+    /// ARKit's blendshape scores of the edited parameters, `{name: score}` JSON or `null`.
+    #[wasm_bindgen(getter)]
+    pub fn blendshapes(&self) -> String {
+        self.blendshapes.clone()
     }
     /// The edited mesh's model-space vertices, V x 3 flattened.
     #[wasm_bindgen(getter)]

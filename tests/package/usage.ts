@@ -16,9 +16,12 @@ import Default, {
   type LoadOptions,
   type ModelInfo,
   type NormalizedLandmark,
+  type OneEuroOptions,
   type Picture,
   type Reconstruction,
   type ReconstructOptions,
+  type TrackedFrame,
+  type TrackFrame,
 } from "smirk-wasm";
 
 const photoPath = process.argv[2];
@@ -122,6 +125,19 @@ const render: Picture = await smirk.render(rec.params);
 assert.equal(render.width, smirk.imageSize);
 const obj: string = smirk.exportObj(rec);
 assert.match(obj, /^v /m);
+const glb: Uint8Array = smirk.exportGlb(rec, { targets: 5, globalPose: false });
+assert.equal(new TextDecoder().decode(glb.subarray(0, 4)), "glTF");
+
+// A video: frames in, smoothed reads out; confidence and blendshapes where the bundle has them.
+assert.ok(rec.confidence === null || (rec.confidence > 0 && rec.confidence <= 1));
+assert.ok(rec.blendshapes === null || typeof rec.blendshapes.jawOpen === "number");
+const knobs: OneEuroOptions = { minCutoff: 1.5, beta: 0.5 };
+const frames: TrackFrame[] = [asPixels, { image: asPixels, time: 0.1 }];
+const tracked: TrackedFrame[] = [];
+for await (const f of smirk.track(frames, { smooth: knobs, rerender: false, onProgress: ({ frame }) => assert.ok(frame >= 0) })) tracked.push(f);
+assert.deepEqual(tracked.map((f) => f.frame), [0, 1]);
+assert.ok(tracked[1].found && tracked[1].rawParams.expression instanceof Float32Array);
+assert.match(smirk.exportObj(tracked[1]), /^v /m);
 smirk.addEventListener("fallback", () => {});
 assert.equal(await Smirk.loseWebGpuDeviceForTesting(), false);
 await rejects(smirk.edit(rec, { nose: 1 }), "nose");
