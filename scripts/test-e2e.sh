@@ -3,6 +3,8 @@
 # by playwright-core, against www/ served on localhost. Runs the scenario on WebGPU (chromium's
 # SwiftShader adapter, ?backend=webgpu; it also loses the device on purpose and checks the CPU
 # fallback) and forced to the CPU backend; screenshots land in tests/e2e/artifacts/.
+# video.test.mjs then tracks a clip (made with ffmpeg from ../shared, in a temp folder) in the
+# Video panel.
 # SMIRK_E2E_REQUIRE_WEBGPU=1 fails when chromium gives no WebGPU adapter (by default that run
 # then checks the CPU fallback only and says so).
 # Installs what it needs: apt chromium when missing, npm ci in tests/e2e, and what www/ loads
@@ -35,4 +37,7 @@ for _ in $(seq 50); do
 done
 
 SMIRK_E2E_URL="http://127.0.0.1:$port/" CHROMIUM="$chromium" \
-  node --test --test-concurrency=1 --test-reporter=spec tests/e2e/demo.test.mjs
+  node --test --test-concurrency=1 --test-reporter=spec tests/e2e/demo.test.mjs tests/e2e/video.test.mjs
+# The glTF viewer (www/gltf.html) on the animated export scripts/test-gltf.sh writes.
+SMIRK_E2E_URL="http://127.0.0.1:$port/" CHROMIUM="$chromium" \
+  node --test --test-reporter=spec tests/e2e/gltf.test.mjs

@@ -8,6 +8,7 @@ import { showFaceReadout } from "./readout.js";
 import { showBackend, showModelFacts } from "./model-info.js";
 import { dots, download, downloadPicture, drawPicture, drawRenderOnPhoto, toImageData } from "./pictures.js";
 import { setUpOwnWeights } from "./own-weights.js";
+import { setUpVideo } from "./video.js";
 
 const $ = (id) => document.getElementById(id);
 const query = new URLSearchParams(location.search);
@@ -583,6 +584,7 @@ $("backend-apply").onclick = () => {
 // ---------------------------------------------------------------- your own weights
 
 setUpOwnWeights({ app, $, showError, loadModel, download });
+setUpVideo({ app, $, showError, download });
 
 // ---------------------------------------------------------------- start
 

@@ -29,7 +29,9 @@ async function fetchModel() {
   return new Uint8Array(await res.arrayBuffer());
 }
 
-async function createLandmarker() {
+/** A FaceLandmarker in `runningMode` "IMAGE" (the photo's, below) or "VIDEO" (`detectForVideo`,
+ * www/video.js). */
+export async function createLandmarker(runningMode = "IMAGE") {
   let vision;
   try {
     vision = await import(new URL("tasks-vision/vision_bundle.mjs", BASE).href);
@@ -42,7 +44,7 @@ async function createLandmarker() {
   ]);
   return vision.FaceLandmarker.createFromOptions(fileset, {
     baseOptions: { modelAssetBuffer: model, delegate: "CPU" },
-    runningMode: "IMAGE",
+    runningMode,
     numFaces: 1,
     outputFaceBlendshapes: true,
     outputFacialTransformationMatrixes: true,
