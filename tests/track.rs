@@ -262,7 +262,15 @@ fn lines(out: &Path) -> Vec<serde_json::Value> {
 fn track_writes_a_line_a_frame_and_stops_cleanly_at_a_size_change() {
     let dir = frames_dir("track-frames", 4, true);
     let out = scratch::dir("track-out");
-    let err = fails(&["track", "--frames", s(&dir), "--out", s(&out), "--overlay"]);
+    let err = fails(&[
+        "track",
+        "--frames",
+        s(&dir),
+        "--out",
+        s(&out),
+        "--overlay",
+        "--glb",
+    ]);
     assert!(
         err.contains("f004.png") && err.contains("320x288") && err.contains("256x256"),
         "{err}"
@@ -286,6 +294,12 @@ fn track_writes_a_line_a_frame_and_stops_cleanly_at_a_size_change() {
     assert_eq!(report["frames"], 4);
     assert!(report["error"].as_str().unwrap().contains("256x256"));
     assert!(out.join("overlay/000003.png").is_file());
+    // The frames tracked before the error, as a glTF animation of four keyframes.
+    let glb = std::fs::read(out.join("animation.glb")).unwrap();
+    let gltf = gltf::Gltf::from_slice(&glb).unwrap();
+    let animation = gltf.animations().next().expect("one animation");
+    let times = animation.samplers().next().unwrap().input();
+    assert_eq!(times.count(), 4);
 }
 
 #[test]

@@ -81,6 +81,10 @@ pub struct TrackArgs {
     /// Also write overlay/NNNNNN.png: the smoothed render on each frame.
     #[arg(long)]
     pub overlay: bool,
+    /// Also write animation.glb: the found frames' parameters as a glTF animation (morph
+    /// weights and joint rotations; see docs/usage.md, glTF export).
+    #[arg(long)]
+    pub glb: bool,
     /// Seed of the masking step's random mesh points.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -390,6 +394,24 @@ pub fn run(args: TrackArgs, threads: usize) -> Result<()> {
     let json =
         serde_json::to_string_pretty(&report).map_err(|e| SmirkError::Invalid(e.to_string()))?;
     fs::write(&args.out.join("track.json"), json.as_bytes())?;
+    if args.glb {
+        // What was tracked is kept even when the run stopped on an error.
+        let frames: Vec<(f32, _)> = samples
+            .iter()
+            .filter(|s| s.found)
+            .map(|s| (s.time_s as f32, s.params.clone()))
+            .collect();
+        if frames.is_empty() {
+            eprintln!("warning: no frame found a face; animation.glb not written");
+        } else {
+            let rig = smirk::model::flame::rig::Rig::new(smirk.flame())?;
+            let options = smirk::model::flame::rig::GltfOptions::default();
+            fs::write(
+                &args.out.join("animation.glb"),
+                &rig.animated_glb(&frames, &options)?,
+            )?;
+        }
+    }
     if let Some(e) = error {
         eprintln!("stopped after {n} frames; wrote {}", args.out.display());
         return Err(e);
