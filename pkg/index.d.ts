@@ -322,6 +322,9 @@ export declare class Smirk extends EventTarget {
    * as default weights, FLAME's joints as a skin with the jaw (and with `globalPose`, true by
    * default, the head) rotation. FLAME's pose correctives are not in the file. */
   exportGlb(reconstruction: Reconstruction | TrackedFrame, options?: { targets?: number; globalPose?: boolean }): Uint8Array;
+  /** glTF 2.0 binary of a tracked video: the frames with a face, their parameters at their
+   * times, as one animation of the morph weights and joint rotations (LINEAR). */
+  exportGlbAnimation(frames: TrackedFrame[], options?: { targets?: number; globalPose?: boolean }): Uint8Array;
   /** Faces through a video: one result per frame, in order, each frame reconstructed (from
    * its landmarks, or cropped where the last face was) and its parameters smoothed over time.
    * Bad options throw at the call; a failing frame (another size than the first, a time that

@@ -520,6 +520,20 @@ export class Smirk extends EventTarget {
     return guard(() => core.exportGlb(toJson(reconstruction.params), targets ?? undefined, Boolean(globalPose)));
   }
 
+  /** glTF 2.0 binary (.glb) of a tracked video: the frames where the face was found (`found`
+   * not false), their `params` at their `time`, as one animation (options as `exportGlb`'s). */
+  exportGlbAnimation(frames, { targets, globalPose = true } = {}) {
+    const core = this.#live();
+    if (!Array.isArray(frames)) throw new Error("exportGlbAnimation: expected an array of tracked frames");
+    if (targets != null && !(Number.isInteger(targets) && targets >= 0)) throw new Error("exportGlbAnimation: targets must be a whole number >= 0");
+    const keyframes = frames.filter((f) => f?.found !== false).map((f, i) => {
+      if (!f?.params || !Number.isFinite(f.time)) throw new Error(`exportGlbAnimation: frame ${i} needs params and a time`);
+      return `{"time":${f.time},"params":${toJson(f.params)}}`;
+    });
+    if (!keyframes.length) throw new Error("exportGlbAnimation: no frame with a face");
+    return guard(() => core.exportGlbAnimation(`[${keyframes.join(",")}]`, targets ?? undefined, Boolean(globalPose)));
+  }
+
   /** Faces through a video's frames, smoothed over time: an async generator of one result per
    * frame (pkg/track.js; index.d.ts, `TrackOptions`). */
   track(frames, options = {}) {

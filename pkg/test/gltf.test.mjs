@@ -60,3 +60,22 @@ test("exportGlb refuses bad input with an Error", () => {
   assert.throws(() => smirk.exportGlb({ ...rec, params }), /params|jaw/);
   assert.ok(smirk.exportGlb(rec).length > 0, "still works after the errors");
 });
+
+test("exportGlbAnimation writes the found frames as one animation", () => {
+  const jaw = (j) => ({ ...rec.params, jaw: Float32Array.of(j, 0, 0) });
+  const frames = [
+    { time: 0, found: true, params: jaw(0) },
+    { time: 0.5, found: false, params: jaw(0.9) },
+    { time: 1, found: true, params: jaw(0.3) },
+  ];
+  const g = parse(smirk.exportGlbAnimation(frames));
+  assert.equal(g.magic, "glTF");
+  assert.equal(g.json.animations.length, 1);
+  const sampler = g.json.animations[0].samplers[0];
+  const input = g.json.accessors[sampler.input];
+  assert.equal(input.count, 2, "the lost frame is left out");
+  assert.deepEqual([input.min[0], input.max[0]], [0, 1]);
+  assert.throws(() => smirk.exportGlbAnimation([]), /no frame/);
+  assert.throws(() => smirk.exportGlbAnimation([{ found: true, params: rec.params }]), /time/);
+  assert.throws(() => smirk.exportGlbAnimation([{ time: 1, params: rec.params }, { time: 0, params: rec.params }]), /animation|time/);
+});

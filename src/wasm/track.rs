@@ -214,3 +214,36 @@ impl TrackedFrameCore {
             .ok_or_else(|| JsError::new("track: this frame's reconstruction was taken already"))
     }
 }
+
+/// One keyframe of `exportGlbAnimation`'s JSON: the frame's time and its FaceParams.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Keyframe {
+    time: f32,
+    params: crate::params::FaceParams,
+}
+
+#[wasm_bindgen]
+impl SmirkCore {
+    /// glTF 2.0 binary of a tracked video: `frames_json` is `[{time, params}, ...]` (seconds
+    /// increasing, FaceParams JSON), written as one animation of the morph weights and the jaw
+    /// (and, with `global_pose`, the head) rotations (`model::flame::rig::Rig::animated_glb`).
+    #[wasm_bindgen(js_name = exportGlbAnimation)]
+    pub fn export_glb_animation(
+        &self,
+        frames_json: &str,
+        targets: Option<u32>,
+        global_pose: bool,
+    ) -> Result<Vec<u8>, JsError> {
+        let frames: Vec<Keyframe> = serde_json::from_str(frames_json)
+            .map_err(|e| JsError::new(&format!("animation frames: {e}")))?;
+        let frames: Vec<(f32, crate::params::FaceParams)> =
+            frames.into_iter().map(|k| (k.time, k.params)).collect();
+        let rig = crate::model::flame::rig::Rig::new(self.smirk().flame()).map_err(js)?;
+        let options = crate::model::flame::rig::GltfOptions {
+            targets: targets.map(|n| n as usize),
+            global_pose,
+        };
+        rig.animated_glb(&frames, &options).map_err(js)
+    }
+}
