@@ -310,7 +310,7 @@ async function reconstruct(input, extraTimings = {}) {
     showTimings();
     const warn = $("warnings");
     warn.replaceChildren(...(rec.warnings || []).map((w) => Object.assign(document.createElement("li"), { textContent: w })));
-    for (const id of ["dl-obj", "dl-png", "dl-overlay", "reset", "neutral"]) $(id).disabled = false;
+    for (const id of ["dl-obj", "dl-glb", "dl-png", "dl-overlay", "reset", "neutral"]) $(id).disabled = false;
     const fitted = rec.fit?.kept
       ? ` Fitted to the landmarks: ${rec.fit.errorBeforePx.toFixed(1)} → ${rec.fit.errorAfterPx.toFixed(1)} px off on average (${(rec.timings.fit ?? 0).toFixed(0)} ms).`
       : "";
@@ -327,7 +327,7 @@ async function reconstruct(input, extraTimings = {}) {
 function clearResults() {
   for (const id of ["render", "masked", "synth"]) drawPicture($(id), null);
   $("sliders").replaceChildren(Object.assign(document.createElement("p"), { className: "status", textContent: "Reconstructing…" }));
-  for (const id of ["dl-obj", "dl-png", "dl-overlay", "reset", "neutral"]) $(id).disabled = true;
+  for (const id of ["dl-obj", "dl-glb", "dl-png", "dl-overlay", "reset", "neutral"]) $(id).disabled = true;
   viewer.vertices = null;
   viewer.clear();
 }
@@ -535,6 +535,14 @@ $("dl-obj").onclick = () => {
     download(new Blob([app.smirk.exportObj(app.rec)], { type: "text/plain" }), `${app.photoName}-smirk.obj`);
   } catch (e) {
     showError(e, "exporting the OBJ");
+  }
+};
+$("dl-glb").onclick = () => {
+  try {
+    const glb = app.smirk.exportGlb({ ...app.rec, params: app.lastEdit?.params ?? app.rec.params });
+    download(new Blob([glb], { type: "model/gltf-binary" }), `${app.photoName}-smirk.glb`);
+  } catch (e) {
+    showError(e, "exporting the glTF");
   }
 };
 $("dl-png").onclick = () => {

@@ -1,5 +1,6 @@
 // The demo's face readout: MediaPipe FaceLandmarker's blendshape scores and head pose for the
-// photo, beside what SMIRK read (its jaw opening, eyelids and global pose), in one small table.
+// photo, beside what SMIRK read (its jaw opening, eyelids, global pose, the bundle's ARKit scores
+// and the cycle confidence), in one small table.
 
 import { headPoseFromAxisAngle } from "./landmarker.js";
 
@@ -28,6 +29,7 @@ export function showFaceReadout(face, rec) {
   if (table.hidden) return;
   const b = face?.blendshapes || {};
   const p = rec?.params;
+  const a = rec?.blendshapes || {};
   const pair = (l, r) => (Number.isFinite(l) || Number.isFinite(r) ? `${fmt(l)} / ${fmt(r)}` : "—");
   body.replaceChildren(
     row("head yaw/pitch/roll", "MediaPipe: from its facial transformation matrix (R = Ry·Rx·Rz); SMIRK: its global pose, decomposed the same way",
@@ -36,8 +38,12 @@ export function showFaceReadout(face, rec) {
       fmt(b.jawOpen), p ? `${fmt(p.jaw[0])} rad` : "—"),
     row("eye closed L / R", "MediaPipe: eyeBlinkLeft / eyeBlinkRight (0-1); SMIRK: the eyelid closures (0-1)",
       pair(b.eyeBlinkLeft, b.eyeBlinkRight), p ? pair(p.eyelid[0], p.eyelid[1]) : "—"),
-    row("smile L / R", "MediaPipe: mouthSmileLeft / mouthSmileRight (0-1); SMIRK has no smile parameter (its expression basis holds it)",
-      pair(b.mouthSmileLeft, b.mouthSmileRight), "—"),
+    row("jawOpen (ARKit)", "MediaPipe: the jawOpen score; SMIRK: the bundle's ARKit map on its parameters (docs/blendshapes.md)",
+      fmt(b.jawOpen), fmt(a.jawOpen)),
+    row("smile L / R", "MediaPipe: mouthSmileLeft / mouthSmileRight (0-1); SMIRK: the bundle's ARKit map on its expression",
+      pair(b.mouthSmileLeft, b.mouthSmileRight), pair(a.mouthSmileLeft, a.mouthSmileRight)),
+    row("confidence", "SMIRK's cycle: its re-render read again; higher is better, in (0, 1] (docs/usage.md, Confidence)",
+      "—", fmt(rec?.confidence ?? NaN)),
   );
   const top = Object.entries(b).filter(([k]) => !SHOWN.includes(k)).sort((x, y) => y[1] - x[1]).slice(0, 3);
   $("face-readout-top").textContent = top.length ? `Also: ${top.map(([k, v]) => `${k} ${v.toFixed(2)}`).join(", ")}` : "";

@@ -107,6 +107,7 @@ export function setUpVideo({ app, $, showError, download }) {
     $("video-play").disabled = busy || !v.frames.length;
     $("video-dl-json").disabled = busy || !v.frames.length;
     $("video-dl-csv").disabled = busy || !v.frames.length;
+    $("video-dl-glb").disabled = busy || !v.frames.some((f) => f.found);
     document.body.dataset.video = busy ? "tracking" : v.frames.length ? "tracked" : "idle";
   };
 
@@ -301,6 +302,13 @@ export function setUpVideo({ app, $, showError, download }) {
   };
   $("video-dl-json").onclick = () => {
     download(new Blob([JSON.stringify(v.frames.map(frameJson))], { type: "application/json" }), `${v.name}-smirk-track.json`);
+  };
+  $("video-dl-glb").onclick = () => {
+    try {
+      download(new Blob([app.smirk.exportGlbAnimation(v.frames)], { type: "model/gltf-binary" }), `${v.name}-smirk-track.glb`);
+    } catch (e) {
+      showError(e, "exporting the glTF animation");
+    }
   };
   $("video-dl-csv").onclick = () => {
     download(new Blob([framesToCsv(v.frames)], { type: "text/csv" }), `${v.name}-smirk-track.csv`);

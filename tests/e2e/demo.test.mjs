@@ -211,6 +211,10 @@ for (const mode of MODES) {
       assert.match(cell("eye closed")[1], /^\d\.\d\d \/ \d\.\d\d$/);
       assert.match(cell("eye closed")[2], /^-?\d\.\d\d \/ -?\d\.\d\d$/);
       assert.match(cell("smile")[1], /^\d\.\d\d \/ \d\.\d\d$/);
+      // The open default carries an ARKit map and a translator: its scores and the confidence.
+      assert.match(cell("smile")[2], /^\d\.\d\d \/ \d\.\d\d$/);
+      assert.match(cell("jawOpen")[2], /^\d\.\d\d$/);
+      assert.match(cell("confidence")[2], /^\d\.\d\d$/);
       const fit = await page.evaluate(() => window.smirkDemo.rec.fit);
       t.diagnostic(`fit: ${JSON.stringify(fit)}`);
       assert.ok(fit && fit.steps >= 1, "the demo fits the face model to MediaPipe's landmarks");
@@ -261,6 +265,10 @@ for (const mode of MODES) {
       const obj = fs.readFileSync(await download.path(), "utf8");
       assert.match(obj, /^v /m, "the OBJ has vertices");
       assert.match(obj, /^f /m, "the OBJ has faces");
+      const [glbDownload] = await Promise.all([page.waitForEvent("download"), page.click("#dl-glb")]);
+      const glb = fs.readFileSync(await glbDownload.path());
+      assert.equal(glb.subarray(0, 4).toString("latin1"), "glTF", "the glTF download is a .glb");
+      assert.equal(glb.readUInt32LE(8), glb.length, "the .glb header gives its length");
       await shot("4-edited");
 
       // 5. reset brings back the reconstruction's own re-render

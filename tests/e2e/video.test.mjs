@@ -113,6 +113,11 @@ test("demo page: a video is tracked, shown with its overlay, and downloads as JS
     assert.deepEqual(head, want, "the CSV header");
     assert.equal(lines.length, summary.n + 1);
     assert.ok(lines.slice(1).every((l) => l.split(",").length === want.length), "every CSV row has every column");
+    const [glbDownload] = await Promise.all([page.waitForEvent("download"), page.click("#video-dl-glb")]);
+    const glb = fs.readFileSync(await glbDownload.path());
+    assert.equal(glb.subarray(0, 4).toString("latin1"), "glTF", "the animation download is a .glb");
+    const gltfJson = JSON.parse(glb.subarray(20, 20 + glb.readUInt32LE(12)).toString("utf8"));
+    assert.equal(gltfJson.animations?.length, 1, "one animation");
 
     // Playback with the overlay in step: it draws the frames it plays.
     const drawn = await page.evaluate(async () => {
