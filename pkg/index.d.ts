@@ -203,7 +203,7 @@ export interface TrackOptions {
 /** One tracked frame: a `Reconstruction` of the smoothed parameters (`params`, `vertices`,
  * `landmarks` are smoothed; the crop is the frame's own), which `exportObj` takes, and `edit`
  * with `editable: true`; the photo-sized pictures only with `editable`. */
-export interface TrackedFrame extends Omit<Reconstruction, "overlay" | "crop"> {
+export interface TrackedFrame extends Omit<Reconstruction, "overlay" | "crop" | "confidence" | "blendshapes"> {
   /** Index since the start, frames where the face was lost included. */
   frame: number;
   /** Seconds. */
@@ -215,8 +215,8 @@ export interface TrackedFrame extends Omit<Reconstruction, "overlay" | "crop"> {
   /** The cycle confidence in (0, 1], higher is better, when the re-render ran; a frame below
    * the library's threshold also has a "low confidence" warning. */
   confidence?: number;
-  /** ARKit's blendshape scores (`{ name: score }`), when the bundle has a map. */
-  blendshapes?: Record<string, number> | null;
+  /** ARKit's blendshape scores (`{ name: score }`), or null when the bundle has no map. */
+  blendshapes: Record<string, number> | null;
   overlay?: Picture;
   crop?: Picture;
 }

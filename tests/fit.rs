@@ -281,6 +281,12 @@ fn the_pipelines_fit_lowers_the_error_on_points_it_never_saw() {
             "{fit:?}"
         );
         assert!(f.timings.stages.iter().any(|(s, _)| *s == "fit"));
+        // The networks' read is kept beside the fit: the same as without the fit, and what the
+        // ARKit map scores.
+        assert_eq!(a.network_params, None);
+        assert_eq!(f.network_params.as_ref(), Some(&a.params));
+        assert_eq!(f.read_params(), &a.params);
+        assert_ne!(f.params, a.params);
         net += nme_on(&a.landmarks_mp_image, &pts, idx, &held)
             .unwrap()
             .unwrap();

@@ -57,6 +57,16 @@ pub struct Reconstruction {
     pub fit: Option<crate::model::fit::Fit>,
     /// SMIRK's cycle on the re-render (`super::cycle`), when the model has a translator.
     pub cycle: Option<super::Cycle>,
+    /// The networks' read before the test-time fit replaced it, when a fit was kept.
+    pub network_params: Option<FaceParams>,
+}
+
+impl Reconstruction {
+    /// The networks' own read: `params` before a test-time fit (what the bundle's ARKit map was
+    /// fitted to; the fit's parameters lie outside what it learnt), else `params`.
+    pub fn read_params(&self) -> &FaceParams {
+        self.network_params.as_ref().unwrap_or(&self.params)
+    }
 }
 
 impl Smirk {
@@ -305,6 +315,7 @@ impl Smirk {
         if projected.is_some() {
             check_found(&tform.points_to_image(&placed.landmarks_mp_crop), image)?;
         }
+        let network = params.clone();
         let fit = self
             .fit_reconstruction(
                 hull_image_points.as_deref(),
@@ -350,6 +361,7 @@ impl Smirk {
             synth,
             warnings,
             timings,
+            network_params: fit.as_ref().filter(|f| f.kept).map(|_| network),
             fit,
             cycle,
         })

@@ -109,6 +109,7 @@ impl Smirk {
             timings: Timings::default(),
             fit: None,
             cycle: None,
+            network_params: None,
         })
     }
 }

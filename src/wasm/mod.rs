@@ -193,7 +193,7 @@ fn reconstruction_core(
         .overlay_rgba8(image, &rec.crop, &rec.posed.render)
         .map_err(js)?;
     Ok(ReconstructionCore {
-        blendshapes: blendshapes_json(smirk, &rec.params)?,
+        blendshapes: blendshapes_json(smirk, rec.read_params())?,
         overlay,
         width: image.width(),
         height: image.height(),

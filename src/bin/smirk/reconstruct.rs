@@ -92,7 +92,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         source,
     })?;
     let mut summary = rec.summary(photo, &b.assets.mediapipe_indices);
-    summary.blendshapes = smirk.blendshapes(&rec.params).transpose()?;
+    summary.blendshapes = smirk.blendshapes(rec.read_params()).transpose()?;
     let json =
         serde_json::to_string_pretty(&summary).map_err(|e| SmirkError::Invalid(e.to_string()))?;
     fs::write(&out.join("params.json"), json.as_bytes())?;

@@ -325,7 +325,7 @@ pub fn run(args: TrackArgs, threads: usize) -> Result<()> {
                     t.warnings.iter().any(|w| w.starts_with("low confidence")) as usize;
                 let photo = image_io::Pixels::new(&frame.data, frame.width, frame.height)?;
                 let mut summary = t.rec.summary(photo, &b.assets.mediapipe_indices);
-                summary.blendshapes = smirk.blendshapes(&t.rec.params).transpose()?;
+                summary.blendshapes = smirk.blendshapes(t.rec.read_params()).transpose()?;
                 let line = Line {
                     frame: t.frame,
                     time_s: t.time_s,

@@ -296,7 +296,7 @@ fn measure_photo(
         confidence: rec.cycle.map(|c| c.confidence),
         arkit: smirk
             .arkit_map()
-            .map(|m| m.scores(&rec.params))
+            .map(|m| m.scores(rec.read_params()))
             .transpose()?,
         nme_held_out: nme_on(&rec.landmarks_mp_image, pts, idx, &held_out_points())?
             .unwrap_or(f32::NAN),
