@@ -149,7 +149,7 @@ pub struct Smirk {
 /// Run a pipeline future to completion: natively by blocking; in wasm only when it is ready at
 /// once (the CPU backend), else an error pointing at the async method — a misuse, not a failure
 /// of the backend (so not [`SmirkError::Backend`], which the wasm API takes for a GPU failure).
-fn run<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<T> {
+pub(crate) fn run<T>(f: impl std::future::Future<Output = Result<T>>) -> Result<T> {
     burn::tensor::try_read_sync(f).unwrap_or_else(|| {
         Err(SmirkError::Invalid(
             "this backend reads results back asynchronously: use the *_async methods".into(),

@@ -138,12 +138,7 @@ impl Tracker {
         time_s: f64,
         landmarks: Option<Vec<[f32; 2]>>,
     ) -> Result<TrackedFrame> {
-        burn::tensor::try_read_sync(self.track_async(smirk, image, time_s, landmarks))
-            .unwrap_or_else(|| {
-                Err(SmirkError::Invalid(
-                    "this backend reads results back asynchronously: use track_async".into(),
-                ))
-            })
+        crate::pipeline::run(self.track_async(smirk, image, time_s, landmarks))
     }
 
     /// The next frame, at `time_s` seconds (increasing), with MediaPipe's 478 landmarks in
