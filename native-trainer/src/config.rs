@@ -167,6 +167,12 @@ pub struct TrainConfig {
     pub translator_betas: [f64; 2],
     pub batch_size: usize,
     pub iterations: u64,
+    /// A wall-clock budget for one `train` call, in seconds (unset: none), for a machine lent
+    /// for minutes: after a warm-up the schedule's length is set from the measured rate so that
+    /// it ends in time (`iterations` stays the most), and the run checkpoints and stops when
+    /// the budget is spent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seconds: Option<f64>,
     pub seed: u64,
     /// Share of face pixels kept as "extra points" in the reconstruction path.
     pub mask_ratio: f64,
@@ -196,6 +202,7 @@ impl Default for TrainConfig {
             translator_betas: [0.5, 0.999],
             batch_size: 32,
             iterations: 50 * 50_000 / 32,
+            seconds: None,
             seed: 0,
             mask_ratio: 0.01,
             mask_dilation_radius: 10,
@@ -325,6 +332,10 @@ impl Config {
         let t = &self.train;
         check(t.batch_size >= 1, "train.batch_size must be at least 1")?;
         check(t.lr > 0.0 && t.lr.is_finite(), "train.lr must be positive")?;
+        check(
+            t.seconds.is_none_or(|s| s > 0.0 && s.is_finite()),
+            "train.seconds must be a positive number of seconds",
+        )?;
         check(
             (0.0..=1.0).contains(&t.min_lr_fraction),
             "train.min_lr_fraction must be in [0, 1]",

@@ -23,6 +23,22 @@ use crate::data::{Dataset, Loader, LoaderConfig};
 pub use crate::train::load_checkpoint;
 use crate::train::{Losses, Trainer, Visuals};
 
+/// A timed run (`train.seconds`) measures its rate after this many iterations (the first ones
+/// compile and tune kernels on a GPU) ...
+const TIMED_WARM_UP: u64 = 5;
+/// ... over this many.
+const TIMED_MEASURED: u64 = 10;
+
+/// A line beside the progress bar, or on stderr when the bar is hidden (no terminal, as in a
+/// log file), where `println` would drop it.
+fn say(pb: &ProgressBar, line: impl AsRef<str>) {
+    if pb.is_hidden() {
+        eprintln!("{}", line.as_ref());
+    } else {
+        pb.println(line);
+    }
+}
+
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SmirkError + '_ {
     move |source| SmirkError::Io {
         path: path.display().to_string(),
@@ -293,11 +309,29 @@ impl Run {
         pb.set_position(self.trainer.iteration);
         let started = Instant::now();
         let first = self.trainer.iteration;
+        let mut until = until;
+        let mut warm: Option<Instant> = None;
         while self.trainer.iteration < until {
             if stop.load(Ordering::SeqCst) {
-                pb.println("interrupted: saving a checkpoint");
+                say(&pb, "interrupted: saving a checkpoint");
                 self.save_checkpoint()?;
                 return Ok(());
+            }
+            if let Some(budget) = t.seconds {
+                let done = self.trainer.iteration - first;
+                if started.elapsed().as_secs_f64() >= budget {
+                    say(
+                        &pb,
+                        format!("train.seconds ({budget} s) spent: saving a checkpoint"),
+                    );
+                    break;
+                }
+                if done == TIMED_WARM_UP {
+                    warm = Some(Instant::now());
+                } else if let Some(w) = warm.filter(|_| done == TIMED_WARM_UP + TIMED_MEASURED) {
+                    until = self.fit_schedule(budget, (started, w), TIMED_MEASURED, until, &pb);
+                    pb.set_length(self.cfg.train.iterations);
+                }
             }
             let it = self.trainer.iteration;
             let batch = self.loader.batch(it, t.batch_size)?;
@@ -317,17 +351,53 @@ impl Run {
                 fs::write(&p, &grid(&v)?.to_png()?)?;
             }
             for w in self.loader.drain_warnings() {
-                pb.println(format!("warning: {w}"));
+                say(&pb, format!("warning: {w}"));
             }
             self.validate_and_save_when_due(&mut log, &pb)?;
             pb.inc(1);
         }
-        pb.finish_with_message(format!(
+        let secs = started.elapsed().as_secs_f64();
+        let rate = format!(
             "{:.2} it/s",
-            (self.trainer.iteration - first) as f64 / started.elapsed().as_secs_f64().max(1e-9)
-        ));
+            (self.trainer.iteration - first) as f64 / secs.max(1e-9)
+        );
+        if pb.is_hidden() {
+            eprintln!(
+                "{} iterations in {secs:.0} s, {rate}",
+                self.trainer.iteration - first
+            );
+        }
+        pb.finish_with_message(rate);
         self.save_checkpoint()?;
         Ok(())
+    }
+
+    /// A timed run's schedule: the iterations the rest of `budget` holds at the rate measured
+    /// over `measured` iterations since `warm`, 5% kept back for checkpoints and validation.
+    /// Sets `train.iterations` (never above the configured most) and returns the new end.
+    fn fit_schedule(
+        &mut self,
+        budget: f64,
+        (started, warm): (Instant, Instant),
+        measured: u64,
+        until: u64,
+        pb: &ProgressBar,
+    ) -> u64 {
+        let per_it = warm.elapsed().as_secs_f64() / measured as f64;
+        let left = (0.95 * budget - started.elapsed().as_secs_f64()).max(0.0);
+        let now = self.trainer.iteration;
+        let total = (now + (left / per_it.max(1e-9)) as u64)
+            .min(self.cfg.train.iterations)
+            .max(now + 1);
+        say(
+            pb,
+            format!(
+                "train.seconds: {per_it:.3} s an iteration, the schedule set to {total} iterations"
+            ),
+        );
+        self.cfg.train.iterations = total;
+        self.trainer.cfg.train.iterations = total;
+        until.min(total)
     }
 
     /// After an iteration: validation (logged) and a checkpoint, each when its
@@ -341,7 +411,7 @@ impl Run {
         {
             let v = self.validate()?;
             log.write(&serde_json::json!({ "iteration": done, "validation": v }))?;
-            pb.println(format!("iteration {done}: validation {v}"));
+            say(pb, format!("iteration {done}: validation {v}"));
         }
         if t.save_every > 0 && done.is_multiple_of(t.save_every) {
             self.save_checkpoint()?;

@@ -384,3 +384,48 @@ fn pose_shape_image_size_comes_from_the_starting_bundle_unless_set() {
     let run = Run::open(c, None, &device).unwrap();
     assert_eq!(run.cfg.data.pose_shape_image_size, Some(64));
 }
+
+/// A timed run (`train.seconds`, for a machine lent for minutes) stops inside its budget with a
+/// checkpoint, never runs past `iterations`, and a budget that is no number of seconds is
+/// refused.
+#[test]
+fn a_timed_run_stops_in_its_budget_with_a_checkpoint() {
+    let device = Device::default();
+    let model = model_bundle();
+    let latest = |out: &Path| std::fs::read_to_string(out.join("checkpoints/latest")).unwrap();
+
+    let out = tmp("timed-most");
+    let _ = std::fs::remove_dir_all(&out);
+    let mut c = config(&model, &out, 20);
+    c.train.seconds = Some(1000.0);
+    Run::open(c, None, &device)
+        .unwrap()
+        .train(Arc::new(AtomicBool::new(false)))
+        .unwrap();
+    assert_eq!(losses(&out).len(), 20);
+    assert_eq!(latest(&out).trim(), "iter_000020");
+
+    let out = tmp("timed");
+    let _ = std::fs::remove_dir_all(&out);
+    let mut c = config(&model, &out, 1_000_000);
+    c.train.seconds = Some(3.0);
+    let started = std::time::Instant::now();
+    Run::open(c, None, &device)
+        .unwrap()
+        .train(Arc::new(AtomicBool::new(false)))
+        .unwrap();
+    // Generous: the stop comes at the first iteration boundary past the budget (or the fitted
+    // end before it); without it this run would take days.
+    assert!(started.elapsed().as_secs_f64() < 60.0);
+    let n = losses(&out).len();
+    assert!((1..1_000_000).contains(&n), "{n} iterations");
+    assert_eq!(latest(&out).trim(), format!("iter_{n:06}"));
+
+    for bad in ["0", "-1.0", "nan"] {
+        let e = config(&model, &tmp("timed-bad"), 1)
+            .with_overrides(&[format!("train.seconds={bad}")])
+            .err()
+            .unwrap();
+        assert!(e.contains("train.seconds"), "{bad}: {e}");
+    }
+}
