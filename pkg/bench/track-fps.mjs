@@ -8,6 +8,7 @@ import { readFileSync } from "node:fs";
 import { fileURLToPath } from "node:url";
 import { Smirk } from "../index.js";
 import { decodeImage } from "../wasm/smirk.js";
+import { shifted } from "./frames.mjs";
 
 const shared = process.env.SMIRK_SHARED ?? fileURLToPath(new URL("../../../shared/", import.meta.url));
 const N = Number(process.argv[2] ?? 30);
@@ -17,18 +18,6 @@ const d = decodeImage(new Uint8Array(readFileSync(`${shared}/assets/smirk/sample
 const photo = { data: d.takeData(), width: d.width, height: d.height };
 d.free();
 
-/** The photo moved by (dx, dy) whole pixels, edges repeated. */
-function shifted({ data, width, height }, dx, dy) {
-  const out = new Uint8ClampedArray(data.length);
-  for (let y = 0; y < height; y++) {
-    const sy = Math.min(height - 1, Math.max(0, y - dy));
-    for (let x = 0; x < width; x++) {
-      const sx = Math.min(width - 1, Math.max(0, x - dx));
-      out.set(data.subarray(4 * (sy * width + sx), 4 * (sy * width + sx) + 4), 4 * (y * width + x));
-    }
-  }
-  return { data: out, width, height };
-}
 const frames = Array.from({ length: N }, (_, i) => shifted(photo, Math.round(4 * Math.sin(i / 4)), Math.round(2 * Math.cos(i / 5))));
 
 console.log(`smirk.track, ${N} frames of ${photo.width}x${photo.height}, ${smirk.adapterName}, node ${process.version}`);

@@ -10,6 +10,7 @@ import { readFileSync } from "node:fs";
 import { fileURLToPath } from "node:url";
 import { Smirk } from "../index.js";
 import { decodeImage } from "../wasm/smirk.js";
+import { shifted } from "../bench/frames.mjs";
 
 const shared = process.env.SMIRK_SHARED ?? fileURLToPath(new URL("../../../shared/", import.meta.url));
 const photoBytes = () => new Uint8Array(readFileSync(`${shared}/assets/smirk/samples/test_image1.png`));
@@ -23,19 +24,6 @@ before(async () => {
   photo = { data: d.takeData(), width: d.width, height: d.height };
   d.free();
 });
-
-/** The photo moved by (dx, dy) whole pixels, edges repeated: the same size. */
-function shifted({ data, width, height }, dx, dy) {
-  const out = new Uint8ClampedArray(data.length);
-  for (let y = 0; y < height; y++) {
-    const sy = Math.min(height - 1, Math.max(0, y - dy));
-    for (let x = 0; x < width; x++) {
-      const sx = Math.min(width - 1, Math.max(0, x - dx));
-      out.set(data.subarray(4 * (sy * width + sx), 4 * (sy * width + sx) + 4), 4 * (y * width + x));
-    }
-  }
-  return { data: out, width, height };
-}
 
 /** The top-left `w x h` of the photo. */
 function cropped({ data, width }, w, h) {
